@@ -1,0 +1,81 @@
+"""Flow `secl` (deployment `loop`): rounds of the Self-Evolving Continual Learning loop.
+
+Each round (a subflow, and a nested MLflow run under the flow run's parent run):
+
+    deploy -> measure -> select_boundary -> collect -> train_adapter -> fuse -> evaluate -> register
+
+The deployed model is whatever the registry alias points at; round numbers and the
+round x setting matrix continue from it, so nightly runs pick up where the last one ended.
+The alias moves only after a round has finished and everything it produced is logged.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from prefect import flow, get_run_logger
+from prefect.artifacts import create_markdown_artifact
+from prefect.runtime import flow_run
+
+from envs.settings import Setting, load_grid
+from flows import stages
+from flows.runner import dask_address, task_runner
+from sentinel import tracking
+from sentinel.config import LoopConfig, loop_profile
+
+
+@flow(name="secl-round", log_prints=True)
+def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> dict:
+    log = get_run_logger()
+    client = tracking.connect(cfg.tracking)
+    deployed = stages.deploy(client, cfg)
+    rnd = stages.open_round(client, cfg, deployed, parent_run_id)
+    try:
+        before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri)
+        stages.log_measure(client, rnd, before)
+
+        boundary = stages.select_boundary(client, rnd, before, cfg.secl)
+        if not boundary:
+            return stages.end_round(client, rnd, "empty-boundary",
+                                    f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
+
+        dataset = stages.collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
+        if dataset.episodes == 0:
+            return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
+
+        online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
+        candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
+        after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri)
+        matrix = stages.log_evaluation(client, rnd, before, after, boundary)
+
+        version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
+        log.info("round %d finished: %s v%s is now '%s'", rnd.round, cfg.tracking.model_name, version,
+                 cfg.tracking.alias)
+        return stages.end_round(client, rnd, "finished", f"registered version {version}", version=version)
+    except BaseException as e:
+        stages.fail_round(client, rnd, e)
+        raise
+
+
+@flow(name="secl", log_prints=True)
+def secl(profile: Literal["smoke", "default"] = "default", config: LoopConfig | None = None) -> dict:
+    """Run `rounds` SECL rounds on the deployed policy. `config` overrides the named profile."""
+    cfg = config or loop_profile(profile)
+    settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
+    client = tracking.connect(cfg.tracking)                                   # unreachable server too
+    tracking.resolve_alias(client, cfg.tracking)                              # and an alias with no model
+    parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
+    outcomes: list[dict] = []
+    try:
+        with dask_address(cfg.runner) as address:
+            for i in range(cfg.rounds):
+                outcome = secl_round.with_options(task_runner=task_runner(address))(cfg, settings, parent)
+                outcomes.append(outcome)
+                if outcome["status"] != "finished":
+                    print(f"stopping after round {outcome['round']}: {outcome['reason']}")
+                    break
+        summary = stages.close_parent(client, cfg, parent, outcomes)
+        create_markdown_artifact(summary, key="secl-summary", description="SECL rounds of this flow run")
+    except BaseException as e:
+        stages.fail_parent(client, parent, e)
+        raise
+    return {"parent_run_id": parent, "rounds": outcomes}

@@ -1,0 +1,287 @@
+"""The stages of a SECL round, as the flow calls them.
+
+Each stage submits thin tasks (flows/tasks.py) or calls plain functions in sentinel/, then
+writes what it produced to the round's MLflow run. Nothing here simulates or trains itself.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from mlflow.tracking import MlflowClient
+from prefect import task
+from prefect.cache_policies import INPUTS, TASK_SOURCE
+
+from envs.settings import Setting, SettingsGrid
+from flows import tasks
+from reports import forgetting
+from sentinel import learn, roundlog, tracking, workers
+from sentinel.boundary import SettingResult, select_boundary as boundary_rule
+from sentinel.checkpoint import checkpoint_digest
+from sentinel.config import LoopConfig, SECLConfig
+
+
+def grid_settings(grid: SettingsGrid, episodes: int | None) -> list[Setting]:
+    if episodes is None:
+        return list(grid.settings)
+    return [s.model_copy(update={"episodes": episodes}) for s in grid.settings]
+
+
+def work_dir(cfg: LoopConfig, *parts: str) -> Path:
+    d = Path(cfg.work_dir).joinpath(cfg.tracking.model_name, *parts)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+@dataclass
+class Deployed:
+    version: str
+    round: int                 # the round that produced this version (0 = pretrained base)
+    checkpoint: str
+    digest: str
+    artifact_uri: str
+    matrix: pd.DataFrame
+    boundary_history: dict[int, list[str]]
+
+
+@dataclass
+class Round:
+    run_id: str
+    round: int
+    parent_run_id: str
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class Dataset:
+    path: str
+    digest: str
+    episodes: int
+    transitions: int
+
+
+@dataclass
+class Candidate:
+    checkpoint: str
+    digest: str
+    artifact_uri: str
+    fuse_report: dict
+
+
+# ---------------------------------------------------------------- deploy / runs
+
+def deploy(client: MlflowClient, cfg: LoopConfig) -> Deployed:
+    """The version the alias points at, on local disk, with the matrix it continues."""
+    mv = tracking.resolve_alias(client, cfg.tracking)
+    ckpt = tracking.download_checkpoint(client, mv)
+    matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    print(f"deploy: {mv.name} v{mv.version} (round {mv.tags.get('round', '0')}) from {ckpt}")
+    return Deployed(mv.version, int(mv.tags.get("round", "0")), str(ckpt), checkpoint_digest(ckpt),
+                    f"models:/{mv.name}/{mv.version}", matrix, history)
+
+
+def open_parent(client: MlflowClient, cfg: LoopConfig, run_name: str) -> str:
+    from prefect.runtime import flow_run
+
+    exp = tracking.experiment_id(client, cfg.tracking.experiment)
+    run = client.create_run(exp, run_name=run_name, tags={
+        "secl.kind": "loop", "secl.profile": cfg.profile, "prefect.flow_run_id": str(flow_run.get_id() or ""),
+        "mlflow.note.content": f"SECL loop, profile '{cfg.profile}', {cfg.rounds} round(s) on grid '{cfg.grid}'"})
+    tracking.log_params_flat(client, run.info.run_id, cfg)
+    return run.info.run_id
+
+
+def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent_run_id: str) -> Round:
+    k = deployed.round + 1
+    exp = tracking.experiment_id(client, cfg.tracking.experiment)
+    run = client.create_run(exp, run_name=f"round-{k}", tags={
+        "mlflow.parentRunId": parent_run_id, "secl.kind": "round", "secl.round": str(k),
+        "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest})
+    tracking.log_params_flat(client, run.info.run_id, cfg)
+    print(f"round {k}: MLflow run {run.info.run_id}")
+    return Round(run.info.run_id, k, parent_run_id, info={"matrix": deployed.matrix})
+
+
+def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, version: str | None = None) -> dict:
+    client.set_tag(rnd.run_id, "secl.status", status)
+    client.set_tag(rnd.run_id, "secl.reason", reason)
+    client.set_terminated(rnd.run_id, "FINISHED")
+    print(f"round {rnd.round}: {status} ({reason})")
+    info = {k: v for k, v in rnd.info.items() if k != "matrix"}
+    return {"round": rnd.round, "status": status, "reason": reason, "version": version,
+            "run_id": rnd.run_id, **info}
+
+
+def fail_round(client: MlflowClient, rnd: Round, error: BaseException) -> None:
+    reason = f"{type(error).__name__}: {error}"[:4000]
+    client.set_tag(rnd.run_id, "secl.status", "failed")
+    client.set_tag(rnd.run_id, "secl.error", reason)
+    client.set_terminated(rnd.run_id, "FAILED")
+
+
+def fail_parent(client: MlflowClient, parent_run_id: str, error: BaseException) -> None:
+    client.set_tag(parent_run_id, "secl.error", f"{type(error).__name__}: {error}"[:4000])
+    client.set_terminated(parent_run_id, "FAILED")
+
+
+# ---------------------------------------------------------------- measure / select
+
+def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str) -> list[SettingResult]:
+    """SR per setting, one task per setting on the Dask task runner."""
+    futures = [tasks.measure.submit(checkpoint, digest, s, s.episodes, artifact_uri) for s in settings]
+    results = [f.result() for f in futures]
+    for r in results:
+        print(f"  {r.describe()}")
+    return results
+
+
+def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
+    roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure.sr")
+
+
+def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResult], cfg: SECLConfig) -> list[str]:
+    boundary = boundary_rule(results, cfg.tau_low, cfg.tau_high)
+    client.set_tag(rnd.run_id, "secl.boundary", ",".join(boundary) or "(empty)")
+    roundlog.log_step_metrics(client, rnd.run_id, {"boundary_size": len(boundary)}, rnd.round)
+    rnd.info["boundary"] = boundary
+    print(f"boundary ({cfg.tau_low} <= SR <= {cfg.tau_high}): {boundary or 'none'}")
+    return boundary
+
+
+# ---------------------------------------------------------------- collect
+
+def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
+            cfg: LoopConfig) -> Dataset:
+    futures = [tasks.collect.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, deployed.artifact_uri)
+               for s in settings]
+    stats = [f.result() for f in futures]
+    rollouts = [r for st in stats for r in st.rollouts]
+    per_setting: dict[str, float] = {}
+    for st in stats:
+        per_setting |= {f"collect.kept.{st.setting}": st.kept, f"collect.successes.{st.setting}": st.successes,
+                        f"collect.starts.{st.setting}": st.starts,
+                        f"collect.always_success_starts.{st.setting}": st.always_success_starts,
+                        f"collect.never_success_starts.{st.setting}": st.never_success_starts}
+        if st.varying_start_fraction is not None:
+            per_setting[f"collect.varying_start_fraction.{st.setting}"] = st.varying_start_fraction
+        vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
+        print(f"  collect {st.setting}: kept {st.kept} of {st.successes} successes from {st.starts} starts; "
+              f"outcome varies across attempts on {vary} of starts")
+    roundlog.log_step_metrics(client, rnd.run_id, per_setting | {"collect.kept": len(rollouts)}, rnd.round)
+    rnd.info["collect"] = {st.setting: {"kept": st.kept, "varying": st.varying_start_fraction} for st in stats}
+    path = workers.save_rollouts(rollouts, work_dir(cfg, f"from-v{deployed.version}") / "boundary_successes.npz")
+    if not rollouts:
+        return Dataset(str(path), "", 0, 0)
+    with np.load(path) as z:
+        features = {"obs": z["obs"], "actions": z["actions"], "steps": z["steps"]}
+    digest = tracking.log_dataset(client, rnd.run_id, features, name=f"boundary-successes-round-{rnd.round}",
+                                  source=f"secl:round-{rnd.round}:" + ",".join(s.name for s in settings))
+    client.log_artifact(rnd.run_id, str(path), "dataset")
+    transitions = int(sum(r.steps for r in rollouts))
+    print(f"dataset: {len(rollouts)} trajectories, {transitions} transitions, digest {digest}")
+    return Dataset(str(path), digest, len(rollouts), transitions)
+
+
+# ---------------------------------------------------------------- train / fuse
+
+@task(name="train-adapter", cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "dataset_path" - "out_dir"
+      - "run_id" - "tracking_uri", persist_result=True)
+def _train_task(checkpoint: str, digest: str, dataset_path: str, dataset_digest: str, lora: dict, train: dict,
+                beta: float, out_dir: str, run_id: str, tracking_uri: str) -> str:
+    from sentinel.checkpoint import save_adapter_dir
+    from sentinel.config import LoraConfig, TrainConfig
+
+    client = MlflowClient(tracking_uri, tracking_uri)
+    episodes = workers.load_rollouts(dataset_path)
+    model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
+                                          log_fn=roundlog.train_logger(client, run_id, "train"))
+    return str(save_adapter_dir(model, "online", Path(out_dir) / "online"))
+
+
+def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset: Dataset, cfg: LoopConfig) -> str:
+    out = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
+    return _train_task(deployed.checkpoint, deployed.digest, dataset.path, dataset.digest,
+                       cfg.lora.model_dump(), cfg.train.model_dump(), cfg.secl.beta, str(out), rnd.run_id,
+                       client.tracking_uri)
+
+
+def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, cfg: LoopConfig) -> Candidate:
+    """EMA-fuse the online adapter into the offline one; log both adapters and the candidate model."""
+    model = learn.load_with_online(deployed.checkpoint, online_dir)
+    ckpt, report = learn.fuse_into_checkpoint(deployed.checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
+                                              Path(online_dir).parent / "candidate", rnd.round)
+    rep = report.as_dict() if hasattr(report, "as_dict") else dict(vars(report))
+    scalars = {f"fuse.{k}": float(v) for k, v in rep.items() if isinstance(v, (int, float))}
+    roundlog.log_step_metrics(client, rnd.run_id, scalars, rnd.round)
+    client.log_dict(rnd.run_id, json.loads(json.dumps(rep, default=str)), "adapters/fuse_report.json")
+    client.log_artifacts(rnd.run_id, online_dir, "adapters/online")
+    client.log_artifacts(rnd.run_id, str(Path(ckpt) / "offline"), "adapters/offline")
+    model_uri = tracking.log_policy(rnd.run_id, Path(ckpt))
+    print(f"fuse: alpha={cfg.secl.alpha}; " + ", ".join(f"{k}={v:.3g}" for k, v in scalars.items()))
+    return Candidate(str(ckpt), checkpoint_digest(ckpt), model_uri, rep)
+
+
+# ---------------------------------------------------------------- evaluate / register
+
+def log_evaluation(client: MlflowClient, rnd: Round, before: list[SettingResult], after: list[SettingResult],
+                   boundary: list[str]) -> pd.DataFrame:
+    roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round)
+    deployed_matrix = rnd.info.get("matrix")
+    row = {r.setting: r.sr for r in after}
+    matrix = deployed_matrix.copy() if deployed_matrix is not None else forgetting.matrix_from_rows({})
+    matrix.loc[rnd.round] = pd.Series(row)
+    matrix = matrix.sort_index()
+    roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round)
+    table = pd.DataFrame([{
+        "setting": b.setting, "boundary": b.setting in boundary,
+        "sr_before": b.sr, "ci_before": f"[{b.ci[0]:.2f}, {b.ci[1]:.2f}]",
+        "sr_after": a.sr, "ci_after": f"[{a.ci[0]:.2f}, {a.ci[1]:.2f}]", "episodes": a.episodes,
+        "delta": a.sr - b.sr} for b, a in zip(before, after)])
+    client.log_table(rnd.run_id, data=table, artifact_file="evaluation/before_after.json")
+    rnd.info["before_after"] = table.to_dict(orient="records")
+    for rec in table.itertuples():
+        if rec.boundary:
+            print(f"  {rec.setting}: {rec.sr_before:.2f} {rec.ci_before} -> {rec.sr_after:.2f} {rec.ci_after}")
+    return matrix
+
+
+def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deployed, candidate: Candidate,
+             dataset: Dataset, matrix: pd.DataFrame) -> str:
+    history = {**deployed.boundary_history, rnd.round: rnd.info.get("boundary", [])}
+    tracking.log_matrix(client, rnd.run_id, matrix, history)
+    tags = tracking.versions_tags(rnd.round, dataset.digest) | {
+        "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest}
+    key = f"{cfg.tracking.model_name}:v{deployed.version}:round-{rnd.round}:{candidate.digest}"
+    mv = tracking.register(client, cfg.tracking.model_name, candidate.artifact_uri, key, tags, rnd.run_id)
+    tracking.move_alias(client, cfg.tracking.model_name, cfg.tracking.alias, mv.version)
+    client.set_tag(rnd.run_id, "secl.registered_version", mv.version)
+    return str(mv.version)
+
+
+def close_parent(client: MlflowClient, cfg: LoopConfig, parent_run_id: str, outcomes: list[dict]) -> str:
+    mv = tracking.resolve_alias(client, cfg.tracking)
+    matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    tracking.log_matrix(client, parent_run_id, matrix, history)
+    client.log_dict(parent_run_id, {"rounds": outcomes}, "rounds.json")
+    client.set_terminated(parent_run_id, "FINISHED")
+    return summary_markdown(cfg, outcomes, matrix, history, mv.version)
+
+
+def summary_markdown(cfg: LoopConfig, outcomes: list[dict], matrix: pd.DataFrame,
+                     history: dict[int, list[str]], version: str) -> str:
+    lines = [f"# SECL: {len(outcomes)} round(s), profile `{cfg.profile}`",
+             f"Deployed: `{cfg.tracking.model_name}` v{version} (alias `{cfg.tracking.alias}`)", ""]
+    for o in outcomes:
+        lines.append(f"## Round {o['round']}: {o['status']}")
+        lines.append(o["reason"])
+        rows = [r for r in o.get("before_after", []) if r["boundary"]]
+        if rows:
+            lines += ["", "| boundary setting | SR before | 95% CI | SR after | 95% CI |", "|---|---|---|---|---|"]
+            lines += [f"| {r['setting']} | {r['sr_before']:.2f} | {r['ci_before']} | {r['sr_after']:.2f} | "
+                      f"{r['ci_after']} |" for r in rows]
+        lines.append("")
+    lines += ["## Round x setting success rate", "", forgetting.markdown_summary(matrix, history)]
+    return "\n".join(lines)

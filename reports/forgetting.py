@@ -1,0 +1,89 @@
+"""Forgetting analysis of the round x setting success-rate matrix.
+
+The matrix is a pandas DataFrame: index = round (0 = the pretrained base policy), columns =
+setting names, values = success rate in [0, 1]. Definitions, for round k and setting h:
+- mean SR:     mean_h SR_k(h)
+- forgetting:  F_k(h) = max(0, max_{j<k} SR_j(h) - SR_k(h))   (max-over-history; 0 at round 0)
+- BWT:         BWT_k = mean_h (SR_k(h) - SR_0(h))             (backward transfer vs round 0)
+"""
+from __future__ import annotations
+
+import pandas as pd
+
+
+def matrix_from_rows(rows: dict[int, dict[str, float]]) -> pd.DataFrame:
+    m = pd.DataFrame.from_dict(rows, orient="index").sort_index()
+    m.index.name = "round"
+    return m
+
+
+def forgetting(matrix: pd.DataFrame) -> pd.DataFrame:
+    best_before = matrix.cummax().shift(1)
+    return (best_before - matrix).clip(lower=0).fillna(0.0)
+
+
+def round_metrics(matrix: pd.DataFrame) -> pd.DataFrame:
+    """Per round: mean_sr, mean_forgetting, max_forgetting, bwt."""
+    f = forgetting(matrix)
+    base = matrix.iloc[0]
+    return pd.DataFrame({
+        "mean_sr": matrix.mean(axis=1),
+        "mean_forgetting": f.mean(axis=1),
+        "max_forgetting": f.max(axis=1),
+        "bwt": (matrix - base).mean(axis=1),
+    })
+
+
+def to_long(matrix: pd.DataFrame) -> pd.DataFrame:
+    """Long form (round, setting, success_rate): what mlflow.log_table stores."""
+    long = matrix.reset_index().melt(id_vars="round", var_name="setting", value_name="success_rate")
+    return long.sort_values(["round", "setting"]).reset_index(drop=True)
+
+
+def from_long(long: pd.DataFrame) -> pd.DataFrame:
+    m = long.pivot(index="round", columns="setting", values="success_rate").sort_index()
+    m.columns.name = None
+    return m
+
+
+def heatmap(matrix: pd.DataFrame, title: str = "success rate per round and setting"):
+    """A matplotlib Figure: rounds down, settings across, each cell annotated."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_r, n_s = matrix.shape
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * n_s + 2), max(2.5, 0.5 * n_r + 1.8)))
+    im = ax.imshow(matrix.to_numpy(dtype=float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
+    ax.set_xticks(range(n_s), matrix.columns, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(n_r), [f"round {r}" for r in matrix.index])
+    for i in range(n_r):
+        for j in range(n_s):
+            v = matrix.iat[i, j]
+            if pd.notna(v):
+                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7,
+                        color="black" if v > 0.6 else "white")
+    fig.colorbar(im, ax=ax, label="success rate")
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def markdown_summary(matrix: pd.DataFrame, boundary: dict[int, list[str]] | None = None) -> str:
+    """Markdown tables: the matrix and the per-round forgetting metrics."""
+    lines = ["| round | " + " | ".join(matrix.columns) + " |",
+             "|---|" + "---|" * matrix.shape[1]]
+    for r, row in matrix.iterrows():
+        cells = []
+        for s, v in row.items():
+            mark = "*" if boundary and s in boundary.get(int(r), []) else ""
+            cells.append("" if pd.isna(v) else f"{v:.2f}{mark}")
+        lines.append(f"| {r} | " + " | ".join(cells) + " |")
+    metrics = round_metrics(matrix)
+    lines += ["", "| round | mean SR | mean forgetting | max forgetting | BWT vs round 0 |", "|---|---|---|---|---|"]
+    for r, m in metrics.iterrows():
+        lines.append(f"| {r} | {m.mean_sr:.3f} | {m.mean_forgetting:.3f} | {m.max_forgetting:.3f} | {m.bwt:+.3f} |")
+    if boundary:
+        lines += ["", "`*` = boundary setting selected in that round (SR measured before its training)."]
+    return "\n".join(lines)

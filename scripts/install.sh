@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Idempotent set-up for a fresh Debian 12/13 machine (root, no GPU):
+#   system Vulkan driver (Mesa >= 25 lavapipe, which SAPIEN accepts), a venv in .venv,
+#   torch==2.13.0 (CPU build) first, then the project and its pinned dependencies.
+# Re-running is cheap: each step is skipped when its stamp is newer than its inputs.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PY=${PYTHON:-python3}
+
+need_sudo() { if [ "$(id -u)" -ne 0 ]; then echo sudo; fi; }
+
+install_vulkan() {
+  if [ -f /usr/share/vulkan/icd.d/lvp_icd.json ] && dpkg -s libvulkan1 >/dev/null 2>&1; then
+    local mesa
+    mesa=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | cut -d. -f1 | sed 's/^[0-9]*://')
+    if [ "${mesa:-0}" -ge 25 ]; then return 0; fi
+  fi
+  local S; S=$(need_sudo)
+  local codename; codename=$(. /etc/os-release && echo "${VERSION_CODENAME:-}")
+  echo "[install] Vulkan CPU driver (Mesa lavapipe) for ${codename:-unknown}"
+  if [ "$codename" = "bookworm" ]; then
+    # Mesa 22 (bookworm default) lacks descriptorBindingPartiallyBound, which SAPIEN needs.
+    if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+      local mirror
+      mirror=$(grep -rhoE 'https?://[^ ]+/debian/?' /etc/apt/sources.list /etc/apt/sources.list.d/ 2>/dev/null | head -1 || true)
+      mirror=${mirror:-http://deb.debian.org/debian}
+      if ls /etc/apt/sources.list.d/*.sources >/dev/null 2>&1 && grep -qs "URIs:" /etc/apt/sources.list.d/*.sources; then
+        mirror=$(grep -h "URIs:" /etc/apt/sources.list.d/*.sources | head -1 | awk '{print $2}')
+      fi
+      echo "deb ${mirror%/} bookworm-backports main" | $S tee /etc/apt/sources.list.d/bookworm-backports.list >/dev/null
+    fi
+    $S apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $S apt-get install -y -qq -t bookworm-backports mesa-vulkan-drivers libvulkan1 >/dev/null
+  else
+    $S apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $S apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+  fi
+}
+
+install_python() {
+  local stamp="$VENV/.installed"
+  if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then return 0; fi
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/pip" install -q --upgrade pip
+  # torch first and pinned: an open range would pull a multi-GB CUDA build.
+  "$VENV/bin/pip" install -q torch==2.13.0
+  "$VENV/bin/pip" install -q -e ".[dev]"
+  touch "$stamp"
+}
+
+install_vulkan
+install_python
+echo "[install] ready: $VENV"

@@ -1,0 +1,53 @@
+"""Success rates with Wilson intervals, and the SECL boundary rule.
+
+H_boundary = {h | tau_low <= SR(W_deploy, h) <= tau_high}, both edges inclusive (paper eq. 6).
+"""
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, Field
+
+Z95 = 1.959963984540054
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95% by default)."""
+    if n <= 0:
+        raise ValueError(f"wilson: n must be > 0, got {n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"wilson: successes must be in [0, {n}], got {successes}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+class SettingResult(BaseModel):
+    """Outcome of evaluating one model in one setting."""
+
+    setting: str = Field(description="Setting name.")
+    successes: int = Field(ge=0, description="Episodes that succeeded (success_once).")
+    episodes: int = Field(gt=0, description="Episodes run.")
+    mean_steps: float = Field(0.0, ge=0, description="Mean episode length in steps.")
+    seconds: float = Field(0.0, ge=0, description="Wall time of the evaluation.")
+
+    @property
+    def sr(self) -> float:
+        return self.successes / self.episodes
+
+    @property
+    def ci(self) -> tuple[float, float]:
+        return wilson(self.successes, self.episodes)
+
+    def describe(self) -> str:
+        lo, hi = self.ci
+        return f"{self.setting}: {self.sr:.2f} [{lo:.2f}, {hi:.2f}] (n={self.episodes})"
+
+
+def select_boundary(results: list[SettingResult], tau_low: float, tau_high: float) -> list[str]:
+    """Names of the settings whose success rate lies in [tau_low, tau_high]."""
+    if not (0 <= tau_low <= tau_high <= 1):
+        raise ValueError(f"select_boundary: need 0 <= tau_low <= tau_high <= 1, got {tau_low}, {tau_high}")
+    return [r.setting for r in results if tau_low <= r.sr <= tau_high]

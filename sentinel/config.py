@@ -1,0 +1,189 @@
+"""One typed configuration tree for pretraining and the SECL loop.
+
+Every stage reads its part of `LoopConfig` / `PretrainConfig`; Prefect flow parameters ARE
+these models, so the Prefect server validates them. Named profiles (`smoke`, `default`) live
+in `PROFILES`; `profile("defualt")` suggests the nearest name.
+"""
+from __future__ import annotations
+
+import difflib
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Cfg(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PolicyConfig(_Cfg):
+    """Shape of the compact Sentinel-style policy (encoder + flow-matching action expert)."""
+
+    d_model: int = Field(128, gt=0, description="Width of the encoder transformer (stand-in for the VLM expert).")
+    n_layers: int = Field(2, gt=0, description="Encoder transformer blocks.")
+    n_heads: int = Field(4, gt=0, description="Attention heads per encoder block.")
+    state_tokens: int = Field(4, gt=0, description="The state vector is split into this many tokens.")
+    expert_hidden: int = Field(256, gt=0, description="Hidden width of the flow-matching action expert.")
+    expert_layers: int = Field(3, gt=0, description="Hidden layers of the action expert MLP.")
+    chunk: int = Field(8, gt=0, description="Actions predicted per sample (action chunk, as in PI0).")
+    execute: int = Field(4, gt=0, description="Actions of each chunk executed before re-planning.")
+    flow_steps: int = Field(10, gt=0, description="Euler integration steps of the learned velocity field.")
+
+    @model_validator(mode="after")
+    def _check(self) -> "PolicyConfig":
+        if self.execute > self.chunk:
+            raise ValueError(f"policy.execute must be <= policy.chunk, got execute={self.execute}, chunk={self.chunk}")
+        if self.d_model % self.n_heads:
+            raise ValueError(f"policy.d_model must be divisible by n_heads, got {self.d_model} and {self.n_heads}")
+        return self
+
+
+class TrainConfig(_Cfg):
+    """Optimisation of the policy (pretraining) or of an online adapter (SECL)."""
+
+    steps: int = Field(4000, gt=0, description="Optimizer steps.")
+    batch_size: int = Field(256, gt=0, description="Samples (state, action chunk) per step.")
+    lr: float = Field(1e-3, gt=0, description="Peak learning rate (AdamW, cosine decay).")
+    weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
+    seed: int = Field(0, ge=0, description="Seed of initialisation and batch sampling.")
+    log_every: int = Field(100, gt=0, description="Log losses to MLflow every this many steps.")
+
+
+class LoraConfig(_Cfg):
+    """LoRA adapter shape (PEFT) on the policy's linear layers."""
+
+    r: int = Field(8, gt=0, description="Rank of each online adapter.")
+    lora_alpha: float = Field(16.0, gt=0, description="LoRA scaling numerator (scaling = lora_alpha / r).")
+    dropout: float = Field(0.0, ge=0, lt=1, description="LoRA dropout.")
+    target_modules: list[str] = Field(
+        default_factory=lambda: ["qkv", "proj", "fc1", "fc2", "expert.hidden", "expert.out"],
+        description="Names (suffixes) of the nn.Linear layers that get adapters.",
+    )
+
+
+class SECLConfig(_Cfg):
+    """The paper's SECL hyper-parameters (section 4.1)."""
+
+    tau_low: float = Field(0.2, ge=0, le=1, description="Lower edge of the boundary band (inclusive).")
+    tau_high: float = Field(0.8, ge=0, le=1, description="Upper edge of the boundary band (inclusive).")
+    alpha: float = Field(0.9, ge=0, le=1, description="EMA weight of the old offline adapter in fusion.")
+    beta: float = Field(0.5, ge=0, description="Weight of the orthogonality penalty L_ortho.")
+    rank_cap: int | None = Field(None, gt=0, description="Cap the fused offline adapter's rank by SVD (None: exact).")
+
+    @model_validator(mode="after")
+    def _band(self) -> "SECLConfig":
+        if self.tau_low > self.tau_high:
+            raise ValueError(f"secl.tau_low must be <= secl.tau_high, got tau_low={self.tau_low}, tau_high={self.tau_high}")
+        return self
+
+
+class CollectConfig(_Cfg):
+    """How successful rollouts are gathered in boundary settings."""
+
+    strategy: Literal["successes", "multi_attempt"] = Field(
+        "multi_attempt",
+        description="'successes': the paper's rule, every success in a boundary setting. 'multi_attempt': "
+        "several attempts per initial state with a sampling temperature; keep successes only from starts "
+        "whose outcome varies (the policy's own randomness decided them).",
+    )
+    starts: int = Field(24, gt=0, description="Initial states (env seeds) tried per boundary setting.")
+    attempts: int = Field(4, gt=0, description="Attempts per initial state ('multi_attempt').")
+    temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
+    budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
+    seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
+
+
+class RunnerConfig(_Cfg):
+    """Where the measure/collect fan-out runs (Dask through prefect-dask)."""
+
+    address: str | None = Field(None, description="Existing Dask scheduler (tcp://host:8786); None starts a local cluster.")
+    n_workers: int = Field(2, gt=0, description="Worker processes of the local cluster.")
+
+
+class TrackingConfig(_Cfg):
+    """MLflow tracking store and model registry names."""
+
+    tracking_uri: str | None = Field(None, description="MLflow tracking URI; None uses MLFLOW_TRACKING_URI.")
+    experiment: str = Field("secl", min_length=1, description="MLflow experiment holding every run.")
+    model_name: str = Field("secl-policy", min_length=1, description="Registered model name.")
+    alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round finishes.")
+
+
+class PretrainConfig(_Cfg):
+    """Offline pretraining of W_base from expert demonstrations (flow `pretrain`)."""
+
+    profile: str = Field("default", description="Name of the profile this config came from.")
+    grid: str = Field("default", description="Settings grid evaluated as round 0 (name or YAML path).")
+    demo_settings: list[str] = Field(
+        default_factory=list, description="Settings of the grid to collect demos in; empty: every setting."
+    )
+    demos_per_setting: int = Field(60, gt=0, description="Successful expert demos per demo setting.")
+    policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
+    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=6000), description="Optimisation.")
+    runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of evaluation.")
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
+    eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
+    work_dir: str = Field(".secl/work", description="Where demos and the base checkpoint are kept.")
+    demo_seed: int = Field(50_000, ge=0, description="Expert demo env seeds start here (apart from eval seeds).")
+
+
+class LoopConfig(_Cfg):
+    """One run of the SECL loop (flow `secl`, deployment `loop`)."""
+
+    profile: str = Field("default", description="Name of the profile this config came from.")
+    grid: str = Field("default", description="Settings grid (name or YAML path).")
+    rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
+    eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
+    secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
+    collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
+    lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
+    train: TrainConfig = Field(
+        default_factory=lambda: TrainConfig(steps=1500, lr=5e-4), description="Online adapter training."
+    )
+    runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of measure/collect.")
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
+    work_dir: str = Field(".secl/work", description="Where datasets, adapters and candidate checkpoints are kept "
+                          "(relative to the working directory); cached task results point into it.")
+
+
+def _smoke_loop() -> LoopConfig:
+    return LoopConfig(
+        profile="smoke", grid="smoke", rounds=1, eval_episodes=6,
+        # the smoke grid is tiny; a wide band makes sure the round exercises every stage
+        secl=SECLConfig(tau_low=0.0, tau_high=1.0),
+        collect=CollectConfig(starts=4, attempts=2, budget=8),
+        train=TrainConfig(steps=20, batch_size=64, lr=5e-4, log_every=5),
+    )
+
+
+def _smoke_pretrain() -> PretrainConfig:
+    return PretrainConfig(
+        profile="smoke", grid="smoke", demos_per_setting=4, eval_episodes=6,
+        train=TrainConfig(steps=30, batch_size=64, log_every=10),
+    )
+
+
+PROFILES: dict[str, dict[str, object]] = {
+    "smoke": {"loop": _smoke_loop, "pretrain": _smoke_pretrain},
+    "default": {"loop": LoopConfig, "pretrain": PretrainConfig},
+}
+
+
+def profile_names() -> list[str]:
+    return sorted(PROFILES)
+
+
+def _lookup(name: str) -> dict[str, object]:
+    if name not in PROFILES:
+        near = difflib.get_close_matches(name, PROFILES, n=1)
+        hint = f"; did you mean '{near[0]}'?" if near else ""
+        raise ValueError(f"profile: unknown profile '{name}'{hint} (known: {', '.join(profile_names())})")
+    return PROFILES[name]
+
+
+def loop_profile(name: str) -> LoopConfig:
+    return _lookup(name)["loop"]()  # type: ignore[operator]
+
+
+def pretrain_profile(name: str) -> PretrainConfig:
+    return _lookup(name)["pretrain"]()  # type: ignore[operator]

@@ -1,0 +1,218 @@
+"""Compact Sentinel-style multi-task policy: an encoder expert and a flow-matching action expert.
+
+    instruction words            state vector (32)
+          |                       split into `state_tokens` groups
+    [token emb + pos]            [linear per group + pos]
+           \_______________  ______________/
+                           \/
+          E_vlm: pre-norm transformer blocks   (qkv, proj, fc1, fc2)
+                           |
+             masked mean pool -> context c (d_model)
+                           |
+    x_t (noisy action chunk, chunk x 4), t -> E_act: residual MLP (lin, head)
+                           |
+                 velocity v(x_t, t | c)  -- Euler-integrated t: 0 -> 1 (PI0-style)
+
+The encoder is the stand-in for PI0's VLM expert (it would be PaliGemma on a GPU), the action
+expert for PI0's Gemma action expert. Training: rectified-flow matching,
+x_t = (1 - t) * noise + t * action, target v = action - noise, masked MSE. A later issue adds
+the status monitor (cross-attending to the encoder's keys/values) and the thought memory.
+All linear layers are plain `nn.Linear` so PEFT's LoRA can wrap them by name.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from sentinel.config import PolicyConfig
+from sentinel.tokenizer import PAD, Tokenizer
+
+STATE_DIM = 32
+ACTION_DIM = 4
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block with explicit linear layers (LoRA-friendly)."""
+
+    def __init__(self, d: int, n_heads: int):
+        super().__init__()
+        self.n_heads = n_heads
+        self.ln1 = nn.LayerNorm(d)
+        self.qkv = nn.Linear(d, 3 * d)
+        self.proj = nn.Linear(d, d)
+        self.ln2 = nn.LayerNorm(d)
+        self.fc1 = nn.Linear(d, 4 * d)
+        self.fc2 = nn.Linear(4 * d, d)
+
+    def forward(self, x: torch.Tensor, key_pad: torch.Tensor) -> torch.Tensor:
+        b, n, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, n, 3, self.n_heads, d // self.n_heads).unbind(2)
+        mask = ~key_pad[:, None, None, :]  # True = attend
+        att = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=mask)
+        x = x + self.proj(att.transpose(1, 2).reshape(b, n, d))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
+class Encoder(nn.Module):
+    """E_vlm: instruction tokens + state tokens -> contextual features."""
+
+    def __init__(self, cfg: PolicyConfig, vocab_size: int, max_len: int):
+        super().__init__()
+        d, self.k = cfg.d_model, cfg.state_tokens
+        self.group = math.ceil(STATE_DIM / self.k)
+        self.tok = nn.Embedding(vocab_size, d, padding_idx=PAD)
+        self.state_in = nn.Linear(self.group, d)
+        self.pos = nn.Parameter(torch.zeros(max_len + self.k, d))
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads) for _ in range(cfg.n_layers))
+        self.ln = nn.LayerNorm(d)
+        nn.init.normal_(self.pos, std=0.02)
+
+    def forward(self, state: torch.Tensor, instr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b = state.shape[0]
+        padded = F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group)
+        x = torch.cat([self.tok(instr), self.state_in(padded)], dim=1)
+        x = x + self.pos[: x.shape[1]]
+        key_pad = torch.cat([instr == PAD, torch.zeros(b, self.k, dtype=torch.bool)], dim=1)
+        for blk in self.blocks:
+            x = blk(x, key_pad)
+        return self.ln(x), key_pad
+
+
+class ResidualLinear(nn.Module):
+    def __init__(self, d: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(d)
+        self.lin = nn.Linear(d, d)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return h + F.silu(self.lin(self.norm(h)))
+
+
+def time_embedding(t: torch.Tensor, dim: int = 32) -> torch.Tensor:
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32) / half)
+    ang = t[:, None] * freqs[None] * 2 * math.pi
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+class ActionExpert(nn.Module):
+    """E_act: velocity field over a flattened action chunk, conditioned on the context."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.flat = cfg.chunk * ACTION_DIM
+        self.inp = nn.Linear(cfg.d_model + self.flat + 32, cfg.expert_hidden)
+        self.blocks = nn.ModuleList(ResidualLinear(cfg.expert_hidden) for _ in range(cfg.expert_layers))
+        self.head = nn.Linear(cfg.expert_hidden, self.flat)
+
+    def forward(self, ctx: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        h = self.inp(torch.cat([ctx, x_t.flatten(1), time_embedding(t)], dim=-1))
+        for blk in self.blocks:
+            h = blk(h)
+        return self.head(h).view_as(x_t)
+
+
+class SentinelPolicy(nn.Module):
+    """forward(batch) -> (loss, loss_dict); sample(state, instr) -> action chunk (B, chunk, 4)."""
+
+    def __init__(self, cfg: PolicyConfig, tokenizer: Tokenizer):
+        super().__init__()
+        self.cfg, self.tokenizer = cfg, tokenizer
+        self.encoder = Encoder(cfg, len(tokenizer.vocab), tokenizer.max_len)
+        self.expert = ActionExpert(cfg)
+        self.register_buffer("state_mean", torch.zeros(STATE_DIM))
+        self.register_buffer("state_std", torch.ones(STATE_DIM))
+
+    def set_normalisation(self, states: torch.Tensor) -> None:
+        self.state_mean.copy_(states.mean(0))
+        self.state_std.copy_(states.std(0).clamp_min(1e-3))
+
+    def context(self, state: torch.Tensor, instr: torch.Tensor) -> torch.Tensor:
+        feats, key_pad = self.encoder((state - self.state_mean) / self.state_std, instr)
+        keep = (~key_pad).unsqueeze(-1).float()
+        return (feats * keep).sum(1) / keep.sum(1)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """batch: state (B,32), instr (B,L), actions (B,chunk,4), action_mask (B,chunk) in {0,1}."""
+        actions, mask = batch["actions"], batch["action_mask"]
+        ctx = self.context(batch["state"], batch["instr"])
+        noise = torch.randn_like(actions)
+        t = torch.rand(actions.shape[0])
+        x_t = (1 - t)[:, None, None] * noise + t[:, None, None] * actions
+        err = (self.expert(ctx, x_t, t) - (actions - noise)).pow(2).mean(-1)
+        loss = (err * mask).sum() / mask.sum().clamp_min(1.0)
+        return loss, {"flow_loss": float(loss.detach())}
+
+    @torch.no_grad()
+    def sample(
+        self,
+        state: torch.Tensor,
+        instr: torch.Tensor,
+        generator: torch.Generator | None = None,
+        temperature: float = 1.0,
+    ) -> torch.Tensor:
+        """Euler integration of the velocity field from scaled noise; returns (B, chunk, 4) in [-1, 1]."""
+        ctx = self.context(state, instr)
+        x = temperature * torch.randn((state.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
+        dt = 1.0 / self.cfg.flow_steps
+        for i in range(self.cfg.flow_steps):
+            t = torch.full((state.shape[0],), i * dt)
+            x = x + dt * self.expert(ctx, x, t)
+        return x.clamp(-1.0, 1.0)
+
+
+class ChunkedController:
+    """Steps a policy in an environment: samples a chunk, executes `execute` actions, re-plans.
+
+    Seeded per episode (`reset(seed)`), so an evaluation is reproducible: same model, same env
+    seed, same sampler seed -> same actions.
+    """
+
+    def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0):
+        self.policy, self.cfg, self.temperature = policy, cfg, temperature
+        self.instr = policy_tokenizer(policy).batch([instruction])
+        self.queue: list[torch.Tensor] = []
+        self.generator = torch.Generator()
+
+    def reset(self, seed: int) -> None:
+        self.queue.clear()
+        self.generator.manual_seed(seed)
+
+    def act(self, state: torch.Tensor) -> torch.Tensor:
+        """state (N, 32) -> action (N, 4)."""
+        if not self.queue:
+            instr = self.instr.expand(state.shape[0], -1)
+            chunk = sample_fn(self.policy)(state.float(), instr, self.generator, self.temperature)
+            self.queue = list(chunk[:, : self.cfg.execute].unbind(1))
+        return self.queue.pop(0)
+
+
+def _core(policy: nn.Module) -> SentinelPolicy:
+    """The SentinelPolicy inside a PEFT wrapper (or the policy itself)."""
+    core = policy
+    while not isinstance(core, SentinelPolicy):
+        core = core.get_base_model() if hasattr(core, "get_base_model") else core.model
+    return core
+
+
+def policy_tokenizer(policy: nn.Module) -> Tokenizer:
+    return _core(policy).tokenizer
+
+
+def sample_fn(policy: nn.Module):
+    """`sample` bound so that adapter layers (if any) take part in the forward pass."""
+    core = _core(policy)
+    return core.sample
+
+
+def fake_batch(cfg: PolicyConfig, tokenizer: Tokenizer, b: int = 4) -> dict[str, torch.Tensor]:
+    """Random inputs of the right shapes, for model tests that need no simulator."""
+    return {
+        "state": torch.randn(b, STATE_DIM),
+        "instr": tokenizer.batch(["pick up the cube"] * b),
+        "actions": torch.rand(b, cfg.chunk, ACTION_DIM) * 2 - 1,
+        "action_mask": torch.ones(b, cfg.chunk),
+    }

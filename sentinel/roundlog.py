@@ -1,0 +1,50 @@
+"""What a round (or the pretrain run) writes to MLflow, as plain functions over run ids."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pandas as pd
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+from reports import forgetting
+from sentinel.boundary import SettingResult
+
+
+def _batch(client: MlflowClient, run_id: str, values: dict[str, float], step: int) -> None:
+    ts = int(time.time() * 1000)
+    items = [Metric(k, float(v), ts, step) for k, v in values.items() if v is not None and np.isfinite(v)]
+    for i in range(0, len(items), 500):
+        client.log_batch(run_id, metrics=items[i:i + 500])
+
+
+def log_results(client: MlflowClient, run_ids: list[str], results: list[SettingResult], step: int,
+                prefix: str = "sr") -> None:
+    """Per-setting SR, Wilson 95% CI and episode count, with the round as step."""
+    vals: dict[str, float] = {}
+    for r in results:
+        lo, hi = r.ci
+        vals |= {f"{prefix}.{r.setting}": r.sr, f"{prefix}_ci_low.{r.setting}": lo,
+                 f"{prefix}_ci_high.{r.setting}": hi, f"{prefix}_episodes.{r.setting}": r.episodes}
+    for rid in run_ids:
+        _batch(client, rid, vals, step)
+
+
+def log_round_metrics(client: MlflowClient, run_ids: list[str], matrix: pd.DataFrame, round_: int) -> None:
+    """mean SR, forgetting (per setting and aggregated) and BWT of `round_` from the matrix."""
+    per_round = forgetting.round_metrics(matrix).loc[round_]
+    f = forgetting.forgetting(matrix).loc[round_]
+    vals = {k: float(v) for k, v in per_round.items()} | {f"forgetting.{s}": float(v) for s, v in f.items()}
+    for rid in run_ids:
+        _batch(client, rid, vals, round_)
+
+
+def train_logger(client: MlflowClient, run_id: str, prefix: str):
+    def log(metrics: dict[str, float], step: int) -> None:
+        _batch(client, run_id, {f"{prefix}.{k}": v for k, v in metrics.items()}, step)
+    return log
+
+
+def log_step_metrics(client: MlflowClient, run_id: str, values: dict[str, float], step: int) -> None:
+    _batch(client, run_id, values, step)

@@ -1,0 +1,144 @@
+"""Functions that run where the fan-out sends them (a Dask worker process, or in-process).
+
+Each takes plain, picklable inputs (a checkpoint directory, a Setting, a config) and returns
+plain results, so Prefect tasks stay one-liners and tests call these directly. A worker keeps
+the deployed policy it loaded, keyed by checkpoint directory, across tasks.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from envs.factory import make_env
+from envs.settings import Setting
+from sentinel.boundary import SettingResult
+from sentinel.checkpoint import load_deployed
+from sentinel.config import CollectConfig
+from sentinel.policy import ChunkedController, SentinelPolicy
+from sentinel.rollout import Rollout, evaluate, run_episodes
+
+_POLICIES: dict[str, SentinelPolicy] = {}
+
+
+def _threads() -> None:
+    # one simulation + one small model per process: extra BLAS threads only contend
+    torch.set_num_threads(int(os.environ.get("SECL_TORCH_THREADS", "1")))
+
+
+def deployed_policy(checkpoint: str | Path) -> SentinelPolicy:
+    key = str(Path(checkpoint).resolve())
+    if key not in _POLICIES:
+        _threads()
+        _POLICIES[key] = load_deployed(key)
+    return _POLICIES[key]
+
+
+def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
+                    seed_offset: int = 0) -> SettingResult:
+    """SR of the deployed policy in one setting, over seeded episodes."""
+    policy = deployed_policy(checkpoint)
+    env = make_env(setting)
+    try:
+        ctl = ChunkedController(policy, policy.cfg, setting.instruction)
+        return evaluate(env, ctl, setting, episodes or setting.episodes, seed_offset)
+    finally:
+        env.close()
+
+
+@dataclass
+class CollectStats:
+    setting: str
+    strategy: str
+    starts: int
+    attempts: int
+    successes: int
+    kept: int
+    varying_start_fraction: float | None  # starts whose outcome changed across attempts
+    always_success_starts: int
+    never_success_starts: int
+    seconds: float
+    rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept successes
+
+
+def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig) -> CollectStats:
+    """Successful rollouts of the deployed policy in a boundary setting (returned, not written:
+    the worker may be on another machine)."""
+    t0 = time.perf_counter()
+    policy = deployed_policy(checkpoint)
+    env = make_env(setting)
+    try:
+        ctl = ChunkedController(policy, policy.cfg, setting.instruction, temperature=cfg.temperature)
+        base = setting.seed + cfg.seed_offset
+        if cfg.strategy == "successes":
+            seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
+            rolls = run_episodes(env, ctl, setting, seeds, record=True)
+            kept = [r for r in rolls if r.success]
+            per_start = [[r.success] for r in rolls]
+        else:
+            seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
+            atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
+            rolls = run_episodes(env, ctl, setting, seeds, atts, record=True)
+            per_start = [[r.success for r in rolls[i:i + cfg.attempts]] for i in range(0, len(rolls), cfg.attempts)]
+            kept = [r for i in range(0, len(rolls), cfg.attempts)
+                    for r in rolls[i:i + cfg.attempts]
+                    if r.success and not all(x.success for x in rolls[i:i + cfg.attempts])]
+    finally:
+        env.close()
+    kept = kept[: cfg.budget]
+    varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy == "multi_attempt" else None
+    return CollectStats(
+        setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
+        attempts=cfg.attempts if cfg.strategy == "multi_attempt" else 1,
+        successes=sum(r.success for r in rolls), kept=len(kept),
+        varying_start_fraction=(sum(varying) / len(varying)) if varying else None,
+        always_success_starts=sum(all(s) for s in per_start),
+        never_success_starts=sum(not any(s) for s in per_start),
+        seconds=time.perf_counter() - t0, rollouts=kept,
+    )
+
+
+def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    obs = np.concatenate([r.obs for r in rolls]) if rolls else np.zeros((0, 32), np.float32)
+    act = np.concatenate([r.actions for r in rolls]) if rolls else np.zeros((0, 4), np.float32)
+    np.savez_compressed(
+        path, obs=obs, actions=act, steps=np.array([r.steps for r in rolls], np.int64),
+        env_seed=np.array([r.env_seed for r in rolls], np.int64),
+        sampler_seed=np.array([r.sampler_seed for r in rolls], np.int64),
+        setting=np.array([r.setting for r in rolls]), instruction=np.array([r.instruction for r in rolls]),
+    )
+    return path
+
+
+def load_rollouts(path: str | Path) -> list[Rollout]:
+    z = np.load(path)
+    out, o, a = [], 0, 0
+    for i, T in enumerate(z["steps"]):
+        T = int(T)
+        out.append(Rollout(str(z["setting"][i]), str(z["instruction"][i]), int(z["env_seed"][i]),
+                           int(z["sampler_seed"][i]), True, T, z["obs"][o:o + T + 1], z["actions"][a:a + T]))
+        o, a = o + T + 1, a + T
+    return out
+
+
+def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | None = None) -> Path:
+    """The checkpoint on this machine: the given path if present (same host / shared disk),
+    else downloaded once from MLflow (`artifact_uri`) into a per-digest cache."""
+    p = Path(checkpoint)
+    if (p / "policy.json").exists() or artifact_uri is None:
+        return p
+    import mlflow
+
+    from sentinel.tracking import CACHE
+
+    dst = CACHE / "checkpoints" / digest
+    if not (dst / "checkpoint" / "policy.json").exists():
+        dst.mkdir(parents=True, exist_ok=True)
+        mlflow.artifacts.download_artifacts(artifact_uri=artifact_uri, dst_path=str(dst))
+    return dst / "checkpoint"
