@@ -48,8 +48,9 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
     model = load_for_training(checkpoint)
     spec = lora_spec(lora_cfg)
     if isinstance(model, SentinelPolicy):
-        model = adapters.attach(model, spec)
-    adapters.add_online(model, spec)
+        model = adapters.attach(model, spec)      # round 1: no offline adapter yet
+    else:
+        adapters.add_online(model, spec)          # next to the frozen offline adapter
     core = model.get_base_model()
     data = build_dataset(episodes, core.tokenizer, core.cfg.chunk)
 
@@ -63,10 +64,7 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
 
 def load_with_online(checkpoint: str | Path, online_dir: str | Path) -> nn.Module:
     """W_base + Delta W_offline (frozen) + a trained online adapter, ready to fuse."""
-    model = load_for_training(checkpoint)
-    if isinstance(model, SentinelPolicy):
-        return adapters.load_adapter(model, online_dir, "online")
-    return adapters.load_adapter(model, online_dir, "online")
+    return adapters.load_adapter(load_for_training(checkpoint), online_dir, "online")
 
 
 def fuse_into_checkpoint(checkpoint: str | Path, model: nn.Module, alpha: float, rank_cap: int | None,
