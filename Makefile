@@ -35,4 +35,4 @@ settings: install
 
 # Regenerates tests/data/smoke_policy (the small committed checkpoint the tests deploy).
 checkpoint: install
-	$(PY) -m sentinel.make_test_checkpoint tests/data/smoke_policy
+	$(PY) -m sentinel.offline --grid smoke --demos 40 --steps 3000 --out tests/data/smoke_policy

@@ -241,4 +241,13 @@ def load_grid(name_or_path: str) -> SettingsGrid:
         merged = [{**defaults, **s} if isinstance(s, dict) else s for s in settings]
         return SettingsGrid(name=raw.get("name", path.stem), settings=merged)
     except ValidationError as e:
-        raise SettingsError(f"{path}: {e}") from e
+        raise SettingsError(f"{path}: {_describe(e)}") from e
+
+
+def _describe(error: ValidationError) -> str:
+    """One line per problem: 'settings.3.episodes: must be ...'."""
+    lines = []
+    for err in error.errors():
+        loc = ".".join(map(str, err["loc"])) or "grid"
+        lines.append(f"{loc}: {err['msg'].removeprefix('Value error, ')}")
+    return "; ".join(lines)

@@ -32,37 +32,44 @@ def demo_settings(cfg: PretrainConfig, settings: list[Setting]) -> list[Setting]
     return [by_name[n] for n in cfg.demo_settings]
 
 
-@flow(name="pretrain-stages", log_prints=True)
-def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -> dict:
+def collect_demos(client, run_id: str, cfg: PretrainConfig, sources: list[Setting], root: Path):
+    """Expert demos per source setting (fan-out), stored in ManiSkill's format and logged."""
+    import numpy as np
+
     from envs.demos import load_demos
 
-    client = tracking.connect(cfg.tracking)
-    root = Path(cfg.work_dir) / cfg.tracking.model_name / "pretrain"
-    sources = demo_settings(cfg, settings)
     futures = [record_demos.submit(s, cfg.demos_per_setting, cfg.demo_seed) for s in sources]
-    episodes, files = [], []
+    episodes = []
     for s, f in zip(sources, futures):
         out = root / "demos" / s.name
         out.mkdir(parents=True, exist_ok=True)
         payload = f.result()
         (out / "trajectory.h5").write_bytes(payload["h5"])
         (out / "trajectory.json").write_bytes(payload["json"])
-        files.append(out)
         eps = load_demos(out / "trajectory.h5")
         print(f"demos {s.name}: {len(eps)} successful expert trajectories")
         episodes += eps
-    import numpy as np
-
+        client.log_artifacts(run_id, str(out), f"demos/{s.name}")
     digest = tracking.log_dataset(
         client, run_id, {"obs": np.concatenate([e.obs for e in episodes]),
                          "actions": np.concatenate([e.actions for e in episodes])},
         name="expert-demos", source="maniskill-trajectory:" + ",".join(s.name for s in sources))
-    for f in files:
-        client.log_artifacts(run_id, str(f), f"demos/{f.name}")
+    return episodes, digest
 
-    instructions = sorted({s.instruction for s in settings})
-    ckpt, metrics = learn.pretrain_base(episodes, instructions, cfg.policy, cfg.train, root / "checkpoint",
-                                        log_fn=roundlog.train_logger(client, run_id, "pretrain"))
+
+@flow(name="pretrain-stages", log_prints=True)
+def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -> dict:
+    client = tracking.connect(cfg.tracking)
+    root = Path(cfg.work_dir) / cfg.tracking.model_name / "pretrain"
+    if cfg.checkpoint:
+        ckpt, digest = Path(cfg.checkpoint).resolve(), "given-checkpoint"
+        client.set_tag(run_id, "secl.checkpoint_source", cfg.checkpoint)
+        print(f"using the given checkpoint {ckpt} as W_base (no demos, no training)")
+    else:
+        episodes, digest = collect_demos(client, run_id, cfg, demo_settings(cfg, settings), root)
+        instructions = sorted({s.instruction for s in settings})
+        ckpt, _ = learn.pretrain_base(episodes, instructions, cfg.policy, cfg.train, root / "checkpoint",
+                                      log_fn=roundlog.train_logger(client, run_id, "pretrain"))
     digest_ckpt = checkpoint_digest(ckpt)
     model_uri = tracking.log_policy(run_id, ckpt)
 
@@ -86,6 +93,8 @@ def pretrain(profile: Literal["smoke", "default"] = "default", config: PretrainC
     cfg = config or pretrain_profile(profile)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
     demo_settings(cfg, settings)
+    if cfg.checkpoint and not (Path(cfg.checkpoint) / "policy.json").exists():
+        raise ValueError(f"checkpoint: no policy checkpoint (policy.json) at '{cfg.checkpoint}'")
     client = tracking.connect(cfg.tracking)
     if tracking.has_alias(client, cfg.tracking) and not force:
         mv = tracking.resolve_alias(client, cfg.tracking)

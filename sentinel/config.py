@@ -7,9 +7,14 @@ in `PROFILES`; `profile("defualt")` suggests the nearest name.
 from __future__ import annotations
 
 import difflib
+import os
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+def _work_dir() -> str:
+    return os.environ.get("SECL_WORK_DIR", ".secl/work")
 
 
 class _Cfg(BaseModel):
@@ -22,6 +27,7 @@ class PolicyConfig(_Cfg):
     d_model: int = Field(128, gt=0, description="Width of the encoder transformer (stand-in for the VLM expert).")
     n_layers: int = Field(2, gt=0, description="Encoder transformer blocks.")
     n_heads: int = Field(4, gt=0, description="Attention heads per encoder block.")
+    ff_mult: int = Field(2, gt=0, description="Feed-forward width multiplier of the encoder blocks.")
     state_tokens: int = Field(4, gt=0, description="The state vector is split into this many tokens.")
     expert_hidden: int = Field(256, gt=0, description="Hidden width of the flow-matching action expert.")
     expert_layers: int = Field(3, gt=0, description="Hidden layers of the action expert MLP.")
@@ -56,7 +62,7 @@ class LoraConfig(_Cfg):
     lora_alpha: float = Field(16.0, gt=0, description="LoRA scaling numerator (scaling = lora_alpha / r).")
     dropout: float = Field(0.0, ge=0, lt=1, description="LoRA dropout.")
     target_modules: list[str] = Field(
-        default_factory=lambda: ["qkv", "proj", "fc1", "fc2", "expert.hidden", "expert.out"],
+        default_factory=lambda: ["state_in", "qkv", "proj", "fc1", "fc2", "inp", "lin", "head"],
         description="Names (suffixes) of the nn.Linear layers that get adapters.",
     )
 
@@ -123,7 +129,9 @@ class PretrainConfig(_Cfg):
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of evaluation.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
-    work_dir: str = Field(".secl/work", description="Where demos and the base checkpoint are kept.")
+    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where demos and the base checkpoint are kept.")
+    checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
+                                   "working directory) as W_base instead of collecting demos and training.")
     demo_seed: int = Field(50_000, ge=0, description="Expert demo env seeds start here (apart from eval seeds).")
 
 
@@ -142,8 +150,12 @@ class LoopConfig(_Cfg):
     )
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of measure/collect.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
-    work_dir: str = Field(".secl/work", description="Where datasets, adapters and candidate checkpoints are kept "
+    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where datasets, adapters and candidate checkpoints are kept "
                           "(relative to the working directory); cached task results point into it.")
+
+
+# Small checkpoint committed for tests and `make demo PROFILE=smoke` (regenerate: `make checkpoint`).
+SMOKE_CHECKPOINT = "tests/data/smoke_policy"
 
 
 def _smoke_loop() -> LoopConfig:
@@ -153,13 +165,15 @@ def _smoke_loop() -> LoopConfig:
         secl=SECLConfig(tau_low=0.0, tau_high=1.0),
         collect=CollectConfig(starts=4, attempts=2, budget=8),
         train=TrainConfig(steps=20, batch_size=64, lr=5e-4, log_every=5),
+        tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
     )
 
 
 def _smoke_pretrain() -> PretrainConfig:
     return PretrainConfig(
-        profile="smoke", grid="smoke", demos_per_setting=4, eval_episodes=6,
+        profile="smoke", grid="smoke", demos_per_setting=4, eval_episodes=6, checkpoint=SMOKE_CHECKPOINT,
         train=TrainConfig(steps=30, batch_size=64, log_every=10),
+        tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
     )
 
 

@@ -1,4 +1,4 @@
-"""Compact Sentinel-style multi-task policy: an encoder expert and a flow-matching action expert.
+r"""Compact Sentinel-style multi-task policy: an encoder expert and a flow-matching action expert.
 
     instruction words            state vector (32)
           |                       split into `state_tokens` groups
@@ -6,8 +6,10 @@
            \_______________  ______________/
                            \/
           E_vlm: pre-norm transformer blocks   (qkv, proj, fc1, fc2)
+          block-causal: instruction tokens form a prefix (cached k/v);
+          state tokens attend to the prefix and to each other
                            |
-             masked mean pool -> context c (d_model)
+             mean over state tokens -> context c (d_model)
                            |
     x_t (noisy action chunk, chunk x 4), t -> E_act: residual MLP (lin, head)
                            |
@@ -35,29 +37,42 @@ ACTION_DIM = 4
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block with explicit linear layers (LoRA-friendly)."""
+    """Pre-norm transformer block with explicit linear layers (LoRA-friendly).
 
-    def __init__(self, d: int, n_heads: int):
+    `forward(x, key_pad, prefix)`: tokens x attend to themselves and, if given, to a prefix's
+    cached keys/values (prefix = (k, v, key_pad)); returns the new x and x's own (k, v).
+    """
+
+    def __init__(self, d: int, n_heads: int, ff_mult: int = 4):
         super().__init__()
         self.n_heads = n_heads
         self.ln1 = nn.LayerNorm(d)
         self.qkv = nn.Linear(d, 3 * d)
         self.proj = nn.Linear(d, d)
         self.ln2 = nn.LayerNorm(d)
-        self.fc1 = nn.Linear(d, 4 * d)
-        self.fc2 = nn.Linear(4 * d, d)
+        self.fc1 = nn.Linear(d, ff_mult * d)
+        self.fc2 = nn.Linear(ff_mult * d, d)
 
-    def forward(self, x: torch.Tensor, key_pad: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, key_pad: torch.Tensor,
+                prefix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
         b, n, d = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(b, n, 3, self.n_heads, d // self.n_heads).unbind(2)
-        mask = ~key_pad[:, None, None, :]  # True = attend
-        att = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2), attn_mask=mask)
+        q, k, v = (t.transpose(1, 2) for t in self.qkv(self.ln1(x)).view(b, n, 3, self.n_heads, d // self.n_heads)
+                   .unbind(2))
+        keys, vals, pad = k, v, key_pad
+        if prefix is not None:
+            keys, vals, pad = torch.cat([prefix[0], k], 2), torch.cat([prefix[1], v], 2), torch.cat([prefix[2], key_pad], 1)
+        att = F.scaled_dot_product_attention(q, keys, vals, attn_mask=~pad[:, None, None, :])
         x = x + self.proj(att.transpose(1, 2).reshape(b, n, d))
-        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v)
 
 
 class Encoder(nn.Module):
-    """E_vlm: instruction tokens + state tokens -> contextual features."""
+    """E_vlm with PI0's block-causal structure: instruction tokens (the prefix) attend among
+    themselves; state tokens attend to the prefix's cached keys/values and to each other.
+
+    The prefix does not depend on the state, so it is encoded once per distinct instruction in a
+    batch (exact, and what makes CPU training cheap); `kv_cache` holds its per-layer (k, v).
+    """
 
     def __init__(self, cfg: PolicyConfig, vocab_size: int, max_len: int):
         super().__init__()
@@ -65,20 +80,33 @@ class Encoder(nn.Module):
         self.group = math.ceil(STATE_DIM / self.k)
         self.tok = nn.Embedding(vocab_size, d, padding_idx=PAD)
         self.state_in = nn.Linear(self.group, d)
-        self.pos = nn.Parameter(torch.zeros(max_len + self.k, d))
-        self.blocks = nn.ModuleList(Block(d, cfg.n_heads) for _ in range(cfg.n_layers))
+        self.pos = nn.Parameter(torch.zeros(max_len, d))
+        self.state_pos = nn.Parameter(torch.zeros(self.k, d))
+        self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.n_layers))
         self.ln = nn.LayerNorm(d)
         nn.init.normal_(self.pos, std=0.02)
+        nn.init.normal_(self.state_pos, std=0.02)
 
-    def forward(self, state: torch.Tensor, instr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b = state.shape[0]
-        padded = F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group)
-        x = torch.cat([self.tok(instr), self.state_in(padded)], dim=1)
-        x = x + self.pos[: x.shape[1]]
-        key_pad = torch.cat([instr == PAD, torch.zeros(b, self.k, dtype=torch.bool)], dim=1)
+    def prefix(self, instr: torch.Tensor) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
+        """Per-layer (k, v) of the instruction tokens, and their padding mask."""
+        x, pad = self.tok(instr) + self.pos[: instr.shape[1]], instr == PAD
+        cache = []
         for blk in self.blocks:
-            x = blk(x, key_pad)
-        return self.ln(x), key_pad
+            x, kv = blk(x, pad)
+            cache.append(kv)
+        return cache, pad
+
+    def forward(self, state: torch.Tensor, instr: torch.Tensor) -> torch.Tensor:
+        """(B, 32), (B, L) -> state-token features (B, state_tokens, d)."""
+        b = state.shape[0]
+        uniq, inverse = torch.unique(instr, dim=0, return_inverse=True)
+        cache, pad = self.prefix(uniq)
+        s = self.state_in(F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group))
+        s = s + self.state_pos
+        s_pad = torch.zeros(b, self.k, dtype=torch.bool)
+        for blk, (k, v) in zip(self.blocks, cache):
+            s, _ = blk(s, s_pad, prefix=(k[inverse], v[inverse], pad[inverse]))
+        return self.ln(s)
 
 
 class ResidualLinear(nn.Module):
@@ -131,9 +159,7 @@ class SentinelPolicy(nn.Module):
         self.state_std.copy_(states.std(0).clamp_min(1e-3))
 
     def context(self, state: torch.Tensor, instr: torch.Tensor) -> torch.Tensor:
-        feats, key_pad = self.encoder((state - self.state_mean) / self.state_std, instr)
-        keep = (~key_pad).unsqueeze(-1).float()
-        return (feats * keep).sum(1) / keep.sum(1)
+        return self.encoder((state - self.state_mean) / self.state_std, instr).mean(1)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """batch: state (B,32), instr (B,L), actions (B,chunk,4), action_mask (B,chunk) in {0,1}."""
