@@ -1,0 +1,51 @@
+"""The typed config tree: profiles and validation messages that name field and value."""
+from __future__ import annotations
+
+import pytest
+from pydantic import ValidationError
+
+from sentinel.config import LoopConfig, PolicyConfig, SECLConfig, loop_profile, pretrain_profile
+
+
+def test_paper_defaults():
+    c = LoopConfig()
+    assert (c.secl.tau_low, c.secl.tau_high, c.secl.alpha, c.secl.beta) == (0.2, 0.8, 0.9, 0.5)
+
+
+def test_profiles_exist_and_unknown_suggests():
+    assert loop_profile("smoke").profile == "smoke"
+    assert pretrain_profile("default").profile == "default"
+    with pytest.raises(ValueError, match="did you mean 'default'"):
+        loop_profile("defualt")
+
+
+def test_tau_order():
+    with pytest.raises(ValidationError, match="tau_low=0.9, tau_high=0.1"):
+        SECLConfig(tau_low=0.9, tau_high=0.1)
+
+
+@pytest.mark.parametrize("field,value", [("tau_low", -0.1), ("tau_high", 1.5), ("alpha", 1.1), ("alpha", -0.5)])
+def test_out_of_range(field, value):
+    with pytest.raises(ValidationError) as e:
+        SECLConfig(**{field: value})
+    assert field in str(e.value) and str(value) in str(e.value)
+
+
+def test_episodes_must_be_positive():
+    with pytest.raises(ValidationError, match="eval_episodes"):
+        LoopConfig(eval_episodes=0)
+
+
+def test_unknown_field_rejected():
+    with pytest.raises(ValidationError, match="tau_middle"):
+        SECLConfig(tau_middle=0.5)
+
+
+def test_policy_shape_checks():
+    with pytest.raises(ValidationError, match="execute=9, chunk=8"):
+        PolicyConfig(execute=9)
+
+
+def test_config_round_trips_through_json():
+    c = loop_profile("smoke")
+    assert LoopConfig.model_validate_json(c.model_dump_json()) == c
