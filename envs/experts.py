@@ -64,8 +64,8 @@ class Waypoint:
     hold_steps: int = 0
 
 
-def _p(x: torch.Tensor, dz: float = 0.0, dx: float = 0.0) -> tuple[float, float, float]:
-    return (float(x[0]) + dx, float(x[1]), float(x[2]) + dz)
+def _p(x: torch.Tensor, dz: float = 0.0) -> tuple[float, float, float]:
+    return (float(x[0]), float(x[1]), float(x[2]) + dz)
 
 
 def _plan_pick(s: TaskState) -> list[Waypoint]:

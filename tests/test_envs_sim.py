@@ -35,9 +35,8 @@ def _rollout(env: gym.Env, seed: int, actions: torch.Tensor) -> torch.Tensor:
 def test_num_envs_above_one_needs_the_gpu():
     with pytest.raises(ValueError, match="num_envs=4 needs the GPU"):
         resolve_backend("cpu", 4)
-    assert resolve_backend("cpu", 1) == "physx_cpu"
+    assert resolve_backend("cpu", 1) == resolve_backend("auto", 1) == "physx_cpu"
     if not torch.cuda.is_available():
-        assert resolve_backend("auto", 4 if False else 1) == "physx_cpu"
         with pytest.raises(ValueError, match="needs CUDA"):
             resolve_backend("gpu", 1)
 
