@@ -1,0 +1,136 @@
+"""Flows through `prefect_test_harness` against a real MLflow SQLite store and real ManiSkill.
+
+Order matters inside this module (one store): pretrain -> a full round -> a round that fails
+in fuse -> a round whose alias move crashes -> the rerun that continues without duplicates.
+"""
+from __future__ import annotations
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from sentinel import tracking
+from sentinel.config import LoopConfig, PretrainConfig, TrackingConfig, loop_profile, pretrain_profile
+
+pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
+
+
+@pytest.fixture(scope="module")
+def harness():
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> TrackingConfig:
+    d = tmp_path_factory.mktemp("mlflow")
+    uri = f"sqlite:///{d}/mlflow.db"
+    client = MlflowClient(uri, uri)
+    client.create_experiment("secl-it", artifact_location=str(d / "artifacts"))
+    return TrackingConfig(tracking_uri=uri, experiment="secl-it", model_name="secl-it-policy")
+
+
+def loop_cfg(store: TrackingConfig, **kw) -> LoopConfig:
+    c = loop_profile("smoke").model_copy(update={"tracking": store, **kw})
+    c.runner.n_workers = 1
+    return c
+
+
+def runs(store: TrackingConfig, kind: str):
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    exp = client.get_experiment_by_name(store.experiment)
+    return client.search_runs([exp.experiment_id], f"tags.`secl.kind` = '{kind}'", order_by=["start_time ASC"])
+
+
+def versions(store: TrackingConfig):
+    return MlflowClient(store.tracking_uri, store.tracking_uri).search_model_versions(f"name = '{store.model_name}'")
+
+
+def test_secl_without_a_registered_model_fails_before_compute(harness, store):
+    from flows.secl import secl
+
+    with pytest.raises(tracking.TrackingError, match="alias 'deployed' names no version"):
+        secl(config=loop_cfg(store))
+    assert runs(store, "loop") == []
+
+
+def test_pretrain_registers_round_zero(harness, store, smoke_checkpoint):
+    from flows.pretrain import pretrain
+
+    cfg = pretrain_profile("smoke").model_copy(update={"tracking": store, "checkpoint": str(smoke_checkpoint)})
+    cfg.runner.n_workers = 1
+    out = pretrain(config=cfg)
+    assert out["status"] == "trained"
+    mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
+    assert mv.tags["round"] == "0" and mv.tags["matrix_run_id"]
+    matrix, _ = tracking.load_matrix(MlflowClient(store.tracking_uri, store.tracking_uri), mv.tags["matrix_run_id"])
+    assert list(matrix.index) == [0] and matrix.shape[1] == 3
+    assert pretrain(config=cfg)["status"] == "exists"  # a second call registers nothing
+    assert len(versions(store)) == 1
+
+
+def test_a_round_end_to_end(harness, store):
+    from flows.secl import secl
+
+    out = secl(config=loop_cfg(store))
+    assert out["rounds"][0]["status"] == "finished", out
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    parent = client.get_run(out["parent_run_id"])
+    assert parent.info.status == "FINISHED"
+    (rnd,) = [r for r in runs(store, "round") if r.data.tags["mlflow.parentRunId"] == parent.info.run_id]
+    assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.round"] == "1"
+    assert "train.l_ortho" in rnd.data.metrics and "train.flow_loss" in rnd.data.metrics
+    arts = {a.path for a in client.list_artifacts(rnd.info.run_id, "adapters")}
+    assert {"adapters/online", "adapters/offline"} <= arts
+    assert rnd.inputs.dataset_inputs, "the training dataset is logged as a run input"
+    parent_arts = {a.path for a in client.list_artifacts(parent.info.run_id, "matrix")}
+    assert {"matrix/matrix_table.json", "matrix/heatmap.png"} <= parent_arts
+    mv = client.get_model_version_by_alias(store.model_name, "deployed")
+    assert mv.version == "2" and mv.tags["round"] == "1" and mv.tags["parent_version"] == "1"
+    for tag in ("git_sha", "dataset_digest", "mani_skill_version", "sapien_version", "torch_version"):
+        assert mv.tags[tag]
+    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    assert list(matrix.index) == [0, 1]
+
+
+def test_failure_inside_a_round_marks_it_failed_and_keeps_the_alias(harness, store, monkeypatch):
+    from flows import stages
+    from flows.secl import secl
+
+    def boom(*a, **k):
+        raise RuntimeError("injected failure in fuse")
+
+    monkeypatch.setattr(stages, "fuse", boom)
+    with pytest.raises(RuntimeError, match="injected failure"):
+        secl(config=loop_cfg(store))
+    failed = runs(store, "round")[-1]
+    assert failed.info.status == "FAILED"
+    assert "injected failure in fuse" in failed.data.tags["secl.error"]
+    assert any(k.startswith("measure.sr.") for k in failed.data.metrics), "what was logged is kept"
+    assert runs(store, "loop")[-1].info.status == "FAILED"
+    mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
+    assert mv.version == "2"
+    assert len(versions(store)) == 2
+
+
+def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store, monkeypatch):
+    from flows.secl import secl
+
+    real_move = tracking.move_alias
+
+    def crash(*a, **k):
+        raise RuntimeError("worker died before the alias moved")
+
+    monkeypatch.setattr(tracking, "move_alias", crash)
+    with pytest.raises(RuntimeError, match="worker died"):
+        secl(config=loop_cfg(store))
+    assert len(versions(store)) == 3  # the version exists, the alias did not move
+    assert MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed").version == "2"
+
+    monkeypatch.setattr(tracking, "move_alias", real_move)
+    out = secl(config=loop_cfg(store))
+    assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["version"] == "3"
+    assert len(versions(store)) == 3  # found by its key, not registered again
+    mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
+    assert mv.version == "3" and mv.tags["round"] == "2"
