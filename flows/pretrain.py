@@ -53,7 +53,7 @@ def collect_demos(client, run_id: str, cfg: PretrainConfig, sources: list[Settin
     digest = tracking.log_dataset(
         client, run_id, {"obs": np.concatenate([e.obs for e in episodes]),
                          "actions": np.concatenate([e.actions for e in episodes])},
-        name="expert-demos", source="maniskill-trajectory:" + ",".join(s.name for s in sources))
+        name="expert-demos", source=str((root / "demos").resolve()))
     return episodes, digest
 
 

@@ -178,7 +178,7 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     with np.load(path) as z:
         features = {"obs": z["obs"], "actions": z["actions"], "steps": z["steps"]}
     digest = tracking.log_dataset(client, rnd.run_id, features, name=f"boundary-successes-round-{rnd.round}",
-                                  source=f"secl:round-{rnd.round}:" + ",".join(s.name for s in settings))
+                                  source=str(Path(path).resolve()))
     client.log_artifact(rnd.run_id, str(path), "dataset")
     transitions = int(sum(r.steps for r in rollouts))
     print(f"dataset: {len(rollouts)} trajectories, {transitions} transitions, digest {digest}")

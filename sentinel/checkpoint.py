@@ -98,6 +98,7 @@ def checkpoint_digest(directory: str | Path) -> str:
     """Content hash of a checkpoint (what the measure cache is keyed on)."""
     import hashlib
 
+    read_meta(directory)  # fail loudly on a path that is not a checkpoint
     h = hashlib.sha256()
     for f in sorted(Path(directory).rglob("*")):
         if f.is_file():

@@ -163,7 +163,7 @@ def _smoke_loop() -> LoopConfig:
         profile="smoke", grid="smoke", rounds=1, eval_episodes=6,
         # the smoke grid is tiny; a wide band makes sure the round exercises every stage
         secl=SECLConfig(tau_low=0.0, tau_high=1.0),
-        collect=CollectConfig(starts=4, attempts=2, budget=8),
+        collect=CollectConfig(strategy="successes", starts=4, attempts=2, budget=8),
         train=TrainConfig(steps=20, batch_size=64, lr=5e-4, log_every=5),
         tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
     )

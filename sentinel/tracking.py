@@ -74,12 +74,19 @@ def has_alias(client: MlflowClient, cfg: TrackingConfig) -> bool:
 
 def download_checkpoint(client: MlflowClient, mv: ModelVersion) -> Path:
     """The version's policy checkpoint on local disk (cached per model version)."""
-    dst = CACHE / "models" / mv.name / str(mv.version)
-    ckpt = dst / "artifacts" / "checkpoint"
-    if not (ckpt / "policy.json").exists():
+    return fetch_checkpoint(f"models:/{mv.name}/{mv.version}", CACHE / "models" / mv.name / str(mv.version))
+
+
+def fetch_checkpoint(model_uri: str, dst: Path) -> Path:
+    """Download a logged policy model once into `dst`; returns the checkpoint directory inside."""
+    found = sorted(dst.glob("artifacts/*/policy.json"))
+    if not found:
         dst.mkdir(parents=True, exist_ok=True)
-        mlflow.artifacts.download_artifacts(artifact_uri=f"models:/{mv.name}/{mv.version}", dst_path=str(dst))
-    return ckpt
+        mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(dst))
+        found = sorted(dst.glob("artifacts/*/policy.json"))
+    if len(found) != 1:
+        raise TrackingError(f"model {model_uri} holds {len(found)} policy checkpoints, expected 1")
+    return found[0].parent
 
 
 def versions_tags(round_: int, dataset_digest: str) -> dict[str, str]:
@@ -189,7 +196,8 @@ def log_params_flat(client: MlflowClient, run_id: str, cfg, prefix: str = "") ->
 
 def log_dataset(client: MlflowClient, run_id: str, features: dict, name: str, source: str,
                 context: str = "training") -> str:
-    """Log a numpy dataset as an input of `run_id` (mlflow.log_input); returns its digest."""
+    """Log a numpy dataset as an input of `run_id` (mlflow.log_input); returns its digest.
+    `source` is where the data lies on the machine that wrote it (it is also logged as an artifact)."""
     from mlflow.entities import DatasetInput, InputTag
 
     ds = mlflow.data.from_numpy(features=features, source=source, name=name)

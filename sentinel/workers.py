@@ -133,12 +133,6 @@ def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | 
     p = Path(checkpoint)
     if (p / "policy.json").exists() or artifact_uri is None:
         return p
-    import mlflow
+    from sentinel.tracking import CACHE, fetch_checkpoint
 
-    from sentinel.tracking import CACHE
-
-    dst = CACHE / "checkpoints" / digest
-    if not (dst / "checkpoint" / "policy.json").exists():
-        dst.mkdir(parents=True, exist_ok=True)
-        mlflow.artifacts.download_artifacts(artifact_uri=artifact_uri, dst_path=str(dst))
-    return dst / "checkpoint"
+    return fetch_checkpoint(artifact_uri, CACHE / "checkpoints" / digest)

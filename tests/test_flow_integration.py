@@ -87,7 +87,7 @@ def test_a_round_end_to_end(harness, store):
     parent_arts = {a.path for a in client.list_artifacts(parent.info.run_id, "matrix")}
     assert {"matrix/matrix_table.json", "matrix/heatmap.png"} <= parent_arts
     mv = client.get_model_version_by_alias(store.model_name, "deployed")
-    assert mv.version == "2" and mv.tags["round"] == "1" and mv.tags["parent_version"] == "1"
+    assert str(mv.version) == "2" and mv.tags["round"] == "1" and mv.tags["parent_version"] == "1"
     for tag in ("git_sha", "dataset_digest", "mani_skill_version", "sapien_version", "torch_version"):
         assert mv.tags[tag]
     matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
@@ -110,7 +110,7 @@ def test_failure_inside_a_round_marks_it_failed_and_keeps_the_alias(harness, sto
     assert any(k.startswith("measure.sr.") for k in failed.data.metrics), "what was logged is kept"
     assert runs(store, "loop")[-1].info.status == "FAILED"
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
-    assert mv.version == "2"
+    assert str(mv.version) == "2"
     assert len(versions(store)) == 2
 
 
@@ -126,11 +126,11 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
     with pytest.raises(RuntimeError, match="worker died"):
         secl(config=loop_cfg(store))
     assert len(versions(store)) == 3  # the version exists, the alias did not move
-    assert MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed").version == "2"
+    assert MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed").version == 2
 
     monkeypatch.setattr(tracking, "move_alias", real_move)
     out = secl(config=loop_cfg(store))
     assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["version"] == "3"
     assert len(versions(store)) == 3  # found by its key, not registered again
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
-    assert mv.version == "3" and mv.tags["round"] == "2"
+    assert str(mv.version) == "3" and mv.tags["round"] == "2"
