@@ -9,7 +9,7 @@ alive() { [ -f "$RUN/$1.pid" ] && kill -0 "$(cat "$RUN/$1.pid")" 2>/dev/null; }
 wait_http() { # name url seconds
   local i
   for i in $(seq 1 "$3"); do
-    if curl -fsS -o /dev/null "$2"; then return 0; fi
+    if curl -fsS -o /dev/null "$2" 2>/dev/null; then return 0; fi
     if ! alive "$1"; then echo "[services] $1 exited; last log lines:"; tail -20 "$LOGS/$1.log"; return 1; fi
     sleep 1
   done
@@ -42,8 +42,10 @@ worker() {
   "$VENV_BIN/prefect" work-pool inspect secl-process >/dev/null 2>&1 || \
     "$VENV_BIN/prefect" work-pool create secl-process --type process >/dev/null
   if alive worker; then echo "[services] worker already running"; return 0; fi
-  ( cd "$SECL_ROOT" && SECL_PROJECT_DIR=$SECL_ROOT setsid "$VENV_BIN/prefect" worker start --pool secl-process \
-      >"$LOGS/worker.log" 2>&1 < /dev/null & echo $! >"$RUN/worker.pid" )
+  cd "$SECL_ROOT"
+  SECL_PROJECT_DIR=$SECL_ROOT setsid "$VENV_BIN/prefect" worker start --pool secl-process \
+    >"$LOGS/worker.log" 2>&1 < /dev/null &
+  echo $! >"$RUN/worker.pid"
   echo "[services] worker started (pid $(cat "$RUN/worker.pid"), log $LOGS/worker.log)"
 }
 
