@@ -135,7 +135,10 @@ def register(client: MlflowClient, name: str, model_uri: str, key: str, tags: di
         client.get_registered_model(name)
     except MlflowException:
         client.create_registered_model(name, description="SECL policy: W_base + consolidated offline adapter")
-    mv = client.create_model_version(name, model_uri, run_id=run_id, tags={**tags, "secl.key": key})
+    from mlflow.store.artifact.utils.models import _parse_model_id_if_present
+
+    mv = client.create_model_version(name, model_uri, run_id=run_id, tags={**tags, "secl.key": key},
+                                     model_id=_parse_model_id_if_present(model_uri))
     try:
         for _ in range(60):
             mv = client.get_model_version(name, mv.version)
