@@ -121,9 +121,11 @@ class PretrainConfig(_Cfg):
     profile: str = Field("default", description="Name of the profile this config came from.")
     grid: str = Field("default", description="Settings grid evaluated as round 0 (name or YAML path).")
     demo_settings: list[str] = Field(
-        default_factory=list, description="Settings of the grid to collect demos in; empty: every setting."
+        default_factory=lambda: ["pick_nominal", "push_nominal", "pull_nominal", "stack_nominal"],
+        description="Settings of the grid to collect demos in (empty: every setting). The default trains on "
+        "each family's nominal task only, so the grid's variants are deployment conditions it was not trained on.",
     )
-    demos_per_setting: int = Field(60, gt=0, description="Successful expert demos per demo setting.")
+    demos_per_setting: int = Field(150, gt=0, description="Successful expert demos per demo setting.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
     train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=6000), description="Optimisation.")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of evaluation.")

@@ -3,7 +3,7 @@
 # measure the scripted expert with `python -m envs expert default`.
 name: default
 defaults:
-  episodes: 20
+  episodes: 30
   seed: 0
   max_episode_steps: 50
 
