@@ -27,27 +27,33 @@ from sentinel.config import LoopConfig, loop_profile
 def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> dict:
     log = get_run_logger()
     client = tracking.connect(cfg.tracking)
+    t_deploy = stages.Clock.now()
     deployed = stages.deploy(client, cfg)
     rnd = stages.open_round(client, cfg, deployed, parent_run_id)
+    clock = stages.Clock(client, rnd, start=t_deploy)
+    clock.record("deploy", stages.Clock.now() - t_deploy)
     try:
-        before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri)
-        stages.log_measure(client, rnd, before)
-
-        boundary = stages.select_boundary(client, rnd, before, cfg.secl)
+        with clock("measure"):
+            before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri)
+            stages.log_measure(client, rnd, before)
+        with clock("select_boundary"):
+            boundary = stages.select_boundary(client, rnd, before, cfg.secl)
         if not boundary:
             return stages.end_round(client, rnd, "empty-boundary",
                                     f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
-
-        dataset = stages.collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
+        with clock("collect"):
+            dataset = stages.collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
         if dataset.episodes == 0:
             return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
-
-        online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
-        candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
-        after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri)
-        matrix = stages.log_evaluation(client, rnd, before, after, boundary)
-
-        version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
+        with clock("train_adapter"):
+            online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
+        with clock("fuse"):
+            candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
+        with clock("evaluate"):
+            after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri)
+            matrix = stages.log_evaluation(client, rnd, before, after, boundary)
+        with clock("register"):
+            version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
         log.info("round %d finished: %s v%s is now '%s'", rnd.round, cfg.tracking.model_name, version,
                  cfg.tracking.alias)
         return stages.end_round(client, rnd, "finished", f"registered version {version}", version=version)

@@ -6,6 +6,8 @@ writes what it produced to the round's MLflow run. Nothing here simulates or tra
 from __future__ import annotations
 
 import json
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +73,29 @@ class Candidate:
     fuse_report: dict
 
 
+class Clock:
+    """Wall time per stage: kept in the round's outcome and logged as `stage_seconds.<stage>`."""
+
+    now = staticmethod(time.perf_counter)
+
+    def __init__(self, client: MlflowClient, rnd: "Round", start: float):
+        self.client, self.rnd = client, rnd
+        rnd.info["seconds"] = {}
+        rnd.info["started"] = start
+
+    def record(self, stage: str, seconds: float) -> None:
+        self.rnd.info["seconds"][stage] = seconds
+        roundlog.log_step_metrics(self.client, self.rnd.run_id, {f"stage_seconds.{stage}": seconds}, self.rnd.round)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t0 = self.now()
+        try:
+            yield
+        finally:
+            self.record(stage, self.now() - t0)
+
+
 # ---------------------------------------------------------------- deploy / runs
 
 def deploy(client: MlflowClient, cfg: LoopConfig) -> Deployed:
@@ -110,7 +135,9 @@ def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, versio
     client.set_tag(rnd.run_id, "secl.reason", reason)
     client.set_terminated(rnd.run_id, "FINISHED")
     print(f"round {rnd.round}: {status} ({reason})")
-    info = {k: v for k, v in rnd.info.items() if k != "matrix"}
+    info = {k: v for k, v in rnd.info.items() if k not in ("matrix", "started")}
+    if "started" in rnd.info:
+        info["round_seconds"] = Clock.now() - rnd.info["started"]
     return {"round": rnd.round, "status": status, "reason": reason, "version": version,
             "run_id": rnd.run_id, **info}
 
