@@ -47,6 +47,9 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> 
             return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
         with clock("train_adapter"):
             online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
+        if cfg.evaluate_online:
+            with clock("evaluate_online"):
+                stages.evaluate_online(client, rnd, deployed, online_dir, [s for s in settings if s.name in boundary])
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
         with clock("evaluate"):

@@ -156,7 +156,7 @@ def fail_parent(client: MlflowClient, parent_run_id: str, error: BaseException) 
 
 # ---------------------------------------------------------------- measure / select
 
-def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str) -> list[SettingResult]:
+def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str | None) -> list[SettingResult]:
     """SR per setting, one task per setting on the Dask task runner."""
     futures = [tasks.measure.submit(checkpoint, digest, s, s.episodes, artifact_uri) for s in settings]
     results = [f.result() for f in futures]
@@ -251,6 +251,17 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
     return Candidate(str(ckpt), checkpoint_digest(ckpt), model_uri, rep)
 
 
+def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str,
+                    settings: list[Setting]) -> list[SettingResult]:
+    """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr.*`."""
+    ckpt = learn.save_with_online_merged(deployed.checkpoint, online_dir, Path(online_dir).parent / "online_merged",
+                                         rnd.round)
+    results = measure(str(ckpt), checkpoint_digest(ckpt), settings, None)
+    roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="online_sr")
+    rnd.info["online"] = {r.setting: r for r in results}
+    return results
+
+
 # ---------------------------------------------------------------- evaluate / register
 
 def log_evaluation(client: MlflowClient, rnd: Round, before: list[SettingResult], after: list[SettingResult],
@@ -262,16 +273,24 @@ def log_evaluation(client: MlflowClient, rnd: Round, before: list[SettingResult]
     matrix.loc[rnd.round] = pd.Series(row)
     matrix = matrix.sort_index()
     roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round)
+    online = rnd.info.pop("online", {})
+
+    def ci(r: SettingResult | None) -> str:
+        return "" if r is None else f"[{r.ci[0]:.2f}, {r.ci[1]:.2f}]"
+
     table = pd.DataFrame([{
         "setting": b.setting, "boundary": b.setting in boundary,
-        "sr_before": b.sr, "ci_before": f"[{b.ci[0]:.2f}, {b.ci[1]:.2f}]",
-        "sr_after": a.sr, "ci_after": f"[{a.ci[0]:.2f}, {a.ci[1]:.2f}]", "episodes": a.episodes,
-        "delta": a.sr - b.sr} for b, a in zip(before, after)])
+        "sr_before": b.sr, "ci_before": ci(b), "sr_after": a.sr, "ci_after": ci(a), "episodes": a.episodes,
+        "delta": a.sr - b.sr,
+        "sr_online_unfused": online[b.setting].sr if b.setting in online else None,
+        "ci_online_unfused": ci(online.get(b.setting))} for b, a in zip(before, after)])
     client.log_table(rnd.run_id, data=table, artifact_file="evaluation/before_after.json")
     rnd.info["before_after"] = table.to_dict(orient="records")
     for rec in table.itertuples():
         if rec.boundary:
-            print(f"  {rec.setting}: {rec.sr_before:.2f} {rec.ci_before} -> {rec.sr_after:.2f} {rec.ci_after}")
+            unfused = "" if not rec.ci_online_unfused else \
+                f"   (online adapter unfused: {rec.sr_online_unfused:.2f} {rec.ci_online_unfused})"
+            print(f"  {rec.setting}: {rec.sr_before:.2f} {rec.ci_before} -> {rec.sr_after:.2f} {rec.ci_after}{unfused}")
     return matrix
 
 
@@ -306,9 +325,12 @@ def summary_markdown(cfg: LoopConfig, outcomes: list[dict], matrix: pd.DataFrame
         lines.append(o["reason"])
         rows = [r for r in o.get("before_after", []) if r["boundary"]]
         if rows:
-            lines += ["", "| boundary setting | SR before | 95% CI | SR after | 95% CI |", "|---|---|---|---|---|"]
+            lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | online adapter, unfused |",
+                      "|---|---|---|---|---|---|"]
             lines += [f"| {r['setting']} | {r['sr_before']:.2f} | {r['ci_before']} | {r['sr_after']:.2f} | "
-                      f"{r['ci_after']} |" for r in rows]
+                      f"{r['ci_after']} | " + ("" if r["sr_online_unfused"] is None else
+                                              f"{r['sr_online_unfused']:.2f} {r['ci_online_unfused']}") + " |"
+                      for r in rows]
         lines.append("")
     lines += ["## Round x setting success rate", "", forgetting.markdown_summary(matrix, history)]
     return "\n".join(lines)

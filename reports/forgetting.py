@@ -46,26 +46,28 @@ def from_long(long: pd.DataFrame) -> pd.DataFrame:
     return m
 
 
-def heatmap(matrix: pd.DataFrame, title: str = "success rate per round and setting"):
-    """A matplotlib Figure: rounds down, settings across, each cell annotated."""
+def heatmap(matrix: pd.DataFrame, title: str = "success rate per setting and round"):
+    """A matplotlib Figure: settings down, rounds across (grids have many settings, runs few
+    rounds), each cell annotated with its success rate."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n_r, n_s = matrix.shape
-    fig, ax = plt.subplots(figsize=(max(6, 0.9 * n_s + 2), max(2.5, 0.5 * n_r + 1.8)))
-    im = ax.imshow(matrix.to_numpy(dtype=float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
-    ax.set_xticks(range(n_s), matrix.columns, rotation=45, ha="right", fontsize=8)
-    ax.set_yticks(range(n_r), [f"round {r}" for r in matrix.index])
-    for i in range(n_r):
-        for j in range(n_s):
-            v = matrix.iat[i, j]
+    m = matrix.T
+    n_s, n_r = m.shape
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.8 * n_r + 3.5), max(2.5, 0.32 * n_s + 1.2)))
+    im = ax.imshow(m.to_numpy(dtype=float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
+    ax.set_yticks(range(n_s), m.index, fontsize=8)
+    ax.set_xticks(range(n_r), [f"round {r}" for r in m.columns], fontsize=8)
+    for i in range(n_s):
+        for j in range(n_r):
+            v = m.iat[i, j]
             if pd.notna(v):
                 ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7,
                         color="black" if v > 0.6 else "white")
-    fig.colorbar(im, ax=ax, label="success rate")
-    ax.set_title(title)
+    fig.colorbar(im, ax=ax, label="success rate", fraction=0.05)
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
 

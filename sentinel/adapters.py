@@ -209,15 +209,17 @@ def load_adapter(base_model: nn.Module, directory: str | Path, adapter_name: str
     return peft_model
 
 
-def merge_into_base(peft_model: PeftModel) -> nn.Module:
-    """A plain copy of the base model with W_base + dW_offline merged; the input is untouched.
+def merge_into_base(peft_model: PeftModel, adapter_names: tuple[str, ...] = (OFFLINE,)) -> nn.Module:
+    """A plain copy of the base model with the named adapters merged; the input is untouched.
 
-    This is W_deploy of the paper: an online adapter still in training is not merged.
+    The default is W_deploy = W_base + dW_offline of the paper: an online adapter still in
+    training is not merged. (OFFLINE, ONLINE) gives the model the online adapter trained on.
     """
     clone = copy.deepcopy(peft_model)
-    if OFFLINE not in clone.peft_config:
+    names = [n for n in adapter_names if n in clone.peft_config]
+    if not names:
         return clone.unload()
-    return clone.merge_and_unload(safe_merge=True, adapter_names=[OFFLINE])
+    return clone.merge_and_unload(safe_merge=True, adapter_names=names)
 
 
 def adapter_parameter_count(peft_model: PeftModel, adapter_name: str) -> int:

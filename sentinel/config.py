@@ -121,10 +121,7 @@ class PretrainConfig(_Cfg):
     profile: str = Field("default", description="Name of the profile this config came from.")
     grid: str = Field("default", description="Settings grid evaluated as round 0 (name or YAML path).")
     demo_settings: list[str] = Field(
-        default_factory=lambda: ["pick_nominal", "push_nominal", "pull_nominal", "stack_nominal"],
-        description="Settings of the grid to collect demos in (empty: every setting). The default trains on "
-        "each family's nominal task only, so the grid's variants are deployment conditions it was not trained on.",
-    )
+        default_factory=list, description="Settings of the grid to collect demos in (empty: every setting).")
     demos_per_setting: int = Field(150, gt=0, description="Successful expert demos per demo setting.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
     train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=6000), description="Optimisation.")
@@ -150,6 +147,9 @@ class LoopConfig(_Cfg):
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(steps=1500, lr=5e-4), description="Online adapter training."
     )
+    evaluate_online: bool = Field(
+        True, description="Also measure W_deploy + Delta W_online (before EMA fusion) on the boundary settings, "
+        "to tell what the round's training learned apart from what the fusion kept (logged as online_sr.*).")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of measure/collect.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where datasets, adapters and candidate checkpoints are kept "
@@ -179,9 +179,15 @@ def _smoke_pretrain() -> PretrainConfig:
     )
 
 
+def _default_pretrain() -> PretrainConfig:
+    # demos on each family's nominal task only: the grid's variants are deployment conditions
+    # the base policy was not trained on, so it lands below, inside and above the boundary band
+    return PretrainConfig(demo_settings=["pick_nominal", "push_nominal", "pull_nominal", "stack_nominal"])
+
+
 PROFILES: dict[str, dict[str, object]] = {
     "smoke": {"loop": _smoke_loop, "pretrain": _smoke_pretrain},
-    "default": {"loop": LoopConfig, "pretrain": PretrainConfig},
+    "default": {"loop": LoopConfig, "pretrain": _default_pretrain},
 }
 
 

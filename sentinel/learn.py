@@ -72,3 +72,10 @@ def fuse_into_checkpoint(checkpoint: str | Path, model: nn.Module, alpha: float,
     """Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online, saved as the next checkpoint."""
     report = adapters.fuse(model, alpha, rank_cap)
     return save_round(checkpoint, model, out_dir, round_), report
+
+
+def save_with_online_merged(checkpoint: str | Path, online_dir: str | Path, out_dir: str | Path, round_: int) -> Path:
+    """W_base + Delta W_offline + Delta W_online merged into one plain checkpoint: the model the
+    online adapter was trained in, before EMA fusion (a diagnostic: what did training learn?)."""
+    merged = adapters.merge_into_base(load_with_online(checkpoint, online_dir), (adapters.OFFLINE, adapters.ONLINE))
+    return save_base(merged, out_dir, round_)

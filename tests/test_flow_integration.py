@@ -81,6 +81,8 @@ def test_a_round_end_to_end(harness, store):
     (rnd,) = [r for r in runs(store, "round") if r.data.tags["mlflow.parentRunId"] == parent.info.run_id]
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.round"] == "1"
     assert "train.l_ortho" in rnd.data.metrics and "train.flow_loss" in rnd.data.metrics
+    assert any(k.startswith("online_sr.") for k in rnd.data.metrics)  # the unfused online adapter, measured
+    assert "stage_seconds.collect" in rnd.data.metrics
     arts = {a.path for a in client.list_artifacts(rnd.info.run_id, "adapters")}
     assert {"adapters/online", "adapters/offline"} <= arts
     assert rnd.inputs.dataset_inputs, "the training dataset is logged as a run input"
