@@ -89,3 +89,5 @@ def test_pretrain_then_loop_through_the_worker(services):
     mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
     assert int(mv.version) == 2 and mv.tags["round"] == "1"
     assert mv.tags["matrix_run_id"] == rnd.info.run_id
+    art = sh(str(BIN / "prefect"), "artifact", "inspect", "secl-summary").stdout
+    assert "Round x setting success rate" in art and "Round 1: finished" in art

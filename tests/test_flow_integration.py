@@ -136,3 +136,17 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
     assert len(versions(store)) == 3  # found by its key, not registered again
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
     assert str(mv.version) == "3" and mv.tags["round"] == "2"
+
+
+def test_an_empty_boundary_ends_the_round_cleanly(harness, store):
+    from flows.secl import secl
+    from sentinel.config import SECLConfig
+
+    before = len(versions(store))
+    # 6 episodes give SRs in steps of 1/6: nothing can land in [0.9, 0.95]
+    out = secl(config=loop_cfg(store, secl=SECLConfig(tau_low=0.9, tau_high=0.95), rounds=3))
+    assert [o["status"] for o in out["rounds"]] == ["empty-boundary"]  # and it stops, not 3 empty rounds
+    rnd = runs(store, "round")[-1]
+    assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.status"] == "empty-boundary"
+    assert rnd.data.tags["secl.boundary"] == "(empty)"
+    assert len(versions(store)) == before
