@@ -3,8 +3,11 @@
     python -m bench.rollout [--grid smoke] [--checkpoint tests/data/smoke_policy] [--episodes 6]
 
 1. In this process, on each setting: fixed-length episodes (max_episode_steps, no early stop)
-   with random actions (raw simulator) and with the policy choosing actions (chunked flow
-   sampling, as the measure stage runs it); steps/s of each, side by side.
+   with random actions (raw simulator), with the policy choosing actions (chunked flow
+   sampling, as the measure stage runs it), and with the policy's recorded actions replayed
+   open loop (the same contacts and physics as the policy's episodes, without inference);
+   steps/s of each, side by side. policy_vs_raw is the issue's figure; policy_vs_replay
+   isolates the policy's own cost from the physics its actions cause.
 2. The measure stage itself (`workers.measure_setting`) over episode shards on a local Dask
    cluster of 1 and then 2 worker processes (warmed up first): simulated steps/s of each.
 Last line: JSON with `policy_vs_raw` and `two_worker_speedup`.
@@ -24,19 +27,38 @@ from sentinel.config import SMOKE_CHECKPOINT
 from sentinel.policy import ChunkedController
 
 
-def fixed_length_steps_per_s(setting, act, episodes: int) -> float:
+def fixed_length_steps_per_s(setting, act, episodes: int, record: list | None = None) -> float:
+    """Steps/s over `episodes` full-length episodes (env built before the clock starts)."""
     env = make_env(setting)
+    env.reset(seed=setting.seed)
     steps, t0 = 0, time.perf_counter()
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=setting.seed + i)
             act.reset(setting.seed + i)
             for _ in range(setting.max_episode_steps):
-                obs, *_ = env.step(act(obs))
+                a = act(obs)
+                if record is not None:
+                    record.append(a)
+                obs, *_ = env.step(a)
                 steps += 1
     finally:
         env.close()
     return steps / (time.perf_counter() - t0)
+
+
+class ReplayActor:
+    """The policy's own actions, replayed open loop: the same physics, no inference."""
+
+    def __init__(self, actions: list):
+        self.actions, self.i = actions, 0
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def __call__(self, obs):
+        self.i += 1
+        return self.actions[self.i - 1]
 
 
 class RandomActor:
@@ -77,7 +99,9 @@ def dask_throughput(n_workers: int, checkpoint: str, settings, episodes: int) ->
         # warm-up: import, load the policy and build each setting's env once in every worker
         client.gather(client.map(_shard, [(checkpoint, s, 1, 10_000 + w) for w in range(n_workers)
                                           for s in settings], pure=False))
-        jobs = [(checkpoint, s, 1, i) for s in settings for i in range(episodes)]
+        # shards of episodes per setting, each in a fresh env as the measure stage runs them
+        shard = max(1, episodes // 2)
+        jobs = [(checkpoint, s, min(shard, episodes - i), i) for s in settings for i in range(0, episodes, shard)]
         t0 = time.perf_counter()
         steps = sum(client.gather(client.map(_shard, jobs, pure=False)))
         return steps / (time.perf_counter() - t0)
@@ -87,26 +111,33 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.rollout")
     ap.add_argument("--grid", default="smoke")
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
-    ap.add_argument("--episodes", type=int, default=6, help="episodes per setting")
+    ap.add_argument("--episodes", type=int, default=12, help="episodes per setting")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     settings = load_grid(args.grid).settings
     policy = load_deployed(args.checkpoint)
-    raw, pol = [], []
+    raw, pol, rep = [], [], []
     for s in settings:
         env = make_env(s)
         space = env.action_space
         env.close()
+        actions: list = []
         r = fixed_length_steps_per_s(s, RandomActor(space), args.episodes)
-        p = fixed_length_steps_per_s(s, PolicyActor(policy, s), args.episodes)
+        p = fixed_length_steps_per_s(s, PolicyActor(policy, s), args.episodes, record=actions)
+        q = fixed_length_steps_per_s(s, ReplayActor(actions), args.episodes)
         raw.append(r)
         pol.append(p)
-        print(f"{s.name:32s} raw {r:7.1f} steps/s   policy {p:7.1f} steps/s   ratio {p / r:.3f}")
-    policy_vs_raw = sum(pol) / sum(raw)  # mean over settings, weighted equally by time
+        rep.append(q)
+        print(f"{s.name:28s} raw (random actions) {r:6.1f} steps/s | policy {p:6.1f} | "
+              f"policy's actions replayed {q:6.1f} | policy/raw {p / r:.3f} policy/replay {p / q:.3f}")
+    # equal steps per setting, so the ratio of total times is the ratio of harmonic means
+    hmean = lambda xs: len(xs) / sum(1 / x for x in xs)  # noqa: E731
+    policy_vs_raw = hmean(pol) / hmean(raw)
     one = dask_throughput(1, args.checkpoint, settings, args.episodes)
     two = dask_throughput(2, args.checkpoint, settings, args.episodes)
     print(f"measure stage on Dask: 1 worker {one:.1f} steps/s, 2 workers {two:.1f} steps/s")
     out = {"policy_vs_raw": round(policy_vs_raw, 3), "two_worker_speedup": round(two / one, 3),
+           "policy_vs_replay": round(hmean(pol) / hmean(rep), 3),
            "raw_steps_per_s": round(sum(raw) / len(raw), 1), "policy_steps_per_s": round(sum(pol) / len(pol), 1),
            "one_worker_steps_per_s": round(one, 1), "two_worker_steps_per_s": round(two, 1),
            "grid": args.grid, "episodes_per_setting": args.episodes}

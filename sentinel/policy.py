@@ -96,11 +96,15 @@ class Encoder(nn.Module):
             cache.append(kv)
         return cache, pad
 
-    def forward(self, state: torch.Tensor, instr: torch.Tensor) -> torch.Tensor:
-        """(B, 32), (B, L) -> state-token features (B, state_tokens, d)."""
+    def forward(self, state: torch.Tensor, instr: torch.Tensor, prefix=None) -> torch.Tensor:
+        """(B, 32), (B, L) -> state-token features (B, state_tokens, d). `prefix`: a cached
+        `self.prefix(instr[:1])` when every row has the same instruction (inference)."""
         b = state.shape[0]
-        uniq, inverse = torch.unique(instr, dim=0, return_inverse=True)
-        cache, pad = self.prefix(uniq)
+        if prefix is None:
+            uniq, inverse = torch.unique(instr, dim=0, return_inverse=True)
+            cache, pad = self.prefix(uniq)
+        else:
+            (cache, pad), inverse = prefix, torch.zeros(b, dtype=torch.long)
         s = self.state_in(F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group))
         s = s + self.state_pos
         s_pad = torch.zeros(b, self.k, dtype=torch.bool)
@@ -137,10 +141,31 @@ class ActionExpert(nn.Module):
         self.head = nn.Linear(cfg.expert_hidden, self.flat)
 
     def forward(self, ctx: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        h = self.inp(torch.cat([ctx, x_t.flatten(1), time_embedding(t)], dim=-1))
+        return self._rest(self.inp(torch.cat([ctx, x_t.flatten(1), time_embedding(t)], dim=-1)), x_t)
+
+    def _rest(self, h: torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
         for blk in self.blocks:
             h = blk(h)
         return self.head(h).view_as(x_t)
+
+    def integrate(self, ctx: torch.Tensor, x: torch.Tensor, steps: int) -> torch.Tensor:
+        """Euler integration t: 0 -> 1. With a plain (merged) input layer, the context and time
+        parts of its matmul are computed once instead of at every step (same function)."""
+        dt = 1.0 / steps
+        ts = torch.arange(steps, dtype=torch.float32) * dt
+        if type(self.inp) is not nn.Linear:  # LoRA-wrapped during training: the generic path
+            for t in ts:
+                x = x + dt * self(ctx, x, t.expand(x.shape[0]))
+            return x
+        d = ctx.shape[1]
+        w, b = self.inp.weight, self.inp.bias
+        w_ctx, w_x, w_t = w[:, :d], w[:, d:d + self.flat], w[:, d + self.flat:]
+        base = F.linear(ctx, w_ctx, b)
+        t_parts = F.linear(time_embedding(ts), w_t)
+        for i in range(steps):
+            h = base + F.linear(x.flatten(1), w_x) + t_parts[i]
+            x = x + dt * self._rest(h, x)
+        return x
 
 
 class SentinelPolicy(nn.Module):
@@ -158,8 +183,8 @@ class SentinelPolicy(nn.Module):
         self.state_mean.copy_(states.mean(0))
         self.state_std.copy_(states.std(0).clamp_min(1e-3))
 
-    def context(self, state: torch.Tensor, instr: torch.Tensor) -> torch.Tensor:
-        return self.encoder((state - self.state_mean) / self.state_std, instr).mean(1)
+    def context(self, state: torch.Tensor, instr: torch.Tensor, prefix=None) -> torch.Tensor:
+        return self.encoder((state - self.state_mean) / self.state_std, instr, prefix).mean(1)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """batch: state (B,32), instr (B,L), actions (B,chunk,4), action_mask (B,chunk) in {0,1}."""
@@ -172,22 +197,20 @@ class SentinelPolicy(nn.Module):
         loss = (err * mask).sum() / mask.sum().clamp_min(1.0)
         return loss, {"flow_loss": float(loss.detach())}
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def sample(
         self,
         state: torch.Tensor,
         instr: torch.Tensor,
         generator: torch.Generator | None = None,
         temperature: float = 1.0,
+        prefix=None,
     ) -> torch.Tensor:
-        """Euler integration of the velocity field from scaled noise; returns (B, chunk, 4) in [-1, 1]."""
-        ctx = self.context(state, instr)
+        """Euler integration of the velocity field from scaled noise; returns (B, chunk, 4) in [-1, 1].
+        `prefix`: the instruction's cached keys/values (`encoder.prefix`), reused across calls."""
+        ctx = self.context(state, instr, prefix)
         x = temperature * torch.randn((state.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
-        dt = 1.0 / self.cfg.flow_steps
-        for i in range(self.cfg.flow_steps):
-            t = torch.full((state.shape[0],), i * dt)
-            x = x + dt * self.expert(ctx, x, t)
-        return x.clamp(-1.0, 1.0)
+        return self.expert.integrate(ctx, x, self.cfg.flow_steps).clamp(-1.0, 1.0)
 
 
 class ChunkedController:
@@ -198,8 +221,10 @@ class ChunkedController:
     """
 
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0):
-        self.policy, self.cfg, self.temperature = policy, cfg, temperature
-        self.instr = policy_tokenizer(policy).batch([instruction])
+        self.policy, self.cfg, self.temperature = _core(policy), cfg, temperature
+        self.instr = self.policy.tokenizer.batch([instruction])
+        with torch.inference_mode():
+            self.prefix = self.policy.encoder.prefix(self.instr)  # the instruction never changes
         self.queue: list[torch.Tensor] = []
         self.generator = torch.Generator()
 
@@ -211,7 +236,7 @@ class ChunkedController:
         """state (N, 32) -> action (N, 4)."""
         if not self.queue:
             instr = self.instr.expand(state.shape[0], -1)
-            chunk = sample_fn(self.policy)(state.float(), instr, self.generator, self.temperature)
+            chunk = self.policy.sample(state.float(), instr, self.generator, self.temperature, self.prefix)
             self.queue = list(chunk[:, : self.cfg.execute].unbind(1))
         return self.queue.pop(0)
 
@@ -222,16 +247,6 @@ def _core(policy: nn.Module) -> SentinelPolicy:
     while not isinstance(core, SentinelPolicy):
         core = core.get_base_model() if hasattr(core, "get_base_model") else core.model
     return core
-
-
-def policy_tokenizer(policy: nn.Module) -> Tokenizer:
-    return _core(policy).tokenizer
-
-
-def sample_fn(policy: nn.Module):
-    """`sample` bound so that adapter layers (if any) take part in the forward pass."""
-    core = _core(policy)
-    return core.sample
 
 
 def fake_batch(cfg: PolicyConfig, tokenizer: Tokenizer, b: int = 4) -> dict[str, torch.Tensor]:

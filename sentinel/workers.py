@@ -38,6 +38,11 @@ def deployed_policy(checkpoint: str | Path) -> SentinelPolicy:
     return _POLICIES[key]
 
 
+# A fresh env per call, on purpose: ManiSkill's CPU PhysX keeps state across resets (an env
+# reused after other episodes reproduces reset observations but not trajectories, measured on
+# PickCube), so reuse would make a measurement depend on what the worker ran before.
+
+
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
                     seed_offset: int = 0) -> SettingResult:
     """SR of the deployed policy in one setting, over seeded episodes."""
