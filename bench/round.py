@@ -1,6 +1,6 @@
 """Wall time of one smoke round, by stage, and the fraction spent in Prefect + MLflow.
 
-    python -m bench.round [--profile smoke]
+    python -m bench.round [--profile smoke] [--checkpoint DIR]
 
 Side by side on one warm local Dask cluster (same workers, same cores):
 1. the round as plain function calls: measure -> select -> collect -> train -> fuse -> evaluate
@@ -61,6 +61,7 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.round")
     ap.add_argument("--profile", default="smoke")
+    ap.add_argument("--checkpoint", default=None, help="W_base to start from (default: the committed smoke policy)")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
@@ -81,9 +82,10 @@ def main(argv: list[str] | None = None) -> dict:
     uri = f"sqlite:///{tmp}/mlflow.db"
     MlflowClient(uri, uri).create_experiment("bench", artifact_location=str(tmp / "artifacts"))
     tracking = TrackingConfig(tracking_uri=uri, experiment="bench", model_name="bench-policy")
-    loop = loop_profile(args.profile).model_copy(update={"tracking": tracking})
+    # evaluate_online is a diagnostic the bare round does not run: off, so both do the same work
+    loop = loop_profile(args.profile).model_copy(update={"tracking": tracking, "evaluate_online": False})
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
-    checkpoint = str(Path(SMOKE_CHECKPOINT).resolve())
+    checkpoint = str(Path(args.checkpoint or SMOKE_CHECKPOINT).resolve())
 
     with LocalCluster(n_workers=loop.runner.n_workers, threads_per_worker=1, processes=True,
                       dashboard_address=None, host="127.0.0.1") as cluster, Client(cluster) as dask:
