@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.rollout")
     ap.add_argument("--grid", default="smoke")
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
-    ap.add_argument("--episodes", type=int, default=12, help="episodes per setting")
+    ap.add_argument("--episodes", type=int, default=24, help="episodes per setting")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     settings = load_grid(args.grid).settings
