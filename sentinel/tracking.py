@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import tempfile
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -146,7 +147,6 @@ def register(client: MlflowClient, name: str, model_uri: str, key: str, tags: di
                 return mv
             if mv.status == "FAILED_REGISTRATION":
                 break
-            import time
             time.sleep(0.5)
         raise TrackingError(f"model version {name}/{mv.version} did not become READY ({mv.status})")
     except BaseException:

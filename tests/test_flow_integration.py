@@ -9,7 +9,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from sentinel import tracking
-from sentinel.config import LoopConfig, PretrainConfig, TrackingConfig, loop_profile, pretrain_profile
+from sentinel.config import LoopConfig, TrackingConfig, loop_profile, pretrain_profile
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
