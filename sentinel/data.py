@@ -46,8 +46,8 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, chunk: int) -> Chunk
         T = a.shape[0]
         if obs.shape[0] < T:
             raise ValueError(f"episode has {obs.shape[0]} observations for {T} actions")
-        step_mask = np.asarray(getattr(ep, "action_mask", None) if getattr(ep, "action_mask", None) is not None
-                               else np.ones(T), np.float32)
+        given = getattr(ep, "action_mask", None)
+        step_mask = np.ones(T, np.float32) if given is None else np.asarray(given, np.float32)
         pad_a = np.concatenate([a, np.repeat(a[-1:], chunk, 0)], 0)
         pad_m = np.concatenate([step_mask, np.zeros(chunk, np.float32)], 0)
         win = np.arange(T)[:, None] + np.arange(chunk)[None]

@@ -3,8 +3,9 @@
 pretrain_base:         expert demos -> SentinelPolicy (all weights train)
 train_online_adapter:  boundary successes -> online LoRA on W_base + Delta W_offline (frozen),
                        loss = L_flow + beta * L_ortho (OC-Adapter); only the online adapter trains
-fuse_round:            Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online,
+fuse_into_checkpoint:  Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online,
                        saved as the next checkpoint
+save_with_online_merged: the unfused online model, for the evaluate_online diagnostic
 """
 from __future__ import annotations
 

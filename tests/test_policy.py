@@ -114,3 +114,10 @@ def test_deployed_checkpoint_round_trip(tmp_path):
     g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
     s, i = torch.randn(2, STATE_DIM), TOK.batch(["push the cube"] * 2)
     assert torch.equal(policy.sample(s, i, g1), loaded.sample(s, i, g2))
+
+
+def test_per_step_action_mask_of_an_episode_is_kept():
+    ep = Ep(4)
+    ep.action_mask = np.array([1, 0, 1, 1], np.float32)  # e.g. an injected erroneous action at step 1
+    ds = build_dataset([ep], TOK, chunk=2)
+    assert ds.action_mask.tolist() == [[1, 0], [0, 1], [1, 1], [1, 0]]
