@@ -47,14 +47,16 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> 
             return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
         with clock("train_adapter"):
             online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
+        online = None
         if cfg.evaluate_online:
             with clock("evaluate_online"):
-                stages.evaluate_online(client, rnd, deployed, online_dir, [s for s in settings if s.name in boundary])
+                online = stages.evaluate_online(client, rnd, deployed, online_dir,
+                                                [s for s in settings if s.name in boundary])
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
         with clock("evaluate"):
             after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri)
-            matrix = stages.log_evaluation(client, rnd, before, after, boundary)
+            matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online)
         with clock("register"):
             version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
         log.info("round %d finished: %s v%s is now '%s'", rnd.round, cfg.tracking.model_name, version,

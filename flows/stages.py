@@ -127,7 +127,7 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent
         "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest})
     tracking.log_params_flat(client, run.info.run_id, cfg)
     print(f"round {k}: MLflow run {run.info.run_id}")
-    return Round(run.info.run_id, k, parent_run_id, info={"matrix": deployed.matrix})
+    return Round(run.info.run_id, k, parent_run_id)
 
 
 def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, version: str | None = None) -> dict:
@@ -135,7 +135,7 @@ def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, versio
     client.set_tag(rnd.run_id, "secl.reason", reason)
     client.set_terminated(rnd.run_id, "FINISHED")
     print(f"round {rnd.round}: {status} ({reason})")
-    info = {k: v for k, v in rnd.info.items() if k not in ("matrix", "started")}
+    info = {k: v for k, v in rnd.info.items() if k != "started"}
     if "started" in rnd.info:
         info["round_seconds"] = Clock.now() - rnd.info["started"]
     return {"round": rnd.round, "status": status, "reason": reason, "version": version,
@@ -202,8 +202,9 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     path = workers.save_rollouts(rollouts, work_dir(cfg, f"from-v{deployed.version}") / "boundary_successes.npz")
     if not rollouts:
         return Dataset(str(path), "", 0, 0)
-    with np.load(path) as z:
-        features = {"obs": z["obs"], "actions": z["actions"], "steps": z["steps"]}
+    features = {"obs": np.concatenate([r.obs for r in rollouts]),
+                "actions": np.concatenate([r.actions for r in rollouts]),
+                "steps": np.array([r.steps for r in rollouts], np.int64)}
     digest = tracking.log_dataset(client, rnd.run_id, features, name=f"boundary-successes-round-{rnd.round}",
                                   source=str(Path(path).resolve()))
     client.log_artifact(rnd.run_id, str(path), "dataset")
@@ -258,22 +259,22 @@ def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online
                                          rnd.round)
     results = measure(str(ckpt), checkpoint_digest(ckpt), settings, None)
     roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="online_sr")
-    rnd.info["online"] = {r.setting: r for r in results}
     return results
 
 
 # ---------------------------------------------------------------- evaluate / register
 
-def log_evaluation(client: MlflowClient, rnd: Round, before: list[SettingResult], after: list[SettingResult],
-                   boundary: list[str]) -> pd.DataFrame:
+def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before: list[SettingResult],
+                   after: list[SettingResult], boundary: list[str],
+                   online_results: list[SettingResult] | None = None) -> pd.DataFrame:
+    """Log the candidate's SR, append its row to the deployed matrix, log forgetting and the
+    before / after (/ unfused online) table; returns the new matrix."""
     roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round)
-    deployed_matrix = rnd.info.get("matrix")
-    row = {r.setting: r.sr for r in after}
-    matrix = deployed_matrix.copy() if deployed_matrix is not None else forgetting.matrix_from_rows({})
-    matrix.loc[rnd.round] = pd.Series(row)
+    matrix = deployed.matrix.copy()
+    matrix.loc[rnd.round] = pd.Series({r.setting: r.sr for r in after})
     matrix = matrix.sort_index()
     roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round)
-    online = rnd.info.pop("online", {})
+    online = {r.setting: r for r in online_results or []}
 
     def ci(r: SettingResult | None) -> str:
         return "" if r is None else f"[{r.ci[0]:.2f}, {r.ci[1]:.2f}]"
