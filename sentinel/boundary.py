@@ -34,6 +34,8 @@ class SettingResult(BaseModel):
     episodes: int = Field(gt=0, description="Episodes run.")
     mean_steps: float = Field(0.0, ge=0, description="Mean episode length in steps.")
     seconds: float = Field(0.0, ge=0, description="Wall time of the evaluation.")
+    reasoning_fraction: float = Field(0.0, ge=0, le=1, description="Share of policy calls on which the policy thought.")
+    thoughts: list[str] = Field(default_factory=list, description="Thought log of the first episode (readable text).")
 
     @property
     def sr(self) -> float:

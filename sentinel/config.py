@@ -34,6 +34,16 @@ class PolicyConfig(_Cfg):
     chunk: int = Field(8, gt=0, description="Actions predicted per sample (action chunk, as in PI0).")
     execute: int = Field(4, gt=0, description="Actions of each chunk executed before re-planning.")
     flow_steps: int = Field(10, gt=0, description="Euler integration steps of the learned velocity field.")
+    monitor: Literal["expert", "token"] = Field(
+        "expert", description="'expert': the status monitor E_sm ([MONITOR] query cross-attending to the encoder's "
+        "keys/values, MLP head). 'token': no E_sm, the encoder predicts the status as a token before its thought "
+        "(the paper's 'w/o SM' ablation).")
+    reasoning: Literal["on_demand", "never", "always"] = Field(
+        "on_demand", description="Inference (Algorithm 1): 'on_demand' thinks only when the status is not Normal; "
+        "'never' skips monitor and thoughts (base policy); 'always' thinks at every step (ECoT-style).")
+    memory_len: int = Field(96, gt=0, description="Thought-memory tokens the encoder reads (longer memories are cut).")
+    thought_len: int = Field(80, gt=0, description="Most tokens of one generated thought.")
+    reason_weight: float = Field(0.1, ge=0, description="lambda of L_DCoT = L_flow + lambda (L_thought + L_monitor).")
 
     @model_validator(mode="after")
     def _check(self) -> "PolicyConfig":

@@ -1,10 +1,18 @@
-"""Episodes -> (state, instruction, action chunk, mask) training samples.
+"""Episodes -> training samples of the Sentinel policy (one per env step).
 
-An episode is anything with `obs` (T+1, 32), `actions` (T, 4) and `instruction` (str), e.g.
-`envs.demos.Episode` or a policy rollout kept by the collect stage. Each step t gives one
-sample: the state at t and the next `chunk` actions, padded past the episode's end with
-mask 0 so the flow loss ignores the padding. `action_mask` per step (1 = learn from it) lets
-a caller mask actions it must not imitate.
+An episode is anything with `obs` (T+1, 32), `actions` (T, 4) and `instruction` (str), and
+optionally:
+
+* `action_mask` (T,): 0 on actions not to imitate (EC-Gen's erroneous segment);
+* `status` (T,) and `thoughts` (T strings or None): EC-Gen labels. The memory before and after
+  each step follows from them by `envs.thoughts.apply_thought`; these rows are `supervised`
+  (they train the monitor and the thoughts);
+* `step_memory` (T strings) with `status`, and `self_labelled = True`: a SECL rollout, whose
+  statuses and memories are the policy's own; only the action loss learns from them.
+
+Sample t: state_t, the next `chunk` actions (padded past the end with mask 0), status_t, the
+thought generated at t, and the memory before (M_{t-1}) and after (M_t) it. Memories and
+thoughts are stored once in token tables and indexed per sample.
 """
 from __future__ import annotations
 
@@ -15,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from envs.thoughts import NORMAL, Memory, apply_thought
+from sentinel.config import PolicyConfig
 from sentinel.tokenizer import Tokenizer
 
 
@@ -24,22 +34,54 @@ class ChunkDataset:
     instr: torch.Tensor        # (N, L)
     actions: torch.Tensor      # (N, chunk, 4)
     action_mask: torch.Tensor  # (N, chunk)
+    status: torch.Tensor       # (N,) int64
+    supervised: torch.Tensor   # (N,) float
+    mem_in: torch.Tensor       # (N,) index into memories
+    mem_out: torch.Tensor      # (N,) index into memories
+    thought: torch.Tensor      # (N,) index into thoughts (0: none)
+    memories: torch.Tensor     # (U, memory_len) token table
+    thoughts: torch.Tensor     # (V, thought_len) token table, row 0 all <pad>
 
     def __len__(self) -> int:
         return self.state.shape[0]
 
     def batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {"state": self.state[idx], "instr": self.instr[idx],
-                "actions": self.actions[idx], "action_mask": self.action_mask[idx]}
+        return {"state": self.state[idx], "instr": self.instr[idx], "actions": self.actions[idx],
+                "action_mask": self.action_mask[idx], "status": self.status[idx],
+                "supervised": self.supervised[idx], "mem_in": self.memories[self.mem_in[idx]],
+                "mem_out": self.memories[self.mem_out[idx]], "thought": self.thoughts[self.thought[idx]]}
 
     def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
         return self.batch(torch.randint(len(self), (batch_size,), generator=generator))
 
 
-def build_dataset(episodes: Sequence, tokenizer: Tokenizer, chunk: int) -> ChunkDataset:
+def step_labels(ep) -> tuple[np.ndarray, list[str | None], list[str], list[str], bool]:
+    """(status, thoughts, memory before, memory after, supervised) per step of an episode."""
+    T = len(ep.actions)
+    status = getattr(ep, "status", None)
+    if status is None:  # a plain demonstration: no labels
+        empty = [""] * T
+        return np.full(T, NORMAL, np.int64), [None] * T, empty, empty, False
+    status = np.asarray(status, np.int64)
+    if getattr(ep, "self_labelled", False):
+        mem = list(ep.step_memory)
+        return status, [None] * T, mem, mem, False
+    thoughts = list(ep.thoughts)
+    before, after, m = [], [], Memory()
+    for s, th in zip(status.tolist(), thoughts):
+        before.append(m.render())
+        m = apply_thought(m, s, th)
+        after.append(m.render())
+    return status, thoughts, before, after, True
+
+
+def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig) -> ChunkDataset:
     if not episodes:
         raise ValueError("build_dataset: no episodes to train on")
-    states, instrs, acts, masks = [], [], [], []
+    chunk = cfg.chunk
+    states, instrs, acts, masks, stats, sups, m_in, m_out, th_idx = ([] for _ in range(9))
+    memory_ids: dict[str, int] = {}
+    thought_ids: dict[str | None, int] = {None: 0}
     instr_cache: dict[str, torch.Tensor] = {}
     for ep in episodes:
         obs, a = np.asarray(ep.obs, np.float32), np.asarray(ep.actions, np.float32)
@@ -57,12 +99,33 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, chunk: int) -> Chunk
         if ep.instruction not in instr_cache:
             instr_cache[ep.instruction] = tokenizer.batch([ep.instruction])[0]
         instrs.append(instr_cache[ep.instruction].expand(T, -1))
+        status, thoughts, before, after, supervised = step_labels(ep)
+        stats.append(status)
+        sups.append(np.full(T, float(supervised), np.float32))
+        m_in.append([memory_ids.setdefault(m, len(memory_ids)) for m in before])
+        m_out.append([memory_ids.setdefault(m, len(memory_ids)) for m in after])
+        th_idx.append([thought_ids.setdefault(t, len(thought_ids)) if s != NORMAL else 0
+                       for s, t in zip(status.tolist(), thoughts)])
+    memories = torch.stack([tokenizer.fixed(m, cfg.memory_len) for m in memory_ids])
+    thought_table = torch.stack([tokenizer.fixed(t or "", cfg.thought_len, eos=t is not None) for t in thought_ids])
+    cat = lambda xs, dt: torch.from_numpy(np.concatenate([np.asarray(x, dt) for x in xs]))  # noqa: E731
     return ChunkDataset(
-        state=torch.from_numpy(np.concatenate(states)),
-        instr=torch.cat(instrs),
-        actions=torch.from_numpy(np.concatenate(acts)),
-        action_mask=torch.from_numpy(np.concatenate(masks)),
+        state=torch.from_numpy(np.concatenate(states)), instr=torch.cat(instrs),
+        actions=torch.from_numpy(np.concatenate(acts)), action_mask=torch.from_numpy(np.concatenate(masks)),
+        status=cat(stats, np.int64), supervised=cat(sups, np.float32),
+        mem_in=cat(m_in, np.int64), mem_out=cat(m_out, np.int64), thought=cat(th_idx, np.int64),
+        memories=memories, thoughts=thought_table,
     )
+
+
+def vocabulary_texts(episodes: Sequence) -> list[str]:
+    """Every thought of the episodes (for the tokenizer's vocabulary)."""
+    out: dict[str, None] = {}
+    for ep in episodes:
+        for t in getattr(ep, "thoughts", None) or ():
+            if t:
+                out.setdefault(t, None)
+    return list(out)
 
 
 def episodes_digest(episodes: Sequence) -> str:
@@ -72,4 +135,7 @@ def episodes_digest(episodes: Sequence) -> str:
         h.update(np.ascontiguousarray(ep.obs, np.float32).tobytes())
         h.update(np.ascontiguousarray(ep.actions, np.float32).tobytes())
         h.update(ep.instruction.encode())
+        status = getattr(ep, "status", None)
+        if status is not None:
+            h.update(np.ascontiguousarray(status, np.int64).tobytes())
     return h.hexdigest()[:16]

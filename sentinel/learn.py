@@ -1,6 +1,6 @@
 """The two learning stages: pretraining W_base, and one SECL round's adapter work.
 
-pretrain_base:         expert demos -> SentinelPolicy (all weights train)
+pretrain_base:         EC-Gen episodes -> SentinelPolicy, L_DCoT (all weights train)
 train_online_adapter:  boundary successes -> online LoRA on W_base + Delta W_offline (frozen),
                        loss = L_flow + beta * L_ortho (OC-Adapter); only the online adapter trains
 fuse_into_checkpoint:  Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online,
@@ -18,7 +18,7 @@ from torch import nn
 from sentinel import adapters
 from sentinel.checkpoint import load_for_training, save_base, save_round
 from sentinel.config import LoraConfig, PolicyConfig, TrainConfig
-from sentinel.data import build_dataset
+from sentinel.data import build_dataset, vocabulary_texts
 from sentinel.policy import SentinelPolicy
 from sentinel.tokenizer import Tokenizer
 from sentinel.train import LogFn, train
@@ -28,9 +28,9 @@ def pretrain_base(episodes: Sequence, instructions: Sequence[str], policy_cfg: P
                   train_cfg: TrainConfig, out_dir: str | Path, log_fn: LogFn | None = None,
                   progress=print) -> tuple[Path, dict[str, float]]:
     torch.manual_seed(train_cfg.seed)
-    tok = Tokenizer.from_texts(instructions)
+    tok = Tokenizer.from_texts(list(instructions) + vocabulary_texts(episodes))
     policy = SentinelPolicy(policy_cfg, tok)
-    data = build_dataset(episodes, tok, policy_cfg.chunk)
+    data = build_dataset(episodes, tok, policy_cfg)
     policy.set_normalisation(data.state)
     metrics = train(policy, data, train_cfg, log_fn=log_fn, progress=progress)
     return save_base(policy, out_dir, round_=0), metrics
@@ -53,7 +53,7 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
     else:
         adapters.add_online(model, spec)          # next to the frozen offline adapter
     core = model.get_base_model()
-    data = build_dataset(episodes, core.tokenizer, core.cfg.chunk)
+    data = build_dataset(episodes, core.tokenizer, core.cfg)
 
     def ortho() -> tuple[torch.Tensor, dict[str, float]]:
         l_ortho = adapters.ortho_loss(model)

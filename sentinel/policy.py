@@ -1,25 +1,30 @@
-r"""Compact Sentinel-style multi-task policy: an encoder expert and a flow-matching action expert.
+r"""Compact Sentinel policy (paper section 3.1): encoder expert E_vlm, status monitor E_sm and a
+flow-matching action expert E_act, sharing E_vlm's keys/values.
 
-    instruction words            state vector (32)
-          |                       split into `state_tokens` groups
-    [token emb + pos]            [linear per group + pos]
-           \_______________  ______________/
-                           \/
-          E_vlm: pre-norm transformer blocks   (qkv, proj, fc1, fc2)
-          block-causal: instruction tokens form a prefix (cached k/v);
-          state tokens attend to the prefix and to each other
-                           |
-             mean over state tokens -> context c (d_model)
-                           |
-    x_t (noisy action chunk, chunk x 4), t -> E_act: residual MLP (lin, head)
-                           |
-                 velocity v(x_t, t | c)  -- Euler-integrated t: 0 -> 1 (PI0-style)
+    instruction words  +  thought memory M_{t-1} words        state vector (32)
+    [token emb + pos]  (the prefix: cached k/v per memory)    [linear per group + pos]
+            \__________________________  ____________________________/
+                                       \/
+        E_vlm: pre-norm transformer blocks (qkv, proj, fc1, fc2), block-causal:
+        prefix tokens attend among themselves; state tokens attend to prefix + states;
+        thought tokens (when reasoning) attend to prefix + states + earlier thought tokens
+              |  per-layer K_t, V_t                         |  lm_head
+              v                                             v
+    E_sm: [MONITOR] query -> own Q (mq) -> cross-attention   thoughts, generated token by token
+          to K_t, V_t per layer -> MLP head -> S_t           (plan / next subtask / recovery)
+              |                                             |
+              +---- S_t in {Initial, Normal, New-subtask, Error} ----> M_t = apply_thought(M_{t-1})
+                                       |
+        E_vlm again over (instruction, M_t, state) if M_t changed -> mean of state tokens
+                                       |  + status embedding
+    x_t (noisy action chunk), t -> E_act: residual MLP (inp, lin, head) -> velocity, Euler t: 0 -> 1
 
-The encoder is the stand-in for PI0's VLM expert (it would be PaliGemma on a GPU), the action
-expert for PI0's Gemma action expert. Training: rectified-flow matching,
-x_t = (1 - t) * noise + t * action, target v = action - noise, masked MSE. A later issue adds
-the status monitor (cross-attending to the encoder's keys/values) and the thought memory.
-All linear layers are plain `nn.Linear` so PEFT's LoRA can wrap them by name.
+Training (`forward`): L_DCoT = L_flow + lambda (L_thought + L_monitor), with teacher forcing:
+the monitor and the thought read M_{t-1}; the action expert reads M_t and the labelled S_t;
+L_flow is masked on erroneous actions (action_mask 0). With `monitor='token'` there is no
+E_sm: the encoder generates the status as its first thought token (the paper's w/o SM).
+Inference is `sentinel.controller.SentinelController` (Algorithm 1). All linear layers are plain
+`nn.Linear` so PEFT's LoRA wraps them by name.
 """
 from __future__ import annotations
 
@@ -29,18 +34,31 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from envs.thoughts import NORMAL, STATUSES
 from sentinel.config import PolicyConfig
-from sentinel.tokenizer import PAD, Tokenizer
+from sentinel.tokenizer import EOS, PAD, STATUS_TOKEN0, THINK, Tokenizer
 
 STATE_DIM = 32
 ACTION_DIM = 4
+N_STATUS = len(STATUSES)
+
+KV = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+"""Keys (B, H, n, dh), values (B, H, n, dh) and padding (B, n; True = ignore) of a segment."""
+
+
+def cat_kv(*parts: KV) -> KV:
+    return tuple(torch.cat(x, dim=2 if i < 2 else 1) for i, x in enumerate(zip(*parts)))  # type: ignore[return-value]
+
+
+def take_kv(kv: KV, idx: torch.Tensor) -> KV:
+    return kv[0][idx], kv[1][idx], kv[2][idx]
 
 
 class Block(nn.Module):
     """Pre-norm transformer block with explicit linear layers (LoRA-friendly).
 
-    `forward(x, key_pad, prefix)`: tokens x attend to themselves and, if given, to a prefix's
-    cached keys/values (prefix = (k, v, key_pad)); returns the new x and x's own (k, v).
+    `forward(x, pad, context, causal)`: tokens x attend to a context's keys/values (other
+    segments, cached) and to themselves (causally if `causal`); returns new x and x's (k, v).
     """
 
     def __init__(self, d: int, n_heads: int, ff_mult: int = 4):
@@ -53,64 +71,102 @@ class Block(nn.Module):
         self.fc1 = nn.Linear(d, ff_mult * d)
         self.fc2 = nn.Linear(ff_mult * d, d)
 
-    def forward(self, x: torch.Tensor, key_pad: torch.Tensor,
-                prefix: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None):
+    def forward(self, x: torch.Tensor, pad: torch.Tensor, context: KV | None = None, causal: bool = False):
         b, n, d = x.shape
         q, k, v = (t.transpose(1, 2) for t in self.qkv(self.ln1(x)).view(b, n, 3, self.n_heads, d // self.n_heads)
                    .unbind(2))
-        keys, vals, pad = k, v, key_pad
-        if prefix is not None:
-            keys, vals, pad = torch.cat([prefix[0], k], 2), torch.cat([prefix[1], v], 2), torch.cat([prefix[2], key_pad], 1)
-        att = F.scaled_dot_product_attention(q, keys, vals, attn_mask=~pad[:, None, None, :])
+        keys, vals, kpad = (k, v, pad) if context is None else cat_kv(context, (k, v, pad))
+        allowed = ~kpad[:, None, None, :]
+        if causal and n > 1:  # one new token may attend to everything before it
+            own = torch.ones(n, n, dtype=torch.bool).tril()
+            ctx_n = keys.shape[2] - n
+            allowed = allowed & torch.cat([torch.ones(n, ctx_n, dtype=torch.bool), own], 1)
+        att = F.scaled_dot_product_attention(q, keys, vals, attn_mask=allowed)
         x = x + self.proj(att.transpose(1, 2).reshape(b, n, d))
-        return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v)
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v, pad)
 
 
 class Encoder(nn.Module):
-    """E_vlm with PI0's block-causal structure: instruction tokens (the prefix) attend among
-    themselves; state tokens attend to the prefix's cached keys/values and to each other.
+    """E_vlm: one transformer over three segments, each with its own per-layer k/v:
 
-    The prefix does not depend on the state, so it is encoded once per distinct instruction in a
-    batch (exact, and what makes CPU training cheap); `kv_cache` holds its per-layer (k, v).
+    * `prefix(tokens)`: instruction + thought-memory tokens, bidirectional (cached; it changes
+      only when the memory does);
+    * `states(state, prefix_kv)`: state tokens over prefix + states -> features, state k/v;
+    * `thoughts(tokens, context_kv)`: thought tokens, causal, over prefix + states (teacher
+      forcing in training; one token at a time with a growing cache when generating).
     """
 
-    def __init__(self, cfg: PolicyConfig, vocab_size: int, max_len: int):
+    def __init__(self, cfg: PolicyConfig, vocab_size: int, prefix_len: int):
         super().__init__()
         d, self.k = cfg.d_model, cfg.state_tokens
         self.group = math.ceil(STATE_DIM / self.k)
         self.tok = nn.Embedding(vocab_size, d, padding_idx=PAD)
         self.state_in = nn.Linear(self.group, d)
-        self.pos = nn.Parameter(torch.zeros(max_len, d))
+        self.pos = nn.Parameter(torch.zeros(prefix_len, d))
         self.state_pos = nn.Parameter(torch.zeros(self.k, d))
+        self.thought_pos = nn.Parameter(torch.zeros(cfg.thought_len + 2, d))
         self.blocks = nn.ModuleList(Block(d, cfg.n_heads, cfg.ff_mult) for _ in range(cfg.n_layers))
         self.ln = nn.LayerNorm(d)
-        nn.init.normal_(self.pos, std=0.02)
-        nn.init.normal_(self.state_pos, std=0.02)
+        for p in (self.pos, self.state_pos, self.thought_pos):
+            nn.init.normal_(p, std=0.02)
 
-    def prefix(self, instr: torch.Tensor) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor]:
-        """Per-layer (k, v) of the instruction tokens, and their padding mask."""
-        x, pad = self.tok(instr) + self.pos[: instr.shape[1]], instr == PAD
-        cache = []
+    def prefix(self, tokens: torch.Tensor) -> list[KV]:
+        x, pad = self.tok(tokens) + self.pos[: tokens.shape[1]], tokens == PAD
+        out = []
         for blk in self.blocks:
             x, kv = blk(x, pad)
-            cache.append(kv)
-        return cache, pad
+            out.append(kv)
+        return out
 
-    def forward(self, state: torch.Tensor, instr: torch.Tensor, prefix=None) -> torch.Tensor:
-        """(B, 32), (B, L) -> state-token features (B, state_tokens, d). `prefix`: a cached
-        `self.prefix(instr[:1])` when every row has the same instruction (inference)."""
+    def states(self, state: torch.Tensor, prefix: list[KV]) -> tuple[torch.Tensor, list[KV]]:
+        """(B, 32) normalised states -> features (B, state_tokens, d) and per-layer state k/v."""
         b = state.shape[0]
-        if prefix is None:
-            uniq, inverse = torch.unique(instr, dim=0, return_inverse=True)
-            cache, pad = self.prefix(uniq)
-        else:
-            (cache, pad), inverse = prefix, torch.zeros(b, dtype=torch.long)
         s = self.state_in(F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group))
         s = s + self.state_pos
-        s_pad = torch.zeros(b, self.k, dtype=torch.bool)
-        for blk, (k, v) in zip(self.blocks, cache):
-            s, _ = blk(s, s_pad, prefix=(k[inverse], v[inverse], pad[inverse]))
-        return self.ln(s)
+        pad = torch.zeros(b, self.k, dtype=torch.bool)
+        out = []
+        for blk, kv in zip(self.blocks, prefix):
+            s, own = blk(s, pad, context=kv)
+            out.append(own)
+        return self.ln(s), out
+
+    def thoughts(self, tokens: torch.Tensor, context: list[KV], start: int = 0) -> tuple[torch.Tensor, list[KV]]:
+        """Thought tokens at positions start.. -> final hidden states, and their per-layer k/v."""
+        x = self.tok(tokens) + self.thought_pos[start: start + tokens.shape[1]]
+        pad = torch.zeros(tokens.shape, dtype=torch.bool)
+        out = []
+        for blk, kv in zip(self.blocks, context):
+            x, own = blk(x, pad, context=kv, causal=True)
+            out.append(own)
+        return self.ln(x), out
+
+
+class StatusMonitor(nn.Module):
+    """E_sm: a learnable [MONITOR] query, projected by each layer's own Q matrix (`mq`), cross-
+    attends to E_vlm's keys/values of the same layer; an MLP head gives the status logits."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        d, self.n_heads = cfg.d_model, cfg.n_heads
+        self.query = nn.Parameter(torch.randn(d) * 0.02)
+        self.layers = nn.ModuleList(nn.ModuleDict({
+            "ln1": nn.LayerNorm(d), "mq": nn.Linear(d, d), "mproj": nn.Linear(d, d),
+            "ln2": nn.LayerNorm(d), "mfc1": nn.Linear(d, cfg.ff_mult * d), "mfc2": nn.Linear(cfg.ff_mult * d, d),
+        }) for _ in range(cfg.n_layers))
+        self.ln = nn.LayerNorm(d)
+        self.mhead1 = nn.Linear(d, d)
+        self.mhead2 = nn.Linear(d, N_STATUS)
+
+    def forward(self, context: list[KV]) -> torch.Tensor:
+        """Per-layer k/v of (prefix + states) -> status logits (B, 4)."""
+        b, d = context[0][0].shape[0], self.query.shape[0]
+        h = self.query.expand(b, 1, d)
+        for layer, (k, v, pad) in zip(self.layers, context):
+            q = layer["mq"](layer["ln1"](h)).view(b, 1, self.n_heads, d // self.n_heads).transpose(1, 2)
+            att = F.scaled_dot_product_attention(q, k, v, attn_mask=~pad[:, None, None, :])
+            h = h + layer["mproj"](att.transpose(1, 2).reshape(b, 1, d))
+            h = h + layer["mfc2"](F.gelu(layer["mfc1"](layer["ln2"](h))))
+        return self.mhead2(F.gelu(self.mhead1(self.ln(h[:, 0]))))
 
 
 class ResidualLinear(nn.Module):
@@ -169,12 +225,16 @@ class ActionExpert(nn.Module):
 
 
 class SentinelPolicy(nn.Module):
-    """forward(batch) -> (loss, loss_dict); sample(state, instr) -> action chunk (B, chunk, 4)."""
+    """forward(batch) -> (L_DCoT, loss_dict). The inference pieces (`encode`, `status_logits`,
+    `generate_thought`, `act_context`, `sample_actions`) are what the controller composes."""
 
     def __init__(self, cfg: PolicyConfig, tokenizer: Tokenizer):
         super().__init__()
         self.cfg, self.tokenizer = cfg, tokenizer
-        self.encoder = Encoder(cfg, len(tokenizer.vocab), tokenizer.max_len)
+        self.encoder = Encoder(cfg, len(tokenizer.vocab), tokenizer.max_len + cfg.memory_len)
+        self.monitor = StatusMonitor(cfg) if cfg.monitor == "expert" else None
+        self.lm_head = nn.Linear(cfg.d_model, len(tokenizer.vocab))
+        self.status_emb = nn.Embedding(N_STATUS, cfg.d_model)
         self.expert = ActionExpert(cfg)
         self.register_buffer("state_mean", torch.zeros(STATE_DIM))
         self.register_buffer("state_std", torch.ones(STATE_DIM))
@@ -183,65 +243,137 @@ class SentinelPolicy(nn.Module):
         self.state_mean.copy_(states.mean(0))
         self.state_std.copy_(states.std(0).clamp_min(1e-3))
 
-    def context(self, state: torch.Tensor, instr: torch.Tensor, prefix=None) -> torch.Tensor:
-        return self.encoder((state - self.state_mean) / self.state_std, instr, prefix).mean(1)
+    # -- building blocks ----------------------------------------------------------------------
+    def prefix_tokens(self, instr: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        return torch.cat([instr, memory], 1)
 
+    def encode(self, state: torch.Tensor, prefix: torch.Tensor) -> tuple[torch.Tensor, list[KV]]:
+        """States (B, 32) with prefix tokens (B, P) -> state features and per-layer k/v of
+        (prefix + states). Each distinct prefix row is encoded once."""
+        uniq, inverse = torch.unique(prefix, dim=0, return_inverse=True)
+        return self.encode_with(state, self.encoder.prefix(uniq), inverse)
+
+    def encode_with(self, state: torch.Tensor, prefix_kv: list[KV], inverse: torch.Tensor):
+        pre = [take_kv(kv, inverse) for kv in prefix_kv]
+        feats, own = self.encoder.states((state - self.state_mean) / self.state_std, pre)
+        return feats, [cat_kv(p, o) for p, o in zip(pre, own)]
+
+    def status_logits(self, context: list[KV]) -> torch.Tensor:
+        """S_t logits (B, 4): from E_sm, or (w/o SM) from the encoder's first thought token."""
+        if self.monitor is not None:
+            return self.monitor(context)
+        start = torch.full((context[0][0].shape[0], 1), THINK, dtype=torch.long)
+        h, _ = self.encoder.thoughts(start, context)
+        return self.lm_head(h[:, 0])[:, STATUS_TOKEN0:STATUS_TOKEN0 + N_STATUS]
+
+    def act_context(self, feats: torch.Tensor, status: torch.Tensor) -> torch.Tensor:
+        return feats.mean(1) + self.status_emb(status)
+
+    def sample_actions(self, ctx: torch.Tensor, generator: torch.Generator | None = None,
+                       temperature: float = 1.0) -> torch.Tensor:
+        x = temperature * torch.randn((ctx.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
+        return self.expert.integrate(ctx, x, self.cfg.flow_steps).clamp(-1.0, 1.0)
+
+    def thought_start(self, status: torch.Tensor) -> torch.Tensor:
+        """First input tokens of a thought: the status token (after <think> in token mode)."""
+        tok = (STATUS_TOKEN0 + status)[:, None]
+        if self.monitor is None:
+            tok = torch.cat([torch.full_like(tok, THINK), tok], 1)
+        return tok
+
+    @torch.inference_mode()
+    def generate_thought(self, context: list[KV], status: torch.Tensor) -> list[list[int]]:
+        """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>."""
+        tokens = self.thought_start(status)
+        h, own = self.encoder.thoughts(tokens, context)
+        cache = [cat_kv(c, o) for c, o in zip(context, own)]
+        pos, b = tokens.shape[1], tokens.shape[0]
+        out: list[list[int]] = [[] for _ in range(b)]
+        done = torch.zeros(b, dtype=torch.bool)
+        for _ in range(self.cfg.thought_len):
+            nxt = self.lm_head(h[:, -1]).argmax(-1)
+            done |= nxt == EOS
+            for i in (~done).nonzero().flatten().tolist():
+                out[i].append(int(nxt[i]))
+            if bool(done.all()) or pos >= self.cfg.thought_len + 1:
+                break
+            h, own = self.encoder.thoughts(nxt[:, None], cache, start=pos)
+            cache = [cat_kv(c, o) for c, o in zip(cache, own)]
+            pos += 1
+        return out
+
+    # -- training -------------------------------------------------------------------------------
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """batch: state (B,32), instr (B,L), actions (B,chunk,4), action_mask (B,chunk) in {0,1}."""
-        actions, mask = batch["actions"], batch["action_mask"]
-        ctx = self.context(batch["state"], batch["instr"])
+        """batch: state (B,32), instr (B,L), mem_in / mem_out (B,Lm) memory tokens before / after
+        the step's thought, status (B,), thought (B,Lt) thought ids ending in <eos> (all <pad>: none),
+        supervised (B,) 1 where status/thought are labels (EC-Gen) and 0 where they are the
+        policy's own (SECL rollouts), actions (B,chunk,4), action_mask (B,chunk)."""
+        state, instr, status = batch["state"], batch["instr"], batch["status"]
+        feats, context = self.encode(state, self.prefix_tokens(instr, batch["mem_in"]))
+        sup = batch["supervised"] > 0
+        metrics: dict[str, float] = {}
+        aux = torch.zeros(())
+        if sup.any():
+            l_mon, l_th = self._reason_losses(context, status, batch["thought"], sup)
+            aux = l_mon + l_th
+            metrics |= {"monitor_loss": float(l_mon.detach()), "thought_loss": float(l_th.detach())}
+        changed = (batch["mem_out"] != batch["mem_in"]).any(1)
+        if changed.any():
+            idx = changed.nonzero().flatten()
+            f2, _ = self.encode(state[idx], self.prefix_tokens(instr[idx], batch["mem_out"][idx]))
+            feats = feats.index_copy(0, idx, f2)
+        l_flow = self._flow_loss(self.act_context(feats, status), batch["actions"], batch["action_mask"])
+        loss = l_flow + self.cfg.reason_weight * aux
+        return loss, metrics | {"flow_loss": float(l_flow.detach())}
+
+    def _flow_loss(self, ctx, actions, mask) -> torch.Tensor:
         noise = torch.randn_like(actions)
         t = torch.rand(actions.shape[0])
         x_t = (1 - t)[:, None, None] * noise + t[:, None, None] * actions
         err = (self.expert(ctx, x_t, t) - (actions - noise)).pow(2).mean(-1)
-        loss = (err * mask).sum() / mask.sum().clamp_min(1.0)
-        return loss, {"flow_loss": float(loss.detach())}
+        return (err * mask).sum() / mask.sum().clamp_min(1.0)
 
+    def _reason_losses(self, context, status, thought, sup) -> tuple[torch.Tensor, torch.Tensor]:
+        """L_monitor (CE over the 4 statuses) and L_thought (CE over thought tokens), teacher-forced."""
+        rows = sup.nonzero().flatten()
+        ctx = [take_kv(kv, rows) for kv in context]
+        st, th = status[rows], thought[rows]
+        if self.monitor is not None:
+            l_mon = F.cross_entropy(self.monitor(ctx), st)
+            think = (st != NORMAL).nonzero().flatten()  # Normal: no thought
+            ctx, st, th = [take_kv(kv, think) for kv in ctx], st[think], th[think]
+            if not len(think):
+                return l_mon, torch.zeros(())
+        start = self.thought_start(st)
+        inp = torch.cat([start, th[:, :-1]], 1)
+        h, _ = self.encoder.thoughts(inp, ctx)
+        logits = self.lm_head(h)
+        # targets: the status token (token mode only), then the thought and its <eos>
+        target = torch.cat([start[:, 1:], th], 1)[:, : logits.shape[1]]
+        if self.monitor is None:
+            l_mon = F.cross_entropy(logits[:, 0], target[:, 0])
+            normal = st == NORMAL  # Normal: the status token is the whole thought
+            tok_logits, tok_target = logits[~normal, 1:], target[~normal, 1:]
+            if not bool((~normal).any()):
+                return l_mon, torch.zeros(())
+            return l_mon, F.cross_entropy(tok_logits.flatten(0, 1), tok_target.flatten(), ignore_index=PAD)
+        return l_mon, F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=PAD)
+
+    # -- stateless sampling (no reasoning; pyfunc and tests) -----------------------------------
     @torch.inference_mode()
-    def sample(
-        self,
-        state: torch.Tensor,
-        instr: torch.Tensor,
-        generator: torch.Generator | None = None,
-        temperature: float = 1.0,
-        prefix=None,
-    ) -> torch.Tensor:
-        """Euler integration of the velocity field from scaled noise; returns (B, chunk, 4) in [-1, 1].
-        `prefix`: the instruction's cached keys/values (`encoder.prefix`), reused across calls."""
-        ctx = self.context(state, instr, prefix)
-        x = temperature * torch.randn((state.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
-        return self.expert.integrate(ctx, x, self.cfg.flow_steps).clamp(-1.0, 1.0)
+    def sample(self, state: torch.Tensor, instr: torch.Tensor, generator: torch.Generator | None = None,
+               temperature: float = 1.0, memory: torch.Tensor | None = None,
+               status: torch.Tensor | None = None) -> torch.Tensor:
+        """Action chunk (B, chunk, 4) in [-1, 1] for a given memory (default empty) and status
+        (default Normal), without monitoring or thinking."""
+        b = state.shape[0]
+        memory = memory if memory is not None else torch.full((b, self.cfg.memory_len), PAD, dtype=torch.long)
+        status = status if status is not None else torch.full((b,), NORMAL, dtype=torch.long)
+        feats, _ = self.encode(state, self.prefix_tokens(instr, memory))
+        return self.sample_actions(self.act_context(feats, status), generator, temperature)
 
 
-class ChunkedController:
-    """Steps a policy in an environment: samples a chunk, executes `execute` actions, re-plans.
-
-    Seeded per episode (`reset(seed)`), so an evaluation is reproducible: same model, same env
-    seed, same sampler seed -> same actions.
-    """
-
-    def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0):
-        self.policy, self.cfg, self.temperature = _core(policy), cfg, temperature
-        self.instr = self.policy.tokenizer.batch([instruction])
-        with torch.inference_mode():
-            self.prefix = self.policy.encoder.prefix(self.instr)  # the instruction never changes
-        self.queue: list[torch.Tensor] = []
-        self.generator = torch.Generator()
-
-    def reset(self, seed: int) -> None:
-        self.queue.clear()
-        self.generator.manual_seed(seed)
-
-    def act(self, state: torch.Tensor) -> torch.Tensor:
-        """state (N, 32) -> action (N, 4)."""
-        if not self.queue:
-            instr = self.instr.expand(state.shape[0], -1)
-            chunk = self.policy.sample(state.float(), instr, self.generator, self.temperature, self.prefix)
-            self.queue = list(chunk[:, : self.cfg.execute].unbind(1))
-        return self.queue.pop(0)
-
-
-def _core(policy: nn.Module) -> SentinelPolicy:
+def core_policy(policy: nn.Module) -> SentinelPolicy:
     """The SentinelPolicy inside a PEFT wrapper (or the policy itself)."""
     core = policy
     while not isinstance(core, SentinelPolicy):
@@ -250,10 +382,21 @@ def _core(policy: nn.Module) -> SentinelPolicy:
 
 
 def fake_batch(cfg: PolicyConfig, tokenizer: Tokenizer, b: int = 4) -> dict[str, torch.Tensor]:
-    """Random inputs of the right shapes, for model tests that need no simulator."""
+    """Random inputs of the right shapes (statuses cycle through all four), for model tests
+    that need no simulator."""
+    status = torch.arange(b) % N_STATUS
+    thought = torch.full((b, cfg.thought_len), PAD, dtype=torch.long)
+    mem_in = tokenizer.fixed("now : grasp", cfg.memory_len).expand(b, -1).clone()
+    mem_out = mem_in.clone()
+    for i in range(b):
+        if int(status[i]) != NORMAL:
+            thought[i] = tokenizer.fixed("now : carry cube", cfg.thought_len, eos=True)
+            mem_out[i] = tokenizer.fixed("now : carry cube", cfg.memory_len)
     return {
         "state": torch.randn(b, STATE_DIM),
         "instr": tokenizer.batch(["pick up the cube"] * b),
+        "mem_in": mem_in, "mem_out": mem_out, "status": status, "thought": thought,
+        "supervised": torch.ones(b),
         "actions": torch.rand(b, cfg.chunk, ACTION_DIM) * 2 - 1,
         "action_mask": torch.ones(b, cfg.chunk),
     }

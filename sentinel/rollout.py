@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from sentinel.boundary import SettingResult
-from sentinel.policy import ChunkedController
+from sentinel.controller import SentinelController
 
 
 @dataclass
@@ -27,6 +27,10 @@ class Rollout:
     steps: int
     obs: np.ndarray = field(repr=False)      # (steps + 1, 32)
     actions: np.ndarray = field(repr=False)  # (steps, 4)
+    status: np.ndarray = field(default=None, repr=False)  # (steps,) int8: status the action was conditioned on
+    step_memory: tuple[str, ...] = field(default=(), repr=False)  # thought memory in effect per step
+    thoughts: tuple[str, ...] = field(default=(), repr=False)  # readable thought log ("step k [status] text")
+    self_labelled = True  # statuses and memories are the policy's own, not labels
 
 
 def sampler_seed(env_seed: int, attempt: int = 0) -> int:
@@ -35,7 +39,7 @@ def sampler_seed(env_seed: int, attempt: int = 0) -> int:
 
 def run_episodes(
     env,
-    controller: ChunkedController,
+    controller: SentinelController,
     setting,
     env_seeds: list[int],
     attempts: list[int] | None = None,
@@ -59,9 +63,11 @@ def _run_batch(env, controller, setting, seeds, attempts, record) -> list[Rollou
     done = torch.zeros(n, dtype=torch.bool)
     success = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n, dtype=torch.long)
-    obs_hist, act_hist = [obs.cpu().numpy()], []
+    obs_hist, act_hist, status_hist, mem_hist = [obs.cpu().numpy()], [], [], []
     for _ in range(setting.max_episode_steps):
         action = controller.act(obs.cpu())
+        status_hist.append(controller.step_status)
+        mem_hist.append(controller.step_memory)
         obs, _, terminated, truncated, info = env.step(action)
         obs = torch.as_tensor(obs)[:n]
         s = torch.as_tensor(info["success"]).reshape(-1)[:n].cpu()
@@ -78,8 +84,11 @@ def _run_batch(env, controller, setting, seeds, attempts, record) -> list[Rollou
         T = int(steps[i])
         o = np.stack([h[i] for h in obs_hist[: T + 1]]) if record else np.zeros((0, 32), np.float32)
         a = np.stack([h[i] for h in act_hist[:T]]) if record and T else np.zeros((0, 4), np.float32)
+        log = tuple(r.line() for r in controller.log if r.env == i and r.step < T)
         res.append(Rollout(setting.name, setting.instruction, seeds[i], sampler_seed(seeds[i], attempts[i]),
-                           bool(success[i]), T, o.astype(np.float32), a.astype(np.float32)))
+                           bool(success[i]), T, o.astype(np.float32), a.astype(np.float32),
+                           np.array([h[i] for h in status_hist[:T]], np.int8),
+                           tuple(h[i] for h in mem_hist[:T]), log))
     return res
 
 
@@ -87,11 +96,18 @@ def evaluate(env, controller, setting, episodes: int, seed_offset: int = 0) -> S
     """Success rate of the controller's policy over `episodes` seeded episodes."""
     t0 = time.perf_counter()
     seeds = [setting.seed + seed_offset + i for i in range(episodes)]
-    rolls = run_episodes(env, controller, setting, seeds)
+    calls = reasoning = 0
+    rolls: list[Rollout] = []
+    n_env = getattr(env.unwrapped, "num_envs", 1)
+    for start in range(0, len(seeds), n_env):  # one batch at a time, to count its policy calls
+        rolls += run_episodes(env, controller, setting, seeds[start:start + n_env])
+        calls, reasoning = calls + controller.calls, reasoning + controller.reasoning_calls
     return SettingResult(
         setting=setting.name,
         successes=sum(r.success for r in rolls),
         episodes=len(rolls),
         mean_steps=float(np.mean([r.steps for r in rolls])),
         seconds=time.perf_counter() - t0,
+        reasoning_fraction=reasoning / max(calls, 1),
+        thoughts=list(rolls[0].thoughts) if rolls else [],
     )

@@ -6,6 +6,7 @@ the deployed policy it loaded, keyed by checkpoint directory, across tasks.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,8 @@ from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.checkpoint import load_deployed
 from sentinel.config import CollectConfig
-from sentinel.policy import ChunkedController, SentinelPolicy
+from sentinel.controller import SentinelController
+from sentinel.policy import SentinelPolicy
 from sentinel.rollout import Rollout, evaluate, run_episodes
 
 _POLICIES: dict[str, SentinelPolicy] = {}
@@ -49,7 +51,7 @@ def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | No
     policy = deployed_policy(checkpoint)
     env = make_env(setting)
     try:
-        ctl = ChunkedController(policy, policy.cfg, setting.instruction)
+        ctl = SentinelController(policy, policy.cfg, setting.instruction)
         return evaluate(env, ctl, setting, episodes or setting.episodes, seed_offset)
     finally:
         env.close()
@@ -77,7 +79,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     policy = deployed_policy(checkpoint)
     env = make_env(setting)
     try:
-        ctl = ChunkedController(policy, policy.cfg, setting.instruction, temperature=cfg.temperature)
+        ctl = SentinelController(policy, policy.cfg, setting.instruction, temperature=cfg.temperature)
         base = setting.seed + cfg.seed_offset
         if cfg.strategy == "successes":
             seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
@@ -117,6 +119,9 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         env_seed=np.array([r.env_seed for r in rolls], np.int64),
         sampler_seed=np.array([r.sampler_seed for r in rolls], np.int64),
         setting=np.array([r.setting for r in rolls]), instruction=np.array([r.instruction for r in rolls]),
+        status=np.concatenate([r.status for r in rolls]) if rolls else np.zeros(0, np.int8),
+        step_memory=np.array([json.dumps(r.step_memory) for r in rolls]),
+        thoughts=np.array([json.dumps(r.thoughts) for r in rolls]),
     )
     return path
 
@@ -127,7 +132,9 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
     for i, T in enumerate(z["steps"]):
         T = int(T)
         out.append(Rollout(str(z["setting"][i]), str(z["instruction"][i]), int(z["env_seed"][i]),
-                           int(z["sampler_seed"][i]), True, T, z["obs"][o:o + T + 1], z["actions"][a:a + T]))
+                           int(z["sampler_seed"][i]), True, T, z["obs"][o:o + T + 1], z["actions"][a:a + T],
+                           z["status"][a:a + T], tuple(json.loads(str(z["step_memory"][i]))),
+                           tuple(json.loads(str(z["thoughts"][i])))))
         o, a = o + T + 1, a + T
     return out
 

@@ -2,20 +2,24 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
+from envs.thoughts import ERROR, INITIAL, NEW_SUBTASK, NORMAL, Memory, plan_thought, subtask_thought
 from sentinel import adapters
 from sentinel.checkpoint import load_base, load_deployed, save_base
 from sentinel.config import LoraConfig, PolicyConfig, TrainConfig
-from sentinel.data import build_dataset
+from sentinel.controller import SentinelController
+from sentinel.data import build_dataset, vocabulary_texts
 from sentinel.learn import lora_spec
-from sentinel.policy import ACTION_DIM, STATE_DIM, ChunkedController, SentinelPolicy, fake_batch
-from sentinel.tokenizer import Tokenizer
+from sentinel.policy import ACTION_DIM, STATE_DIM, SentinelPolicy, fake_batch
+from sentinel.tokenizer import EOS, PAD, Tokenizer
 from sentinel.train import train
 
 CFG = PolicyConfig(d_model=32, n_layers=1, n_heads=2, expert_hidden=64, expert_layers=1, chunk=4, execute=2,
-                   flow_steps=3)
-TOK = Tokenizer.from_texts(["pick up the cube", "push the cube"])
+                   flow_steps=3, memory_len=24, thought_len=16)
+PLAN = ["reach", "grasp cube", "carry cube"]
+TOK = Tokenizer.from_texts(["pick up the cube", "push the cube", plan_thought(PLAN)])
 
 
 class Ep:
@@ -26,25 +30,82 @@ class Ep:
         self.instruction = instruction
 
 
-def test_forward_and_sample_shapes():
+class LabelledEp(Ep):
+    """An EC-Gen-like episode: Initial, Normal, New-subtask, Normal."""
+
+    def __init__(self, seed: int = 0):
+        super().__init__(6, "pick up the cube", seed)
+        self.status = np.array([INITIAL, NORMAL, NEW_SUBTASK, NORMAL, ERROR, NORMAL], np.int8)
+        self.thoughts = (plan_thought(PLAN), None, subtask_thought("grasp cube"), None,
+                         "plan : reach ; carry cube now : reach reflect : missed the cube", None)
+        self.action_mask = np.array([1, 1, 1, 1, 0, 1], np.float32)
+
+
+@pytest.mark.parametrize("monitor", ["expert", "token"])
+def test_forward_and_sample_shapes(monitor):
+    torch.manual_seed(0)
+    cfg = CFG.model_copy(update={"monitor": monitor})
+    policy = SentinelPolicy(cfg, TOK)
+    loss, info = policy(fake_batch(cfg, TOK, b=5))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert {"flow_loss", "monitor_loss", "thought_loss"} <= set(info)
+    loss.backward()
+    assert all(p.grad is not None for n, p in policy.named_parameters() if n.startswith("monitor."))
+    chunk = policy.sample(torch.randn(3, STATE_DIM), TOK.batch(["push the cube"] * 3))
+    assert chunk.shape == (3, cfg.chunk, ACTION_DIM) and chunk.abs().max() <= 1.0
+    _, context = policy.encode(torch.randn(3, STATE_DIM), policy.prefix_tokens(
+        TOK.batch(["push the cube"] * 3), torch.full((3, cfg.memory_len), PAD)))
+    assert policy.status_logits(context).shape == (3, 4)
+
+
+def test_loss_is_l_dcot_with_lambda():
     torch.manual_seed(0)
     policy = SentinelPolicy(CFG, TOK)
-    loss, info = policy(fake_batch(CFG, TOK, b=5))
-    assert loss.ndim == 0 and torch.isfinite(loss) and "flow_loss" in info
-    chunk = policy.sample(torch.randn(3, STATE_DIM), TOK.batch(["push the cube"] * 3))
-    assert chunk.shape == (3, CFG.chunk, ACTION_DIM)
-    assert chunk.abs().max() <= 1.0
+    b = fake_batch(CFG, TOK, b=8)
+    torch.manual_seed(1)
+    loss, info = policy(b)
+    expected = info["flow_loss"] + CFG.reason_weight * (info["monitor_loss"] + info["thought_loss"])
+    assert np.isclose(float(loss.detach()), expected, rtol=1e-5)
+
+
+def test_unsupervised_rows_train_only_the_action_loss():
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK)
+    b = fake_batch(CFG, TOK, b=4)
+    b["supervised"] = torch.zeros(4)
+    loss, info = policy(b)
+    assert "monitor_loss" not in info and np.isclose(float(loss.detach()), info["flow_loss"])
+
+
+def test_dataset_labels_memories_and_erroneous_action_mask():
+    ep = LabelledEp()
+    tok = Tokenizer.from_texts(["pick up the cube"] + vocabulary_texts([ep]))
+    ds = build_dataset([ep], tok, CFG)
+    assert ds.status.tolist() == ep.status.tolist()
+    assert ds.supervised.tolist() == [1.0] * 6
+    plan_mem = tok.fixed(Memory(tuple(PLAN), PLAN[0]).render(), CFG.memory_len)
+    assert torch.equal(ds.memories[ds.mem_in[0]], torch.full((CFG.memory_len,), PAD))  # M_{-1} is empty
+    assert torch.equal(ds.memories[ds.mem_out[0]], plan_mem)
+    assert ds.mem_in[1] == ds.mem_out[0] == ds.mem_out[1]  # Normal: memory unchanged
+    after_update = tok.decode(ds.memories[ds.mem_out[2]])
+    assert after_update.endswith("now : grasp cube") and after_update.startswith("plan : reach ;")
+    assert "reflect : missed the cube" in tok.decode(ds.memories[ds.mem_out[4]])
+    assert ds.thought[1] == 0 and ds.thought[3] == 0  # no thought on Normal
+    th = ds.thoughts[ds.thought[2]]
+    assert th[(th != PAD).sum() - 1] == EOS
+    # the erroneous action at step 4 is masked wherever it appears in a chunk
+    assert ds.action_mask[4, 0] == 0 and ds.action_mask[3, 1] == 0 and ds.action_mask[2, 2] == 0
 
 
 def test_padding_in_the_chunk_is_masked_out():
-    ds = build_dataset([Ep(3)], TOK, chunk=4)
+    ds = build_dataset([Ep(3)], TOK, CFG.model_copy(update={"chunk": 4}))
     assert len(ds) == 3
-    # step 2 has one real action left, then three padded ones
     assert ds.action_mask[2].tolist() == [1.0, 0.0, 0.0, 0.0]
     assert torch.equal(ds.actions[0, :3], torch.from_numpy(Ep(3).actions))
+    assert ds.supervised.tolist() == [0.0] * 3  # a plain demo has no status labels
 
 
-def test_loss_averages_only_unmasked_steps():
+def test_flow_loss_averages_only_unmasked_steps():
     torch.manual_seed(0)
     policy = SentinelPolicy(CFG, TOK)
     b = fake_batch(CFG, TOK, b=4)
@@ -52,17 +113,62 @@ def test_loss_averages_only_unmasked_steps():
     def loss_with(mask_row: list[float]) -> float:
         b["action_mask"] = torch.tensor(mask_row).expand(4, -1).clone()
         torch.manual_seed(1)  # same noise and flow times for every call
-        return float(policy(b)[0].detach())
+        return policy(b)[1]["flow_loss"]
 
     per_step = [loss_with([float(i == j) for j in range(CFG.chunk)]) for i in range(CFG.chunk)]
     assert np.isclose(loss_with([1, 1, 0, 0]), np.mean(per_step[:2]), rtol=1e-5)
     assert np.isclose(loss_with([1, 1, 1, 1]), np.mean(per_step), rtol=1e-5)
 
 
+def _force_status(policy: SentinelPolicy, status: int) -> None:
+    with torch.no_grad():
+        policy.monitor.mhead2.weight.zero_()
+        policy.monitor.mhead2.bias.fill_(-10.0)
+        policy.monitor.mhead2.bias[status] = 10.0
+
+
+def test_normal_steps_leave_memory_untouched_and_generate_no_tokens():
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, NORMAL)
+    ctl = SentinelController(policy, CFG, "push the cube")
+    ctl.reset(0)
+    ctl.memories = [Memory(("a", "b"), "a")]
+    for _ in range(6):
+        ctl.act(torch.randn(1, STATE_DIM))
+    assert ctl.calls == 3 and ctl.reasoning_calls == 0 and ctl.thought_tokens == 0 and ctl.log == []
+    assert ctl.memories == [Memory(("a", "b"), "a")] and ctl.step_status == [NORMAL]
+
+
+def test_a_non_normal_status_thinks_and_updates_memory():
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, ERROR)
+    ctl = SentinelController(policy, CFG, "push the cube")
+    ctl.reset(0)
+    ctl.act(torch.randn(1, STATE_DIM))
+    assert ctl.reasoning_calls == 1 and ctl.thought_tokens > 0 and ctl.log[0].status == "error"
+    never = SentinelController(policy, CFG, "push the cube", reasoning="never")
+    never.reset(0)
+    never.act(torch.randn(1, STATE_DIM))
+    assert never.thought_tokens == 0 and never.step_status == [NORMAL]
+
+
+def test_always_mode_thinks_at_every_step():
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, NORMAL)
+    ctl = SentinelController(policy, CFG, "push the cube", reasoning="always")
+    ctl.reset(0)
+    for _ in range(5):
+        ctl.act(torch.randn(1, STATE_DIM))
+    assert ctl.calls == 5 and ctl.reasoning_calls == 5 and ctl.memories == [Memory()]
+
+
 def test_controller_is_reproducible_per_seed():
     torch.manual_seed(0)
     policy = SentinelPolicy(CFG, TOK).eval()
-    ctl = ChunkedController(policy, CFG, "push the cube")
+    ctl = SentinelController(policy, CFG, "push the cube")
     s = torch.randn(1, STATE_DIM)
     ctl.reset(7)
     a = [ctl.act(s) for _ in range(4)]
@@ -76,8 +182,10 @@ def test_controller_is_reproducible_per_seed():
 
 def test_train_two_steps_then_resume_to_four(tmp_path):
     torch.manual_seed(0)
-    data = build_dataset([Ep(20, seed=i) for i in range(3)], TOK, CFG.chunk)
-    policy = SentinelPolicy(CFG, TOK)
+    eps = [LabelledEp(seed=i) for i in range(3)]
+    tok = Tokenizer.from_texts(["pick up the cube"] + vocabulary_texts(eps))
+    data = build_dataset(eps, tok, CFG)
+    policy = SentinelPolicy(CFG, tok)
     ck = tmp_path / "train.pt"
     logged: list[int] = []
     train(policy, data, TrainConfig(steps=2, batch_size=8, log_every=1), ckpt_path=ck,
@@ -95,14 +203,16 @@ def test_lora_targets_match_the_policy_and_start_at_zero(tmp_path):
     policy = SentinelPolicy(CFG, TOK).eval()
     save_base(policy, tmp_path / "ck")
     b = fake_batch(CFG, TOK)
-    ctx0 = policy.context(b["state"], b["instr"])
+    prefix = policy.prefix_tokens(b["instr"], b["mem_in"])
+    feats0, _ = policy.encode(b["state"], prefix)
     peft_model = adapters.attach(load_base(tmp_path / "ck"), lora_spec(LoraConfig(r=4)))
     adapted = {n.split("base_model.model.", 1)[1].split(".lora_A")[0]
                for n, _ in peft_model.named_parameters() if "lora_A" in n}
-    linear_names = {n for n, m in policy.named_modules() if isinstance(m, torch.nn.Linear)}
+    linear_names = {n for n, m in policy.named_modules()
+                    if isinstance(m, torch.nn.Linear) and n.split(".")[0] in ("encoder", "expert")}
     assert adapted == linear_names  # every linear layer of encoder and action expert is adapted
     core = peft_model.get_base_model()
-    assert torch.allclose(core.context(b["state"], b["instr"]), ctx0, atol=0, rtol=0)
+    assert torch.equal(core.encode(b["state"], prefix)[0], feats0)
 
 
 def test_deployed_checkpoint_round_trip(tmp_path):
@@ -119,5 +229,5 @@ def test_deployed_checkpoint_round_trip(tmp_path):
 def test_per_step_action_mask_of_an_episode_is_kept():
     ep = Ep(4)
     ep.action_mask = np.array([1, 0, 1, 1], np.float32)  # e.g. an injected erroneous action at step 1
-    ds = build_dataset([ep], TOK, chunk=2)
+    ds = build_dataset([ep], TOK, CFG.model_copy(update={"chunk": 2}))
     assert ds.action_mask.tolist() == [[1, 0], [0, 1], [1, 1], [1, 0]]
