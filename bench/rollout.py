@@ -24,7 +24,7 @@ from envs.factory import make_env
 from envs.settings import load_grid
 from sentinel.checkpoint import load_deployed
 from sentinel.config import SMOKE_CHECKPOINT
-from sentinel.policy import ChunkedController
+from sentinel.controller import SentinelController
 
 
 def fixed_length_steps_per_s(setting, act, episodes: int, record: list | None = None) -> float:
@@ -74,7 +74,7 @@ class RandomActor:
 
 class PolicyActor:
     def __init__(self, policy, setting):
-        self.ctl = ChunkedController(policy, policy.cfg, setting.instruction)
+        self.ctl = SentinelController(policy, policy.cfg, setting.instruction)
 
     def reset(self, seed: int) -> None:
         self.ctl.reset(seed)

@@ -1,59 +1,79 @@
-"""Flow `pretrain` (deployment `pretrain/offline`): expert demos -> W_base -> round 0 -> registry.
+"""Flow `pretrain` (deployment `pretrain/offline`): EC-Gen data -> W_base -> round 0 -> registry.
 
-    record_demos (fan-out) -> train_base -> measure (fan-out, round 0 of the matrix) -> register
+    ecgen_shard (fan-out) -> train_base (L_DCoT) -> measure (fan-out, round 0 of the matrix) -> register
 
 The registered version gets round 0 and the alias the loop deploys. If the alias already
-names a version, the flow does nothing unless `force=True`.
+names a version, the flow does nothing unless `force=True`. EC-Gen shards already on disk
+(same setting, config and size) are reused, so a crashed run resumes its data generation.
 """
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 from typing import Literal
 
 from prefect import flow
 
+from envs.ecgen import check_spec
 from envs.settings import Setting, load_grid
+from envs.thoughts import STATUSES
 from flows import stages
 from flows.runner import dask_address, task_runner
-from flows.tasks import record_demos
+from flows.tasks import ecgen_shard
 from reports import forgetting
 from sentinel import learn, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import PretrainConfig, pretrain_profile
 
 
-def demo_settings(cfg: PretrainConfig, settings: list[Setting]) -> list[Setting]:
-    if not cfg.demo_settings:
-        return settings
-    by_name = {s.name: s for s in settings}
-    unknown = [n for n in cfg.demo_settings if n not in by_name]
+def data_settings(cfg: PretrainConfig) -> list[Setting]:
+    grid = load_grid(cfg.data_grid)
+    by_name = {s.name: s for s in grid.settings}
+    unknown = [n for n in cfg.data_settings if n not in by_name]
     if unknown:
-        raise ValueError(f"demo_settings: {unknown} not in grid '{cfg.grid}' (known: {sorted(by_name)})")
-    return [by_name[n] for n in cfg.demo_settings]
+        raise ValueError(f"data_settings: {unknown} not in grid '{cfg.data_grid}' (known: {sorted(by_name)})")
+    return [by_name[n] for n in cfg.data_settings] if cfg.data_settings else list(grid.settings)
 
 
-def collect_demos(client, run_id: str, cfg: PretrainConfig, sources: list[Setting], root: Path):
-    """Expert demos per source setting (fan-out), stored in ManiSkill's format and logged."""
+def generate_data(client, run_id: str, cfg: PretrainConfig, sources: list[Setting], root: Path):
+    """EC-Gen shards (fan-out; finished shards on disk are reused), loaded and logged to MLflow."""
+    from envs.ecgen_data import completed_shard, load_ecgen, shard_paths, shard_plan, summary
+
+    out = root / "ecgen"
+    plan = shard_plan(sources, cfg.episodes_per_setting, cfg.ecgen)
+    todo = [(s, k, n) for s, k, n in plan if completed_shard(out, s, k, n, cfg.ecgen) is None]
+    print(f"ec-gen: {len(plan)} shards of {cfg.ecgen.episodes_per_shard} attempts, {len(plan) - len(todo)} already "
+          f"on disk, {len(todo)} to generate")
+    futures = [(s, k, ecgen_shard.submit(s, k, n, cfg.ecgen)) for s, k, n in todo]
+    for i, (s, k, f) in enumerate(futures, 1):
+        files = f.result()
+        paths = shard_paths(out, s, k)
+        paths["h5"].parent.mkdir(parents=True, exist_ok=True)
+        for kind in ("h5", "json", "done"):  # the done marker last: a shard is complete only with it
+            paths[kind].write_bytes(files[kind])
+        print(f"ec-gen: shard {i}/{len(futures)} done ({s.name} #{k})")
+    stats = [completed_shard(out, s, k, n, cfg.ecgen) for s, k, n in plan]
+    print(summary(stats))
+    episodes = load_ecgen(out)
+    if not episodes:
+        raise RuntimeError(f"ec-gen: no successful episode in {len(plan)} shards; nothing to train on")
+    counts = Counter(int(x) for ep in episodes for x in ep.status)
+    total = sum(counts.values())
+    kinds = Counter((ep.error or {}).get("type", "clean") for ep in episodes)
+    roundlog.log_step_metrics(client, run_id, {
+        "ecgen.episodes": len(episodes), "ecgen.transitions": total,
+        "ecgen.attempts": sum(st.attempts for st in stats), "ecgen.failed": sum(st.failed for st in stats),
+        **{f"ecgen.status_fraction.{STATUSES[k]}": v / total for k, v in counts.items()},
+        **{f"ecgen.episodes.{k}": v for k, v in kinds.items()}}, 0)
+    client.log_artifacts(run_id, str(out), "ecgen")
     import numpy as np
 
-    from envs.demos import load_demos
-
-    futures = [record_demos.submit(s, cfg.demos_per_setting, cfg.demo_seed) for s in sources]
-    episodes = []
-    for s, f in zip(sources, futures):
-        out = root / "demos" / s.name
-        out.mkdir(parents=True, exist_ok=True)
-        payload = f.result()
-        (out / "trajectory.h5").write_bytes(payload["h5"])
-        (out / "trajectory.json").write_bytes(payload["json"])
-        eps = load_demos(out / "trajectory.h5")
-        print(f"demos {s.name}: {len(eps)} successful expert trajectories")
-        episodes += eps
-        client.log_artifacts(run_id, str(out), f"demos/{s.name}")
     digest = tracking.log_dataset(
         client, run_id, {"obs": np.concatenate([e.obs for e in episodes]),
-                         "actions": np.concatenate([e.actions for e in episodes])},
-        name="expert-demos", source=str((root / "demos").resolve()))
+                         "actions": np.concatenate([e.actions for e in episodes]),
+                         "status": np.concatenate([e.status for e in episodes]).astype(np.int64),
+                         "action_mask": np.concatenate([e.action_mask for e in episodes])},
+        name="ec-gen", source=str(out.resolve()))
     return episodes, digest
 
 
@@ -64,9 +84,9 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -
     if cfg.checkpoint:
         ckpt, digest = Path(cfg.checkpoint).resolve(), "given-checkpoint"
         client.set_tag(run_id, "secl.checkpoint_source", cfg.checkpoint)
-        print(f"using the given checkpoint {ckpt} as W_base (no demos, no training)")
+        print(f"using the given checkpoint {ckpt} as W_base (no data generation, no training)")
     else:
-        episodes, digest = collect_demos(client, run_id, cfg, demo_settings(cfg, settings), root)
+        episodes, digest = generate_data(client, run_id, cfg, data_settings(cfg), root)
         instructions = sorted({s.instruction for s in settings})
         ckpt, _ = learn.pretrain_base(episodes, instructions, cfg.policy, cfg.train, root / "checkpoint",
                                       log_fn=roundlog.train_logger(client, run_id, "pretrain"))
@@ -75,6 +95,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -
 
     results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri)
     roundlog.log_results(client, [run_id], results, step=0)
+    roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})
     roundlog.log_round_metrics(client, [run_id], matrix, 0)
     tracking.log_matrix(client, run_id, matrix, {})
@@ -89,10 +110,11 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -
 @flow(name="pretrain", log_prints=True)
 def pretrain(profile: Literal["smoke", "default"] = "default", config: PretrainConfig | None = None,
              force: bool = False) -> dict:
-    """Train W_base from expert demos and register it (round 0) unless a deployed version exists."""
+    """Train W_base from EC-Gen data and register it (round 0) unless a deployed version exists."""
     cfg = config or pretrain_profile(profile)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
-    demo_settings(cfg, settings)
+    if not cfg.checkpoint:
+        check_spec(cfg.ecgen, data_settings(cfg))  # bad data settings fail here, before any compute
     if cfg.checkpoint and not (Path(cfg.checkpoint) / "policy.json").exists():
         raise ValueError(f"checkpoint: no policy checkpoint (policy.json) at '{cfg.checkpoint}'")
     client = tracking.connect(cfg.tracking)

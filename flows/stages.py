@@ -161,12 +161,15 @@ def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri:
     futures = [tasks.measure.submit(checkpoint, digest, s, s.episodes, artifact_uri) for s in settings]
     results = [f.result() for f in futures]
     for r in results:
-        print(f"  {r.describe()}")
+        print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
+        for line in r.thoughts[:6]:
+            print(f"      {line}")
     return results
 
 
 def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
     roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure.sr")
+    roundlog.log_thoughts(client, rnd.run_id, before, rnd.round, "measure")
 
 
 def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResult], cfg: SECLConfig) -> list[str]:
@@ -270,6 +273,7 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     """Log the candidate's SR, append its row to the deployed matrix, log forgetting and the
     before / after (/ unfused online) table; returns the new matrix."""
     roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round)
+    roundlog.log_thoughts(client, rnd.run_id, after, rnd.round, "evaluate")
     matrix = deployed.matrix.copy()
     matrix.loc[rnd.round] = pd.Series({r.setting: r.sr for r in after})
     matrix = matrix.sort_index()

@@ -1,6 +1,6 @@
 """Thin Prefect tasks over the plain stage functions in sentinel/ and envs/.
 
-Fan-out tasks (`measure`, `collect`, `record_demos`) are submitted to the flow's Dask task
+Fan-out tasks (`measure`, `collect`, `ecgen_shard`) are submitted to the flow's Dask task
 runner; their results are cached on their inputs and persisted, so a rerun after a crash
 reuses them. `measure` is keyed on the checkpoint's content digest, not its path: the same
 model measured in the same setting is never simulated twice, even across flow runs.
@@ -13,6 +13,7 @@ from pathlib import Path
 from prefect import task
 from prefect.cache_policies import INPUTS, TASK_SOURCE
 
+from envs.ecgen import ECGenConfig
 from envs.settings import Setting
 from sentinel import workers
 from sentinel.boundary import SettingResult
@@ -34,14 +35,14 @@ def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig,
     return workers.collect_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, cfg)
 
 
-@task(name="record-demos", task_run_name="demos-{setting.name}", retries=1, **CACHED)
-def record_demos(setting: Setting, n: int, seed: int) -> dict[str, bytes]:
-    """Expert demos in ManiSkill's trajectory format (h5 + json), returned as file contents so
-    the flow can store them whichever machine the worker ran on."""
+@task(name="ecgen-shard", task_run_name="ecgen-{setting.name}-{shard}", retries=1, **CACHED)
+def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig) -> dict[str, bytes]:
+    """One EC-Gen shard (ManiSkill trajectory h5 + json + done marker), returned as file
+    contents so the flow can store them whichever machine the worker ran on."""
     import tempfile
 
-    from envs.demos import record_demos as record
+    from envs.ecgen_data import generate_shard, shard_paths
 
     with tempfile.TemporaryDirectory() as tmp:
-        h5 = Path(record(setting, n, tmp, seed=seed))
-        return {"h5": h5.read_bytes(), "json": h5.with_suffix(".json").read_bytes()}
+        generate_shard(setting, shard, n, cfg, tmp)
+        return {kind: p.read_bytes() for kind, p in shard_paths(tmp, setting, shard).items()}

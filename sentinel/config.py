@@ -12,6 +12,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from envs.ecgen import ECGenConfig
+
 
 def _work_dir() -> str:
     return os.environ.get("SECL_WORK_DIR", ".secl/work")
@@ -126,22 +128,24 @@ class TrackingConfig(_Cfg):
 
 
 class PretrainConfig(_Cfg):
-    """Offline pretraining of W_base from expert demonstrations (flow `pretrain`)."""
+    """Offline pretraining of W_base from EC-Gen error-recovery data (flow `pretrain`)."""
 
     profile: str = Field("default", description="Name of the profile this config came from.")
     grid: str = Field("default", description="Settings grid evaluated as round 0 (name or YAML path).")
-    demo_settings: list[str] = Field(
-        default_factory=list, description="Settings of the grid to collect demos in (empty: every setting).")
-    demos_per_setting: int = Field(150, gt=0, description="Successful expert demos per demo setting.")
+    data_grid: str = Field("ecgen", description="Grid of the settings EC-Gen generates training data in.")
+    data_settings: list[str] = Field(
+        default_factory=list, description="Settings of data_grid to generate data in (empty: every setting).")
+    episodes_per_setting: int = Field(120, gt=0, description="EC-Gen episode attempts per data setting "
+                                      "(failed ones are skipped and counted).")
+    ecgen: ECGenConfig = Field(default_factory=ECGenConfig, description="Error injection and labelling.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
-    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=6000), description="Optimisation.")
-    runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of evaluation.")
+    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=5000), description="Optimisation.")
+    runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
-    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where demos and the base checkpoint are kept.")
+    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where EC-Gen data and the base checkpoint are kept.")
     checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
-                                   "working directory) as W_base instead of collecting demos and training.")
-    demo_seed: int = Field(50_000, ge=0, description="Expert demo env seeds start here (apart from eval seeds).")
+                                   "working directory) as W_base instead of generating data and training.")
 
 
 class LoopConfig(_Cfg):
@@ -183,16 +187,18 @@ def _smoke_loop() -> LoopConfig:
 
 def _smoke_pretrain() -> PretrainConfig:
     return PretrainConfig(
-        profile="smoke", grid="smoke", demos_per_setting=4, eval_episodes=6, checkpoint=SMOKE_CHECKPOINT,
+        profile="smoke", grid="smoke", data_settings=["pick_distractor"], episodes_per_setting=4, eval_episodes=6,
+        checkpoint=SMOKE_CHECKPOINT,
         train=TrainConfig(steps=30, batch_size=64, log_every=10),
         tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
     )
 
 
 def _default_pretrain() -> PretrainConfig:
-    # demos on each family's nominal task only: the grid's variants are deployment conditions
-    # the base policy was not trained on, so it lands below, inside and above the boundary band
-    return PretrainConfig(demo_settings=["pick_nominal", "push_nominal", "pull_nominal", "stack_nominal"])
+    # EC-Gen data in each family's nominal task (plus distractor scenes for semantic errors):
+    # the default grid's variants are deployment conditions the base policy was not trained on,
+    # so it lands below, inside and above the boundary band
+    return PretrainConfig()
 
 
 PROFILES: dict[str, dict[str, object]] = {

@@ -79,7 +79,7 @@ class SentinelController:
             self.memories = [Memory() for _ in range(state.shape[0])]
         if not self.queue or self.reasoning == "always":
             with torch.inference_mode():
-                chunk = self._call(state.float())
+                chunk = self.call(state.float())
             self.queue = list(chunk[:, : self.cfg.execute].unbind(1))
         self.t += 1
         return self.queue.pop(0)
@@ -101,7 +101,7 @@ class SentinelController:
         inverse = torch.tensor([uniq.index(t) for t in texts])
         return self.policy.encode_with(state, prefix_kv, inverse)
 
-    def _call(self, state: torch.Tensor) -> torch.Tensor:
+    def call(self, state: torch.Tensor) -> torch.Tensor:
         self.calls += 1
         n = state.shape[0]
         feats, context = self._encode(state)

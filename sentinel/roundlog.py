@@ -31,6 +31,21 @@ def log_results(client: MlflowClient, run_ids: list[str], results: list[SettingR
         _batch(client, rid, vals, step)
 
 
+def log_thoughts(client: MlflowClient, run_id: str, results: list[SettingResult], step: int, stage: str) -> str:
+    """The policy's thoughts (first episode per setting) as a readable MLflow text artifact
+    `thoughts/<stage>_round_<step>.md`, plus `reasoning_fraction.<setting>` metrics."""
+    lines = [f"# Thoughts of the policy, {stage}, round {step}", "",
+             "First evaluation episode of each setting: step, status, generated thought.", ""]
+    for r in results:
+        lines += [f"## {r.setting}: SR {r.sr:.2f}, reasoned on {r.reasoning_fraction:.0%} of policy calls", ""]
+        lines += [f"    {t}" for t in r.thoughts] or ["    (no thoughts)"]
+        lines.append("")
+    text = "\n".join(lines)
+    client.log_text(run_id, text, f"thoughts/{stage}_round_{step}.md")
+    _batch(client, run_id, {f"{stage}.reasoning_fraction.{r.setting}": r.reasoning_fraction for r in results}, step)
+    return text
+
+
 def log_round_metrics(client: MlflowClient, run_ids: list[str], matrix: pd.DataFrame, round_: int) -> None:
     """mean SR, forgetting (per setting and aggregated) and BWT of `round_` from the matrix."""
     per_round = forgetting.round_metrics(matrix).loc[round_]
