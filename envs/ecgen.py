@@ -30,7 +30,7 @@ from envs.thoughts import ERROR, INITIAL, NEW_SUBTASK, NORMAL, plan_thought, rec
 __all__ = [
     "ERROR_SITES", "ERROR_STEPS", "ERROR_TYPES", "ECGenConfig", "ErrorType", "INITIAL_STEPS", "Injection",
     "Kind", "NEW_SUBTASK_STEPS", "TASK_OBJECTS", "TASK_PLANS", "WAYPOINT_REFERENCES", "action_mask",
-    "check_plan", "check_spec", "gripper_changes", "inject", "sample_pose_delta", "status_labels",
+    "check_plan", "check_spec", "gripper_changes", "inject", "sample_pose_delta", "semantic_shift", "status_labels",
     "step_thoughts", "task_plan", "valid_error_types",
 ]
 
@@ -115,6 +115,14 @@ def valid_error_types(setting) -> tuple[ErrorType, ...]:
         raise ValueError(f"task plan: no plan for family {setting.family!r} (setting {setting.name!r})")
     has_distractor = bool(setting.env_kwargs.get("distractor", False))
     return tuple(t for t in ERROR_TYPES if sites[t] and (t != "semantic" or has_distractor))
+
+
+def semantic_shift(setting, object_pos: Sequence[float], distractor_pos: Sequence[float] | None) -> Vec3:
+    """v_shift = p_distractor - p_object; ValueError if `setting` has no distractor."""
+    if not setting.env_kwargs.get("distractor", False) or distractor_pos is None:
+        raise ValueError(f"semantic error needs a distractor, but setting {setting.name!r} has none "
+                         "(set env_kwargs distractor: true)")
+    return tuple(float(d) - float(o) for d, o in zip(distractor_pos, object_pos))  # type: ignore[return-value]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -64,15 +64,15 @@ import numpy as np
 
 from envs.ecgen import (
     ERROR_SITES, TASK_OBJECTS, WAYPOINT_REFERENCES, ECGenConfig, Injection, action_mask, check_plan,
-    check_spec, gripper_changes, inject, recovery_plan, recovery_text, sample_pose_delta, status_labels,
+    check_spec, gripper_changes, inject, recovery_plan, recovery_text, sample_pose_delta, semantic_shift, status_labels,
     step_thoughts, task_plan, valid_error_types,
 )
 from envs.observation import LAYOUT, STATE_DIM
 from envs.reflections import reflection
 from envs.settings import Setting
 
-__all__ = ["ECGEN_SEED_OFFSET", "LabelledEpisode", "ShardStats", "ecgen_seed", "generate", "generate_shard",
-           "load_ecgen", "summary"]
+__all__ = ["ECGEN_SEED_OFFSET", "LabelledEpisode", "ShardStats", "completed_shard", "ecgen_seed", "generate",
+           "generate_shard", "load_ecgen", "shard_paths", "shard_plan", "summary"]
 
 ECGEN_SEED_OFFSET = 2_000_000
 """EC-Gen scenes use seeds setting.seed + ECGEN_SEED_OFFSET + ..., apart from the evaluation
@@ -136,13 +136,6 @@ def _choose_error(setting: Setting, cfg: ECGenConfig, rng: np.random.Generator) 
     return error, int(sites[int(rng.integers(len(sites)))])
 
 
-def _semantic_shift(setting: Setting, state) -> np.ndarray:
-    if not setting.env_kwargs.get("distractor", False) or state.secondary_pos is None:
-        raise ValueError(f"semantic error needs a distractor, but setting {setting.name!r} has none "
-                         "(set env_kwargs distractor: true)")
-    return (state.secondary_pos[0] - state.object_pos[0]).cpu().numpy()
-
-
 def _injection(setting: Setting, cfg: ECGenConfig, waypoints, error: str, j: int, state,
                rng: np.random.Generator) -> tuple[Injection, dict]:
     fam = setting.family
@@ -153,7 +146,8 @@ def _injection(setting: Setting, cfg: ECGenConfig, waypoints, error: str, j: int
         offset = sample_pose_delta(rng, cfg.pose_magnitude)
         text = reflection(rng, "pose", w.subtask, objs["object"], delta=offset, reference=ref)
     elif error == "semantic":
-        offset = tuple(float(v) for v in _semantic_shift(setting, state))
+        distractor = None if state.secondary_pos is None else state.secondary_pos[0].tolist()
+        offset = semantic_shift(setting, state.object_pos[0].tolist(), distractor)
         text = reflection(rng, "semantic", w.subtask, objs["object"], wrong=objs["distractor"])
     else:
         case = "close" if w.gripper == "closed" else "release"
@@ -218,20 +212,25 @@ def _spec(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig) -> di
             "config": cfg.model_dump(mode="json")}
 
 
-def _shard_paths(out_dir: Path, setting: Setting, shard: int) -> dict[str, Path]:
+def shard_paths(out_dir: str | Path, setting: Setting, shard: int) -> dict[str, Path]:
+    """The files of a shard: {'h5', 'json', 'done'} (the done marker is written last)."""
     d = Path(out_dir) / setting.name
-    return {"h5": d / f"shard_{shard}.h5", "json": d / f"shard_{shard}.json", "done": d / f"shard_{shard}.done",
-            "tmp": d / f".shard_{shard}.tmp"}
+    return {"h5": d / f"shard_{shard}.h5", "json": d / f"shard_{shard}.json", "done": d / f"shard_{shard}.done"}
 
 
-def _completed(paths: dict[str, Path], spec: dict) -> ShardStats | None:
-    if not paths["done"].exists():
+def completed_shard(out_dir: str | Path, setting: Setting, shard: int, n_episodes: int,
+                    cfg: ECGenConfig) -> ShardStats | None:
+    """The stats of a finished shard (skipped=True), or None if it is not complete.
+
+    ValueError if the shard on disk was made with another setting, config or episode count."""
+    done = shard_paths(out_dir, setting, shard)["done"]
+    if not done.exists():
         return None
-    done = json.loads(paths["done"].read_text())
-    if done["spec"] != spec:
-        raise ValueError(f"{paths['done']}: shard was generated with a different setting, config or episode "
+    data = json.loads(done.read_text())
+    if data["spec"] != _spec(setting, shard, n_episodes, cfg):
+        raise ValueError(f"{done}: shard was generated with a different setting, config or episode "
                          "count; use another out_dir or delete it")
-    return ShardStats(**{**done["stats"], "skipped": True})
+    return ShardStats(**{**data["stats"], "skipped": True})
 
 
 def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig, out_dir: str | Path) -> ShardStats:
@@ -242,13 +241,14 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be > 0, got {n_episodes}")
     check_spec(cfg, [setting])
-    paths, spec = _shard_paths(Path(out_dir), setting, shard), _spec(setting, shard, n_episodes, cfg)
-    if (stats := _completed(paths, spec)) is not None:
+    if (stats := completed_shard(out_dir, setting, shard, n_episodes, cfg)) is not None:
         return stats
-    shutil.rmtree(paths["tmp"], ignore_errors=True)
-    paths["tmp"].mkdir(parents=True)
+    paths, spec = shard_paths(out_dir, setting, shard), _spec(setting, shard, n_episodes, cfg)
+    tmp = paths["done"].parent / f".shard_{shard}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
     stats, start = ShardStats(setting.name, setting.family, shard), time.perf_counter()
-    expert, env = make_expert(setting.family), make_env(setting, backend="cpu", record_dir=str(paths["tmp"]))
+    expert, env = make_expert(setting.family), make_env(setting, backend="cpu", record_dir=str(tmp))
     kept_meta, kept_arrays = [], []
     try:
         for k in range(n_episodes):
@@ -270,10 +270,10 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
     finally:
         env.close()
     stats.seconds = round(time.perf_counter() - start, 3)
-    _annotate(paths["tmp"] / f"{setting.name}.h5", kept_meta, kept_arrays, setting, cfg, shard, stats, CONTROL_MODE)
-    (paths["tmp"] / f"{setting.name}.h5").replace(paths["h5"])
-    (paths["tmp"] / f"{setting.name}.json").replace(paths["json"])
-    shutil.rmtree(paths["tmp"], ignore_errors=True)
+    _annotate(tmp / f"{setting.name}.h5", kept_meta, kept_arrays, setting, cfg, shard, stats, CONTROL_MODE)
+    (tmp / f"{setting.name}.h5").replace(paths["h5"])
+    (tmp / f"{setting.name}.json").replace(paths["json"])
+    shutil.rmtree(tmp, ignore_errors=True)
     paths["done"].write_text(json.dumps({"spec": spec, "stats": asdict(stats)}, indent=2))
     return stats
 
@@ -303,7 +303,8 @@ def _annotate(h5_path: Path, metas: list[dict], arrays: list[dict], setting: Set
     json_path.write_text(json.dumps(data, indent=2))
 
 
-def _shards(settings: list[Setting], episodes_per_setting: int, cfg: ECGenConfig) -> list[tuple[Setting, int, int]]:
+def shard_plan(settings: list[Setting], episodes_per_setting: int, cfg: ECGenConfig) -> list[tuple[Setting, int, int]]:
+    """(setting, shard index, attempts) of every shard: cfg.episodes_per_shard attempts each, the last one less."""
     out = []
     for s in settings:
         for k, start in enumerate(range(0, episodes_per_setting, cfg.episodes_per_shard)):
@@ -324,8 +325,8 @@ def generate(settings: list[Setting], episodes_per_setting: int, cfg: ECGenConfi
     check_spec(cfg, settings)
     out_dir, start = Path(out_dir), time.perf_counter()
     results, todo = [], []
-    for s, k, n in _shards(list(settings), episodes_per_setting, cfg):
-        done = _completed(_shard_paths(out_dir, s, k), _spec(s, k, n, cfg))
+    for s, k, n in shard_plan(list(settings), episodes_per_setting, cfg):
+        done = completed_shard(out_dir, s, k, n, cfg)
         (results.append(done) if done is not None else todo.append((s, k, n)))
     from tqdm import tqdm
 
