@@ -30,8 +30,8 @@ from envs.thoughts import ERROR, INITIAL, NEW_SUBTASK, NORMAL, plan_thought, rec
 __all__ = [
     "ERROR_SITES", "ERROR_STEPS", "ERROR_TYPES", "ECGenConfig", "ErrorType", "INITIAL_STEPS", "Injection",
     "Kind", "NEW_SUBTASK_STEPS", "TASK_OBJECTS", "TASK_PLANS", "WAYPOINT_REFERENCES", "action_mask",
-    "check_plan", "check_spec", "gripper_changes", "inject", "sample_pose_delta", "semantic_shift", "status_labels",
-    "step_thoughts", "task_plan", "valid_error_types",
+    "check_error_type", "check_plan", "check_spec", "gripper_changes", "inject", "recovery_plan", "recovery_text",
+    "sample_pose_delta", "semantic_shift", "status_labels", "step_thoughts", "task_plan", "valid_error_types",
 ]
 
 ErrorType = Literal["gripper", "pose", "semantic"]

@@ -238,8 +238,9 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
     from envs.experts import make_expert
     from envs.factory import CONTROL_MODE, make_env
 
-    if n_episodes <= 0:
-        raise ValueError(f"n_episodes must be > 0, got {n_episodes}")
+    if not 0 < n_episodes <= cfg.episodes_per_shard:
+        raise ValueError(f"n_episodes must be in [1, episodes_per_shard={cfg.episodes_per_shard}] "
+                         f"(shards own disjoint seeds), got {n_episodes}")
     check_spec(cfg, [setting])
     if (stats := completed_shard(out_dir, setting, shard, n_episodes, cfg)) is not None:
         return stats
