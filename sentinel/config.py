@@ -45,6 +45,8 @@ class PolicyConfig(_Cfg):
         "'never' skips monitor and thoughts (base policy); 'always' thinks at every step (ECoT-style).")
     memory_len: int = Field(96, gt=0, description="Thought-memory tokens the encoder reads (longer memories are cut).")
     thought_len: int = Field(80, gt=0, description="Most tokens of one generated thought.")
+    thought_rows: int = Field(32, gt=0, description="L_thought is averaged over at most this many thinking rows of "
+                              "a batch, drawn at random (an unbiased estimate; thoughts repeat a lot, so a few rows suffice).")
     reason_weight: float = Field(0.1, ge=0, description="lambda of L_DCoT = L_flow + lambda (L_thought + L_monitor).")
 
     @model_validator(mode="after")
@@ -64,6 +66,9 @@ class TrainConfig(_Cfg):
     lr: float = Field(1e-3, gt=0, description="Peak learning rate (AdamW, cosine decay).")
     weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
     seed: int = Field(0, ge=0, description="Seed of initialisation and batch sampling.")
+    memory_groups: int | None = Field(16, gt=0, description="Draw each batch as this many groups of rows that share "
+                                      "their thought memory (fewer encoder passes over memory prefixes; every row "
+                                      "stays uniformly sampled). None: plain uniform batches.")
     log_every: int = Field(100, gt=0, description="Log losses to MLflow every this many steps.")
 
 

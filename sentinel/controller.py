@@ -24,7 +24,8 @@ from torch import nn
 
 from envs.thoughts import INITIAL, NORMAL, STATUSES, Memory, apply_thought
 from sentinel.config import PolicyConfig
-from sentinel.policy import KV, SentinelPolicy, core_policy
+from sentinel.attention import Prefix
+from sentinel.policy import SentinelPolicy, core_policy
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class SentinelController:
             raise ValueError(f"reasoning must be 'on_demand', 'never' or 'always', got {self.reasoning!r}")
         self.instr = self.policy.tokenizer.batch([instruction])
         self.generator = torch.Generator()
-        self._prefix_cache: dict[str, list[KV]] = {}
+        self._prefix_cache: dict[str, list[Prefix]] = {}
         self.reset(0)
 
     def reset(self, seed: int) -> None:
@@ -84,7 +85,7 @@ class SentinelController:
         self.t += 1
         return self.queue.pop(0)
 
-    def _prefix(self, memory: Memory) -> list[KV]:
+    def _prefix(self, memory: Memory) -> list[Prefix]:
         text = memory.render()
         if text not in self._prefix_cache:
             if len(self._prefix_cache) > 256:
@@ -97,7 +98,9 @@ class SentinelController:
         texts = [m.render() for m in self.memories]
         uniq = list(dict.fromkeys(texts))
         per = [self._prefix(self.memories[texts.index(u)]) for u in uniq]
-        prefix_kv = [tuple(torch.cat([p[layer][i] for p in per]) for i in range(3)) for layer in range(len(per[0]))]
+        prefix_kv = per[0] if len(per) == 1 else [
+            Prefix(*(torch.cat([getattr(p[layer], f) for p in per]) for f in ("k", "v", "pad")))
+            for layer in range(len(per[0]))]
         inverse = torch.tensor([uniq.index(t) for t in texts])
         return self.policy.encode_with(state, prefix_kv, inverse)
 
@@ -114,7 +117,7 @@ class SentinelController:
             rows = think.nonzero().flatten()
             # 'always' on a Normal step: re-reason from scratch (the plan), memory kept
             gen_status = torch.where(status[rows] == NORMAL, torch.full_like(status[rows], INITIAL), status[rows])
-            ids = self.policy.generate_thought([tuple(x[rows] for x in kv) for kv in context], gen_status)
+            ids = self.policy.generate_thought([c.rows(rows) for c in context], gen_status)
             self.reasoning_calls += 1
             for r, tok in zip(rows.tolist(), ids):
                 text = self.policy.tokenizer.decode(tok)

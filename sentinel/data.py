@@ -51,8 +51,27 @@ class ChunkDataset:
                 "supervised": self.supervised[idx], "mem_in": self.memories[self.mem_in[idx]],
                 "mem_out": self.memories[self.mem_out[idx]], "thought": self.thoughts[self.thought[idx]]}
 
-    def sample(self, batch_size: int, generator: torch.Generator) -> dict[str, torch.Tensor]:
-        return self.batch(torch.randint(len(self), (batch_size,), generator=generator))
+    def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
+        """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
+        memory M_{t-1}: an anchor row uniformly at random, then rows uniformly among those with
+        the anchor's memory, so every slot is still uniform over the dataset while the batch
+        holds few distinct memories (each distinct prefix costs one encoder pass)."""
+        if groups is None or groups >= batch_size:
+            return self.batch(torch.randint(len(self), (batch_size,), generator=generator))
+        order, starts, counts = self._groups()
+        anchors = self.mem_in[torch.randint(len(self), (groups,), generator=generator)]
+        per = -(-batch_size // groups)
+        offs = (torch.rand(groups, per, generator=generator) * counts[anchors, None]).long()
+        idx = order[starts[anchors, None] + offs].flatten()[:batch_size]
+        return self.batch(idx)
+
+    def _groups(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if not hasattr(self, "_group_index"):
+            order = torch.argsort(self.mem_in, stable=True)
+            counts = torch.bincount(self.mem_in, minlength=self.memories.shape[0])
+            starts = torch.cumsum(counts, 0) - counts
+            self._group_index = (order, starts, counts)
+        return self._group_index
 
 
 def step_labels(ep) -> tuple[np.ndarray, list[str | None], list[str], list[str], bool]:

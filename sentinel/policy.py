@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from envs.thoughts import NORMAL, STATUSES
+from sentinel.attention import Context, Prefix, grouped_attention
 from sentinel.config import PolicyConfig
 from sentinel.tokenizer import EOS, PAD, STATUS_TOKEN0, THINK, Tokenizer
 
@@ -42,23 +43,15 @@ STATE_DIM = 32
 ACTION_DIM = 4
 N_STATUS = len(STATUSES)
 
-KV = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
-"""Keys (B, H, n, dh), values (B, H, n, dh) and padding (B, n; True = ignore) of a segment."""
-
-
-def cat_kv(*parts: KV) -> KV:
-    return tuple(torch.cat(x, dim=2 if i < 2 else 1) for i, x in enumerate(zip(*parts)))  # type: ignore[return-value]
-
-
-def take_kv(kv: KV, idx: torch.Tensor) -> KV:
-    return kv[0][idx], kv[1][idx], kv[2][idx]
 
 
 class Block(nn.Module):
     """Pre-norm transformer block with explicit linear layers (LoRA-friendly).
 
-    `forward(x, pad, context, causal)`: tokens x attend to a context's keys/values (other
-    segments, cached) and to themselves (causally if `causal`); returns new x and x's (k, v).
+    `forward(x, pad)`: self-attention of a prefix segment (key padding `pad`).
+    `forward(x, prefix=, inverse=, earlier=, causal=)`: a later segment: rows attend to their
+    prefix, to their own `earlier` tokens' k/v and to themselves (causally if `causal`).
+    Returns the new x and x's own (k, v).
     """
 
     def __init__(self, d: int, n_heads: int, ff_mult: int = 4):
@@ -71,29 +64,35 @@ class Block(nn.Module):
         self.fc1 = nn.Linear(d, ff_mult * d)
         self.fc2 = nn.Linear(ff_mult * d, d)
 
-    def forward(self, x: torch.Tensor, pad: torch.Tensor, context: KV | None = None, causal: bool = False):
+    def forward(self, x: torch.Tensor, pad: torch.Tensor | None = None, prefix: Prefix | None = None,
+                inverse: torch.Tensor | None = None, earlier: tuple[torch.Tensor, torch.Tensor] | None = None,
+                causal: bool = False):
         b, n, d = x.shape
         q, k, v = (t.transpose(1, 2) for t in self.qkv(self.ln1(x)).view(b, n, 3, self.n_heads, d // self.n_heads)
                    .unbind(2))
-        keys, vals, kpad = (k, v, pad) if context is None else cat_kv(context, (k, v, pad))
-        allowed = ~kpad[:, None, None, :]
-        if causal and n > 1:  # one new token may attend to everything before it
-            own = torch.ones(n, n, dtype=torch.bool).tril()
-            ctx_n = keys.shape[2] - n
-            allowed = allowed & torch.cat([torch.ones(n, ctx_n, dtype=torch.bool), own], 1)
-        att = F.scaled_dot_product_attention(q, keys, vals, attn_mask=allowed)
+        if prefix is None:
+            att = F.scaled_dot_product_attention(q, k, v, attn_mask=~pad[:, None, None, :])
+        else:
+            own_k, own_v, m = k, v, 0
+            if earlier is not None:
+                own_k, own_v, m = torch.cat([earlier[0], k], 2), torch.cat([earlier[1], v], 2), earlier[0].shape[2]
+            mask = None
+            if causal and n > 1:  # one new token may attend to everything before it
+                mask = torch.cat([torch.ones(n, m, dtype=torch.bool), torch.ones(n, n, dtype=torch.bool).tril()], 1)
+            att = grouped_attention(q, own_k, own_v, mask, prefix, inverse)
         x = x + self.proj(att.transpose(1, 2).reshape(b, n, d))
-        return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v, pad)
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v)
 
 
 class Encoder(nn.Module):
     """E_vlm: one transformer over three segments, each with its own per-layer k/v:
 
-    * `prefix(tokens)`: instruction + thought-memory tokens, bidirectional (cached; it changes
-      only when the memory does);
-    * `states(state, prefix_kv)`: state tokens over prefix + states -> features, state k/v;
-    * `thoughts(tokens, context_kv)`: thought tokens, causal, over prefix + states (teacher
-      forcing in training; one token at a time with a growing cache when generating).
+    * `prefix(tokens)`: instruction + thought-memory tokens, bidirectional, one row per distinct
+      prefix (cached at inference; it changes only when the memory does);
+    * `states(state, prefix, inverse)`: state tokens over their prefix + states -> features and
+      a per-layer `Context` (prefix + state k/v) for the monitor and the thoughts;
+    * `thoughts(tokens, context)`: thought tokens, causal, over the context (teacher forcing in
+      training; one token at a time with a growing context when generating).
     """
 
     def __init__(self, cfg: PolicyConfig, vocab_size: int, prefix_len: int):
@@ -110,34 +109,32 @@ class Encoder(nn.Module):
         for p in (self.pos, self.state_pos, self.thought_pos):
             nn.init.normal_(p, std=0.02)
 
-    def prefix(self, tokens: torch.Tensor) -> list[KV]:
+    def prefix(self, tokens: torch.Tensor) -> list[Prefix]:
         x, pad = self.tok(tokens) + self.pos[: tokens.shape[1]], tokens == PAD
         out = []
         for blk in self.blocks:
-            x, kv = blk(x, pad)
-            out.append(kv)
+            x, (k, v) = blk(x, pad)
+            out.append(Prefix(k, v, pad))
         return out
 
-    def states(self, state: torch.Tensor, prefix: list[KV]) -> tuple[torch.Tensor, list[KV]]:
-        """(B, 32) normalised states -> features (B, state_tokens, d) and per-layer state k/v."""
+    def states(self, state: torch.Tensor, prefix: list[Prefix], inverse: torch.Tensor):
+        """(B, 32) normalised states -> features (B, state_tokens, d) and per-layer Context."""
         b = state.shape[0]
         s = self.state_in(F.pad(state, (0, self.group * self.k - STATE_DIM)).view(b, self.k, self.group))
         s = s + self.state_pos
-        pad = torch.zeros(b, self.k, dtype=torch.bool)
         out = []
-        for blk, kv in zip(self.blocks, prefix):
-            s, own = blk(s, pad, context=kv)
-            out.append(own)
+        for blk, pre in zip(self.blocks, prefix):
+            s, (k, v) = blk(s, prefix=pre, inverse=inverse)
+            out.append(Context(pre, inverse, k, v))
         return self.ln(s), out
 
-    def thoughts(self, tokens: torch.Tensor, context: list[KV], start: int = 0) -> tuple[torch.Tensor, list[KV]]:
-        """Thought tokens at positions start.. -> final hidden states, and their per-layer k/v."""
+    def thoughts(self, tokens: torch.Tensor, context: list[Context], start: int = 0):
+        """Thought tokens at positions start.. -> final hidden states, and their per-layer (k, v)."""
         x = self.tok(tokens) + self.thought_pos[start: start + tokens.shape[1]]
-        pad = torch.zeros(tokens.shape, dtype=torch.bool)
         out = []
-        for blk, kv in zip(self.blocks, context):
-            x, own = blk(x, pad, context=kv, causal=True)
-            out.append(own)
+        for blk, ctx in zip(self.blocks, context):
+            x, kv = blk(x, prefix=ctx.prefix, inverse=ctx.inverse, earlier=(ctx.k, ctx.v), causal=True)
+            out.append(kv)
         return self.ln(x), out
 
 
@@ -157,13 +154,13 @@ class StatusMonitor(nn.Module):
         self.mhead1 = nn.Linear(d, d)
         self.mhead2 = nn.Linear(d, N_STATUS)
 
-    def forward(self, context: list[KV]) -> torch.Tensor:
-        """Per-layer k/v of (prefix + states) -> status logits (B, 4)."""
-        b, d = context[0][0].shape[0], self.query.shape[0]
+    def forward(self, context: list[Context]) -> torch.Tensor:
+        """Per-layer Context (prefix + state k/v) -> status logits (B, 4)."""
+        b, d = context[0].k.shape[0], self.query.shape[0]
         h = self.query.expand(b, 1, d)
-        for layer, (k, v, pad) in zip(self.layers, context):
+        for layer, ctx in zip(self.layers, context):
             q = layer["mq"](layer["ln1"](h)).view(b, 1, self.n_heads, d // self.n_heads).transpose(1, 2)
-            att = F.scaled_dot_product_attention(q, k, v, attn_mask=~pad[:, None, None, :])
+            att = grouped_attention(q, ctx.k, ctx.v, None, ctx.prefix, ctx.inverse)
             h = h + layer["mproj"](att.transpose(1, 2).reshape(b, 1, d))
             h = h + layer["mfc2"](F.gelu(layer["mfc1"](layer["ln2"](h))))
         return self.mhead2(F.gelu(self.mhead1(self.ln(h[:, 0]))))
@@ -245,24 +242,26 @@ class SentinelPolicy(nn.Module):
 
     # -- building blocks ----------------------------------------------------------------------
     def prefix_tokens(self, instr: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        return torch.cat([instr, memory], 1)
+        """Instruction + memory tokens, trailing all-<pad> columns dropped (exact: padding is
+        never attended to)."""
+        prefix = torch.cat([instr, memory], 1)
+        used = int((prefix != PAD).any(0).nonzero().max()) + 1 if bool((prefix != PAD).any()) else 1
+        return prefix[:, :used]
 
-    def encode(self, state: torch.Tensor, prefix: torch.Tensor) -> tuple[torch.Tensor, list[KV]]:
-        """States (B, 32) with prefix tokens (B, P) -> state features and per-layer k/v of
-        (prefix + states). Each distinct prefix row is encoded once."""
+    def encode(self, state: torch.Tensor, prefix: torch.Tensor) -> tuple[torch.Tensor, list[Context]]:
+        """States (B, 32) with prefix tokens (B, P) -> state features and the per-layer Context
+        (prefix + state k/v). Each distinct prefix row is encoded once."""
         uniq, inverse = torch.unique(prefix, dim=0, return_inverse=True)
         return self.encode_with(state, self.encoder.prefix(uniq), inverse)
 
-    def encode_with(self, state: torch.Tensor, prefix_kv: list[KV], inverse: torch.Tensor):
-        pre = [take_kv(kv, inverse) for kv in prefix_kv]
-        feats, own = self.encoder.states((state - self.state_mean) / self.state_std, pre)
-        return feats, [cat_kv(p, o) for p, o in zip(pre, own)]
+    def encode_with(self, state: torch.Tensor, prefix: list[Prefix], inverse: torch.Tensor):
+        return self.encoder.states((state - self.state_mean) / self.state_std, prefix, inverse)
 
-    def status_logits(self, context: list[KV]) -> torch.Tensor:
+    def status_logits(self, context: list[Context]) -> torch.Tensor:
         """S_t logits (B, 4): from E_sm, or (w/o SM) from the encoder's first thought token."""
         if self.monitor is not None:
             return self.monitor(context)
-        start = torch.full((context[0][0].shape[0], 1), THINK, dtype=torch.long)
+        start = torch.full((context[0].k.shape[0], 1), THINK, dtype=torch.long)
         h, _ = self.encoder.thoughts(start, context)
         return self.lm_head(h[:, 0])[:, STATUS_TOKEN0:STATUS_TOKEN0 + N_STATUS]
 
@@ -282,11 +281,11 @@ class SentinelPolicy(nn.Module):
         return tok
 
     @torch.inference_mode()
-    def generate_thought(self, context: list[KV], status: torch.Tensor) -> list[list[int]]:
+    def generate_thought(self, context: list[Context], status: torch.Tensor) -> list[list[int]]:
         """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>."""
         tokens = self.thought_start(status)
         h, own = self.encoder.thoughts(tokens, context)
-        cache = [cat_kv(c, o) for c, o in zip(context, own)]
+        cache = [c.extend(*o) for c, o in zip(context, own)]
         pos, b = tokens.shape[1], tokens.shape[0]
         out: list[list[int]] = [[] for _ in range(b)]
         done = torch.zeros(b, dtype=torch.bool)
@@ -298,7 +297,7 @@ class SentinelPolicy(nn.Module):
             if bool(done.all()) or pos >= self.cfg.thought_len + 1:
                 break
             h, own = self.encoder.thoughts(nxt[:, None], cache, start=pos)
-            cache = [cat_kv(c, o) for c, o in zip(cache, own)]
+            cache = [c.extend(*o) for c, o in zip(cache, own)]
             pos += 1
         return out
 
@@ -334,30 +333,26 @@ class SentinelPolicy(nn.Module):
         return (err * mask).sum() / mask.sum().clamp_min(1.0)
 
     def _reason_losses(self, context, status, thought, sup) -> tuple[torch.Tensor, torch.Tensor]:
-        """L_monitor (CE over the 4 statuses) and L_thought (CE over thought tokens), teacher-forced."""
+        """L_monitor (CE of the status: over the 4 statuses from E_sm, or over the vocabulary for
+        the encoder's status token) and L_thought (CE over thought tokens), teacher-forced."""
         rows = sup.nonzero().flatten()
-        ctx = [take_kv(kv, rows) for kv in context]
+        ctx = [c.rows(rows) for c in context]
         st, th = status[rows], thought[rows]
         if self.monitor is not None:
             l_mon = F.cross_entropy(self.monitor(ctx), st)
-            think = (st != NORMAL).nonzero().flatten()  # Normal: no thought
-            ctx, st, th = [take_kv(kv, think) for kv in ctx], st[think], th[think]
-            if not len(think):
-                return l_mon, torch.zeros(())
+        else:
+            start = torch.full((len(rows), 1), THINK, dtype=torch.long)
+            l_mon = F.cross_entropy(self.lm_head(self.encoder.thoughts(start, ctx)[0][:, 0]), STATUS_TOKEN0 + st)
+        think = (st != NORMAL).nonzero().flatten()  # Normal: no thought
+        if not len(think):
+            return l_mon, torch.zeros(())
+        think = think[torch.randperm(len(think))[: self.cfg.thought_rows]]
+        ctx, st, th = [c.rows(think) for c in ctx], st[think], th[think]
+        th = th[:, : max(int((th != PAD).sum(1).max()), 1)]  # trailing padding dropped
         start = self.thought_start(st)
-        inp = torch.cat([start, th[:, :-1]], 1)
-        h, _ = self.encoder.thoughts(inp, ctx)
-        logits = self.lm_head(h)
-        # targets: the status token (token mode only), then the thought and its <eos>
-        target = torch.cat([start[:, 1:], th], 1)[:, : logits.shape[1]]
-        if self.monitor is None:
-            l_mon = F.cross_entropy(logits[:, 0], target[:, 0])
-            normal = st == NORMAL  # Normal: the status token is the whole thought
-            tok_logits, tok_target = logits[~normal, 1:], target[~normal, 1:]
-            if not bool((~normal).any()):
-                return l_mon, torch.zeros(())
-            return l_mon, F.cross_entropy(tok_logits.flatten(0, 1), tok_target.flatten(), ignore_index=PAD)
-        return l_mon, F.cross_entropy(logits.flatten(0, 1), target.flatten(), ignore_index=PAD)
+        h, _ = self.encoder.thoughts(torch.cat([start, th[:, :-1]], 1), ctx)
+        logits = self.lm_head(h[:, start.shape[1] - 1:])  # the positions that predict the thought
+        return l_mon, F.cross_entropy(logits.flatten(0, 1), th.flatten(), ignore_index=PAD)
 
     # -- stateless sampling (no reasoning; pyfunc and tests) -----------------------------------
     @torch.inference_mode()

@@ -85,7 +85,7 @@ def train(
     for step in range(start, cfg.steps):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        metrics = train_step(model, opt, data.sample(cfg.batch_size, gen), extra_loss)
+        metrics = train_step(model, opt, data.sample(cfg.batch_size, gen, cfg.memory_groups), extra_loss)
         for k, v in metrics.items():
             window.setdefault(k, []).append(v)
         if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:

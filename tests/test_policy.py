@@ -231,3 +231,25 @@ def test_per_step_action_mask_of_an_episode_is_kept():
     ep.action_mask = np.array([1, 0, 1, 1], np.float32)  # e.g. an injected erroneous action at step 1
     ds = build_dataset([ep], TOK, CFG.model_copy(update={"chunk": 2}))
     assert ds.action_mask.tolist() == [[1, 0], [0, 1], [1, 1], [1, 0]]
+
+
+@pytest.mark.parametrize("nq", [4, 40])  # 4: the grouped layout is used; 40: the per-row layout
+def test_grouped_attention_equals_per_row_attention(nq):
+    from sentinel.attention import Prefix, grouped_attention
+
+    torch.manual_seed(0)
+    U, B, H, P, nk, dh = 3, 7, 2, 5, 6, 8
+    pad = torch.zeros(U, P, dtype=torch.bool)
+    pad[1, 3:] = True
+    prefix = Prefix(torch.randn(U, H, P, dh), torch.randn(U, H, P, dh), pad)
+    inverse = torch.tensor([0, 2, 2, 1, 0, 2, 1])
+    q, k, v = torch.randn(B, H, nq, dh), torch.randn(B, H, nk, dh), torch.randn(B, H, nk, dh)
+    mask = torch.rand(nq, nk) > 0.3
+    mask[:, 0] = True
+    out = grouped_attention(q, k, v, mask, prefix, inverse)
+    for i in range(B):
+        u = int(inverse[i])
+        keys, vals = torch.cat([prefix.k[u], k[i]], 1), torch.cat([prefix.v[u], v[i]], 1)
+        allowed = torch.cat([(~pad[u]).expand(nq, -1), mask], 1)
+        ref = torch.nn.functional.scaled_dot_product_attention(q[i:i + 1], keys[None], vals[None], attn_mask=allowed)
+        assert torch.allclose(out[i], ref[0], atol=1e-5)
