@@ -7,6 +7,7 @@ from mlflow.tracking import MlflowClient
 from pydantic import ValidationError
 
 from envs.settings import SettingsError
+from envs.ecgen import ECGenConfig
 from flows.pretrain import pretrain
 from flows.secl import secl
 from sentinel import tracking
@@ -87,7 +88,20 @@ def test_pretrain_checkpoint_that_does_not_exist(store, tmp_path):
     assert nothing_logged(store)
 
 
-def test_pretrain_demo_setting_not_in_grid(store):
-    with pytest.raises(ValueError, match="demo_settings.*'nope'"):
-        pretrain.fn(config=PretrainConfig(grid="smoke", demo_settings=["nope"], tracking=store))
+def test_pretrain_data_setting_not_in_grid(store):
+    with pytest.raises(ValueError, match="data_settings.*'nope'"):
+        pretrain.fn(config=PretrainConfig(grid="smoke", data_settings=["nope"], tracking=store))
     assert nothing_logged(store)
+
+
+def test_pretrain_semantic_errors_need_a_distractor(store):
+    cfg = PretrainConfig(grid="smoke", data_settings=["pick_nominal"], ecgen=ECGenConfig(error_types=["semantic"]),
+                         tracking=store)
+    with pytest.raises(ValueError, match="pick_nominal.*semantic|semantic.*pick_nominal"):
+        pretrain.fn(config=cfg)
+    assert nothing_logged(store)
+
+
+def test_unknown_error_type_is_named():
+    with pytest.raises(ValueError, match="bogus"):
+        ECGenConfig(error_types=["bogus"])

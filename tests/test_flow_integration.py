@@ -86,6 +86,11 @@ def test_a_round_end_to_end(harness, store):
     arts = {a.path for a in client.list_artifacts(rnd.info.run_id, "adapters")}
     assert {"adapters/online", "adapters/offline"} <= arts
     assert rnd.inputs.dataset_inputs, "the training dataset is logged as a run input"
+    thoughts = {a.path for a in client.list_artifacts(rnd.info.run_id, "thoughts")}
+    assert thoughts == {"thoughts/measure_round_1.md", "thoughts/evaluate_round_1.md"}
+    text = client.download_artifacts(rnd.info.run_id, "thoughts/measure_round_1.md")
+    assert "## pick_nominal" in open(text).read()
+    assert any(k.startswith("measure.reasoning_fraction.") for k in rnd.data.metrics)
     parent_arts = {a.path for a in client.list_artifacts(parent.info.run_id, "matrix")}
     assert {"matrix/matrix_table.json", "matrix/heatmap.png"} <= parent_arts
     mv = client.get_model_version_by_alias(store.model_name, "deployed")
@@ -150,3 +155,30 @@ def test_an_empty_boundary_ends_the_round_cleanly(harness, store):
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.status"] == "empty-boundary"
     assert rnd.data.tags["secl.boundary"] == "(empty)"
     assert len(versions(store)) == before
+
+
+def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path):
+    """The pretrain flow without a given checkpoint: EC-Gen shards fan out, L_DCoT trains, the
+    data is an MLflow dataset input and the policy's thoughts are an artifact."""
+    from flows.pretrain import pretrain
+    from sentinel.config import TrainConfig
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    client = MlflowClient(uri, uri)
+    client.create_experiment("secl-ecgen", artifact_location=str(tmp_path / "artifacts"))
+    store = TrackingConfig(tracking_uri=uri, experiment="secl-ecgen", model_name="secl-it-ecgen")
+    cfg = pretrain_profile("smoke").model_copy(update={
+        "tracking": store, "checkpoint": None, "work_dir": str(tmp_path / "work"), "eval_episodes": 2,
+        "episodes_per_setting": 3, "train": TrainConfig(steps=4, batch_size=32, log_every=2)})
+    cfg.runner.n_workers = 1
+    out = pretrain(config=cfg)
+    assert out["status"] == "trained"
+    (run,) = runs(store, "pretrain")
+    metrics = run.data.metrics
+    assert metrics["ecgen.episodes"] >= 1 and metrics["pretrain.thought_loss"] > 0
+    assert metrics["pretrain.monitor_loss"] > 0
+    assert [d.dataset.name for d in run.inputs.dataset_inputs] == ["ec-gen"]
+    assert [a.path for a in client.list_artifacts(run.info.run_id, "thoughts")] == ["thoughts/measure_round_0.md"]
+    assert client.list_artifacts(run.info.run_id, "ecgen/pick_distractor")
+    shards = list((tmp_path / "work").rglob("shard_*.done"))
+    assert len(shards) == 1

@@ -253,3 +253,21 @@ def test_grouped_attention_equals_per_row_attention(nq):
         allowed = torch.cat([(~pad[u]).expand(nq, -1), mask], 1)
         ref = torch.nn.functional.scaled_dot_product_attention(q[i:i + 1], keys[None], vals[None], attn_mask=allowed)
         assert torch.allclose(out[i], ref[0], atol=1e-5)
+
+
+def test_pyfunc_runs_one_algorithm_1_call_and_returns_the_memory(tmp_path):
+    import pandas as pd
+
+    from sentinel.pyfunc import SentinelPyfunc
+
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, INITIAL)
+    save_base(policy, tmp_path / "ck")
+    model = SentinelPyfunc()
+    model.load_context(type("Ctx", (), {"artifacts": {"checkpoint": str(tmp_path / "ck")}})())
+    out = model.predict(None, pd.DataFrame({"state": [np.zeros(STATE_DIM, np.float32)] * 2,
+                                            "instruction": ["push the cube"] * 2, "memory": ["", "now : reach"]}))
+    assert list(out.columns) == ["actions", "status", "thought", "memory"]
+    assert out["status"].tolist() == ["initial", "initial"]
+    assert len(out["actions"][0]) == CFG.chunk * ACTION_DIM
