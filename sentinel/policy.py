@@ -84,6 +84,18 @@ class Block(nn.Module):
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v)
 
 
+    def decode(self, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor, valid: torch.Tensor, n: int):
+        """One new token per row (B, 1, d) with a preallocated cache: writes its k/v at slot n,
+        attends to slots 0..n where `valid`. Same function as `forward` with `earlier`, fewer ops."""
+        b, _, d = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, 3, self.n_heads, d // self.n_heads).unbind(1)
+        keys[:, :, n], vals[:, :, n] = k, v
+        att = F.scaled_dot_product_attention(q[:, :, None], keys[:, :, : n + 1], vals[:, :, : n + 1],
+                                             attn_mask=valid[:, None, None, : n + 1])
+        x = x + self.proj(att.reshape(b, 1, d))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
 class Encoder(nn.Module):
     """E_vlm: one transformer over three segments, each with its own per-layer k/v:
 
@@ -282,23 +294,37 @@ class SentinelPolicy(nn.Module):
 
     @torch.inference_mode()
     def generate_thought(self, context: list[Context], status: torch.Tensor) -> list[list[int]]:
-        """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>."""
+        """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>.
+
+        The start tokens go through the encoder at once; then one token per step, each layer's
+        keys/values kept in a preallocated cache (prefix, states, thought so far)."""
         tokens = self.thought_start(status)
         h, own = self.encoder.thoughts(tokens, context)
-        cache = [c.extend(*o) for c, o in zip(context, own)]
-        pos, b = tokens.shape[1], tokens.shape[0]
+        b, max_new = tokens.shape[0], self.cfg.thought_len
+        caches = []
+        for c, (k, v) in zip(context, own):
+            parts_k, parts_v = [c.prefix.k[c.inverse], c.k, k], [c.prefix.v[c.inverse], c.v, v]
+            n0 = sum(p.shape[2] for p in parts_k)
+            keys = parts_k[0].new_empty(b, k.shape[1], n0 + max_new, k.shape[3])
+            vals = torch.empty_like(keys)
+            keys[:, :, :n0], vals[:, :, :n0] = torch.cat(parts_k, 2), torch.cat(parts_v, 2)
+            valid = torch.cat([~c.prefix.pad[c.inverse], torch.ones(b, n0 - c.prefix.pad.shape[1] + max_new,
+                                                                   dtype=torch.bool)], 1)
+            caches.append((keys, vals, valid, n0))
         out: list[list[int]] = [[] for _ in range(b)]
         done = torch.zeros(b, dtype=torch.bool)
-        for _ in range(self.cfg.thought_len):
+        pos = tokens.shape[1]
+        for i in range(max_new):
             nxt = self.lm_head(h[:, -1]).argmax(-1)
             done |= nxt == EOS
-            for i in (~done).nonzero().flatten().tolist():
-                out[i].append(int(nxt[i]))
-            if bool(done.all()) or pos >= self.cfg.thought_len + 1:
+            for r in (~done).nonzero().flatten().tolist():
+                out[r].append(int(nxt[r]))
+            if bool(done.all()) or pos + i >= self.encoder.thought_pos.shape[0]:
                 break
-            h, own = self.encoder.thoughts(nxt[:, None], cache, start=pos)
-            cache = [c.extend(*o) for c, o in zip(cache, own)]
-            pos += 1
+            x = self.encoder.tok(nxt[:, None]) + self.encoder.thought_pos[pos + i]
+            for blk, (keys, vals, valid, n0) in zip(self.encoder.blocks, caches):
+                x = blk.decode(x, keys, vals, valid, n0 + i)
+            h = self.encoder.ln(x)
         return out
 
     # -- training -------------------------------------------------------------------------------

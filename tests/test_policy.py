@@ -271,3 +271,23 @@ def test_pyfunc_runs_one_algorithm_1_call_and_returns_the_memory(tmp_path):
     assert list(out.columns) == ["actions", "status", "thought", "memory"]
     assert out["status"].tolist() == ["initial", "initial"]
     assert len(out["actions"][0]) == CFG.chunk * ACTION_DIM
+
+
+@pytest.mark.parametrize("monitor", ["expert", "token"])
+def test_generated_thought_is_what_teacher_forcing_predicts(monitor):
+    """The cached one-token-at-a-time decoder agrees with a full causal pass over its output."""
+    torch.manual_seed(0)
+    cfg = CFG.model_copy(update={"monitor": monitor})
+    policy = SentinelPolicy(cfg, TOK).eval()
+    with torch.no_grad():
+        policy.lm_head.bias[EOS] = -5.0  # long thoughts, so many decode steps are compared
+    mem = torch.stack([TOK.fixed("now : grasp cube", cfg.memory_len), torch.full((cfg.memory_len,), PAD)])
+    _, context = policy.encode(torch.randn(2, STATE_DIM), policy.prefix_tokens(TOK.batch(["push the cube"] * 2), mem))
+    status = torch.tensor([INITIAL, ERROR])
+    ids = policy.generate_thought(context, status)
+    for r in range(2):
+        start = policy.thought_start(status[r:r + 1])
+        seq = torch.cat([start, torch.tensor([ids[r]], dtype=torch.long)], 1)
+        h, _ = policy.encoder.thoughts(seq, [c.rows(torch.tensor([r])) for c in context])
+        pred = policy.lm_head(h[0, start.shape[1] - 1:-1]).argmax(-1)
+        assert len(ids[r]) > 3 and pred.tolist() == ids[r]
