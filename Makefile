@@ -6,7 +6,7 @@ MLFLOW_PORT ?= 5000
 export PROFILE PREFECT_PORT MLFLOW_PORT
 PY := .venv/bin/python
 
-.PHONY: install demo stop status test test-fast bench checkpoint settings
+.PHONY: install demo stop status test test-fast bench bench-sentinel checkpoint settings
 
 install:
 	@bash scripts/install.sh
@@ -33,6 +33,12 @@ bench: install
 settings: install
 	$(PY) -m envs list $(if $(GRID),$(GRID),default)
 
-# Regenerates tests/data/smoke_policy (the small committed checkpoint the tests deploy).
+# Regenerates tests/data/smoke_policy (the small committed checkpoint the tests deploy): EC-Gen
+# data in the ecgen grid (about 3 min on 2 cores), then 3000 L_DCoT steps (about 17 min).
 checkpoint: install
-	$(PY) -m sentinel.offline --grid smoke --demos 40 --steps 3000 --out tests/data/smoke_policy
+	$(PY) -m sentinel.offline --data .secl/ecgen-checkpoint --episodes 125 --steps 3000 --out tests/data/smoke_policy
+
+# Latency, monitor and ablation benchmarks of the Sentinel policy (see README "Benchmarks").
+bench-sentinel: install
+	$(PY) -m bench.latency
+	$(PY) -m bench.monitor

@@ -140,11 +140,11 @@ class PretrainConfig(_Cfg):
     data_grid: str = Field("ecgen", description="Grid of the settings EC-Gen generates training data in.")
     data_settings: list[str] = Field(
         default_factory=list, description="Settings of data_grid to generate data in (empty: every setting).")
-    episodes_per_setting: int = Field(120, gt=0, description="EC-Gen episode attempts per data setting "
+    episodes_per_setting: int = Field(125, gt=0, description="EC-Gen episode attempts per data setting "
                                       "(failed ones are skipped and counted).")
     ecgen: ECGenConfig = Field(default_factory=ECGenConfig, description="Error injection and labelling.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
-    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=5000), description="Optimisation.")
+    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=3000), description="Optimisation.")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
