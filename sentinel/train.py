@@ -9,6 +9,7 @@ and its raw value is logged under its own name.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -66,6 +67,22 @@ def train(
     progress: Callable[[str], None] | None = print,
 ) -> dict[str, float]:
     """Run cfg.steps optimiser steps; returns the mean of the last logged window."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(train_threads())
+    try:
+        return _train(model, data, cfg, params, extra_loss, log_fn, ckpt_path, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def train_threads() -> int:
+    """Threads for training: SECL_TRAIN_THREADS, else every core. Set explicitly because a Dask
+    LocalCluster in the same process sets OMP_NUM_THREADS=1, which would leave torch on one
+    thread (measured: 1.1 vs 3 steps/s on 2 cores)."""
+    return int(os.environ.get("SECL_TRAIN_THREADS", os.cpu_count() or 1))
+
+
+def _train(model, data, cfg, params, extra_loss, log_fn, ckpt_path, progress) -> dict[str, float]:
     params = params if params is not None else [p for p in model.parameters() if p.requires_grad]
     if not params:
         raise ValueError("train: no trainable parameters")
