@@ -8,7 +8,6 @@ model measured in the same setting is never simulated twice, even across flow ru
 from __future__ import annotations
 
 from datetime import timedelta
-from pathlib import Path
 
 from prefect import task
 from prefect.cache_policies import INPUTS, TASK_SOURCE
