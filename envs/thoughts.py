@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, replace
+from functools import cached_property
 from typing import Literal
 
 __all__ = [
@@ -34,7 +35,7 @@ STATUSES: tuple[Status, ...] = ("initial", "normal", "new_subtask", "error")
 """Status index -> name; datasets store the index (int8)."""
 INITIAL, NORMAL, NEW_SUBTASK, ERROR = range(4)
 SECTIONS = ("plan", "now", "reflect")
-_SECTION_RE = re.compile(r"\b(plan|now|reflect)\s*:")
+_SECTION_RE = re.compile(r"\b(" + "|".join(SECTIONS) + r")\s*:")
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,10 @@ class Memory:
 
     def render(self) -> str:
         """The memory as text (what the encoder reads as thought-memory tokens)."""
+        return self._text
+
+    @cached_property
+    def _text(self) -> str:  # rendered once per memory: the controller asks at every env step
         parts = []
         if self.plan:
             parts.append("plan : " + " ; ".join(self.plan))

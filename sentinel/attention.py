@@ -73,26 +73,22 @@ def grouped_attention(q: torch.Tensor, own_k: torch.Tensor, own_v: torch.Tensor,
     `own_mask` (nq, nk) bool (True = may attend) applies to every row's own keys (None: all).
     Returns (B, H, nq, dh)."""
     nq, nk = q.shape[2], own_k.shape[2]
-    if prefix.k.shape[0] == 1:  # one prefix (inference): plain batched attention, no regrouping
-        b = q.shape[0]
-        keys = torch.cat([prefix.k.expand(b, -1, -1, -1), own_k], 2)
-        vals = torch.cat([prefix.v.expand(b, -1, -1, -1), own_v], 2)
-        allowed = torch.cat([~prefix.pad.expand(nq, -1),
-                             own_mask if own_mask is not None else torch.ones(nq, nk, dtype=torch.bool)], 1)
-        return F.scaled_dot_product_attention(q, keys, vals, attn_mask=allowed)
-    lay = _Layout(inverse, prefix.k.shape[0])
-    P, B = prefix.k.shape[2], q.shape[0]
-    # cost in attention pairs; gathering + scattering back a prefix position costs about 16 of them (measured)
-    if B * (nq * (P + nk) + 16 * P) < lay.U * lay.R * nq * (P + lay.R * nk):
-        # few rows with long own segments (thoughts): copying the prefix per row is cheaper
-        keys = torch.cat([prefix.k[inverse], own_k], 2)
-        vals = torch.cat([prefix.v[inverse], own_v], 2)
-        own = own_mask if own_mask is not None else torch.ones(nq, nk, dtype=torch.bool)
-        allowed = torch.cat([(~prefix.pad[inverse])[:, None, :].expand(-1, nq, -1), own.expand(B, -1, -1)], 2)
+    P, B, U = prefix.k.shape[2], q.shape[0], prefix.k.shape[0]
+    own = own_mask if own_mask is not None else torch.ones(nq, nk, dtype=torch.bool)
+    per_row, lay = U == 1, None
+    if not per_row:
+        lay = _Layout(inverse, U)
+        # cost in attention pairs; gathering + scattering back a prefix position costs about 16 of them (measured)
+        per_row = B * (nq * (P + nk) + 16 * P) < lay.U * lay.R * nq * (P + lay.R * nk)
+    if per_row:
+        # one prefix (inference: broadcast, no copy), or few rows with long own segments (thoughts):
+        # the plain per-row layout
+        take = (lambda x: x.expand(B, *x.shape[1:])) if U == 1 else (lambda x: x[inverse])  # noqa: E731
+        keys, vals = torch.cat([take(prefix.k), own_k], 2), torch.cat([take(prefix.v), own_v], 2)
+        allowed = torch.cat([(~take(prefix.pad))[:, None, :].expand(-1, nq, -1), own.expand(B, -1, -1)], 2)
         return F.scaled_dot_product_attention(q, keys, vals, attn_mask=allowed[:, None])
     keys = torch.cat([prefix.k, lay.to_groups(own_k)], 2)
     vals = torch.cat([prefix.v, lay.to_groups(own_v)], 2)
-    own = own_mask if own_mask is not None else torch.ones(nq, nk, dtype=torch.bool)
     eye = torch.eye(lay.R, dtype=torch.bool)
     block = (eye[:, None, :, None] & own[None, :, None, :]).reshape(lay.R * nq, lay.R * nk)
     allowed = torch.cat([(~prefix.pad)[:, None, :].expand(-1, lay.R * nq, -1),

@@ -127,12 +127,18 @@ def _force_status(policy: SentinelPolicy, status: int) -> None:
         policy.monitor.mhead2.bias[status] = 10.0
 
 
-def test_normal_steps_leave_memory_untouched_and_generate_no_tokens():
+def _controller(status: int, reasoning: str | None = None) -> SentinelController:
+    """A reset controller over a fresh policy whose monitor always says `status`."""
     torch.manual_seed(0)
     policy = SentinelPolicy(CFG, TOK).eval()
-    _force_status(policy, NORMAL)
-    ctl = SentinelController(policy, CFG, "push the cube")
+    _force_status(policy, status)
+    ctl = SentinelController(policy, CFG, "push the cube", reasoning=reasoning)
     ctl.reset(0)
+    return ctl
+
+
+def test_normal_steps_leave_memory_untouched_and_generate_no_tokens():
+    ctl = _controller(NORMAL)
     ctl.memories = [Memory(("a", "b"), "a")]
     for _ in range(6):
         ctl.act(torch.randn(1, STATE_DIM))
@@ -141,25 +147,17 @@ def test_normal_steps_leave_memory_untouched_and_generate_no_tokens():
 
 
 def test_a_non_normal_status_thinks_and_updates_memory():
-    torch.manual_seed(0)
-    policy = SentinelPolicy(CFG, TOK).eval()
-    _force_status(policy, ERROR)
-    ctl = SentinelController(policy, CFG, "push the cube")
-    ctl.reset(0)
+    ctl = _controller(ERROR)
     ctl.act(torch.randn(1, STATE_DIM))
     assert ctl.reasoning_calls == 1 and ctl.thought_tokens > 0 and ctl.log[0].status == "error"
-    never = SentinelController(policy, CFG, "push the cube", reasoning="never")
+    never = SentinelController(ctl.policy, CFG, "push the cube", reasoning="never")
     never.reset(0)
     never.act(torch.randn(1, STATE_DIM))
     assert never.thought_tokens == 0 and never.step_status == [NORMAL]
 
 
 def test_always_mode_thinks_at_every_step():
-    torch.manual_seed(0)
-    policy = SentinelPolicy(CFG, TOK).eval()
-    _force_status(policy, NORMAL)
-    ctl = SentinelController(policy, CFG, "push the cube", reasoning="always")
-    ctl.reset(0)
+    ctl = _controller(NORMAL, reasoning="always")
     for _ in range(5):
         ctl.act(torch.randn(1, STATE_DIM))
     assert ctl.calls == 5 and ctl.reasoning_calls == 5 and ctl.memories == [Memory()]
