@@ -141,7 +141,8 @@ def test_ortho_loss_orthogonal_zero_overlap_positive_and_hand_computed(base) -> 
     loss = adapters.ortho_loss(peft_model)
     by_hand = sum(((b_off[n].T @ b_on[n]) ** 2).sum() for n in b_on)
     assert loss.item() > 0
-    assert torch.allclose(loss, by_hand, rtol=1e-6)
+    # float32 sums of squares of 16 x 2 products: relative error ~1e-6 at most on any BLAS
+    torch.testing.assert_close(loss.double(), by_hand.double(), rtol=1e-5, atol=0.0)
 
     layers = {n: m for n, m in peft_model.base_model.model.named_modules() if isinstance(m, LoraLayer)}
     for layer in layers.values():  # even if someone unfroze B_offline, L_ortho must not move it
@@ -150,8 +151,14 @@ def test_ortho_loss_orthogonal_zero_overlap_positive_and_hand_computed(base) -> 
     for name, layer in layers.items():
         assert layer.lora_B[adapters.OFFLINE].weight.grad is None
         assert layer.lora_A[adapters.ONLINE].weight.grad is None  # L_ortho does not involve A
-        grad_by_hand = 2 * b_off[name] @ b_off[name].T @ b_on[name]  # d/dB ||P^T B||^2
-        assert torch.allclose(layer.lora_B[adapters.ONLINE].weight.grad, grad_by_hand, rtol=1e-5)
+        p, b = b_off[name].double(), b_on[name].double()
+        grad_by_hand = 2 * p @ p.T @ b  # d/dB ||P^T B||^2, in float64
+        # The float32 gradient sums 16 x 2 products whose terms can cancel, so its error scales
+        # with the terms, not with the result: bound it by 16 terms x eps(float32) x their size,
+        # with a 10x margin (a CPU with other BLAS kernels differed by 2e-7 on a 2e-3 entry).
+        scale = (2 * p.abs() @ p.abs().T @ b.abs()).max().item()
+        torch.testing.assert_close(layer.lora_B[adapters.ONLINE].weight.grad.double(), grad_by_hand,
+                                   rtol=0.0, atol=10 * 16 * 1.2e-7 * scale)
 
 
 def test_fuse_matches_ema_formula_over_three_rounds(base) -> None:

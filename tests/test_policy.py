@@ -65,7 +65,7 @@ def test_loss_is_l_dcot_with_lambda():
     torch.manual_seed(1)
     loss, info = policy(b)
     expected = info["flow_loss"] + CFG.reason_weight * (info["monitor_loss"] + info["thought_loss"])
-    assert np.isclose(float(loss.detach()), expected, rtol=1e-5)
+    assert np.isclose(float(loss.detach()), expected, rtol=1e-5, atol=1e-6)  # float32 sums of O(1) terms
 
 
 def test_unsupervised_rows_train_only_the_action_loss():
@@ -116,8 +116,9 @@ def test_flow_loss_averages_only_unmasked_steps():
         return policy(b)[1]["flow_loss"]
 
     per_step = [loss_with([float(i == j) for j in range(CFG.chunk)]) for i in range(CFG.chunk)]
-    assert np.isclose(loss_with([1, 1, 0, 0]), np.mean(per_step[:2]), rtol=1e-5)
-    assert np.isclose(loss_with([1, 1, 1, 1]), np.mean(per_step), rtol=1e-5)
+    # float32 means over different row subsets: a few ulps of O(1) losses on any BLAS
+    assert np.isclose(loss_with([1, 1, 0, 0]), np.mean(per_step[:2]), rtol=1e-4, atol=1e-6)
+    assert np.isclose(loss_with([1, 1, 1, 1]), np.mean(per_step), rtol=1e-4, atol=1e-6)
 
 
 def _force_status(policy: SentinelPolicy, status: int) -> None:
