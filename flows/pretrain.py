@@ -2,8 +2,10 @@
 
     ecgen_shard (fan-out) -> train_base (L_DCoT) -> measure (fan-out, round 0 of the matrix) -> register
 
-The registered version gets round 0 and the alias the loop deploys. If the alias already
-names a version, the flow does nothing unless `force=True`. EC-Gen shards already on disk
+The registered version gets round 0 and the alias the loop deploys. If the lineage already
+has a version, the flow does nothing unless `force=True`: pretraining never resets a lineage's
+history by accident (an MLflow error while checking is an error, not "absent"). Registration
+and the alias move hold the lineage's writer lock (`flows/lineage.py`). EC-Gen shards already on disk
 (same setting, config and size) are reused, so a crashed run resumes its data generation.
 """
 from __future__ import annotations
@@ -17,11 +19,11 @@ from prefect import flow
 from envs.ecgen import check_spec
 from envs.settings import Setting, load_grid
 from envs.thoughts import STATUSES
-from flows import stages
+from flows import lineage, recovery, stages
 from flows.runner import dask_address, task_runner
-from flows.tasks import ecgen_shard
+from flows.tasks import bounded, ecgen_shard
 from reports import forgetting
-from sentinel import learn, roundlog, tracking
+from sentinel import codeversion, learn, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import PretrainConfig, pretrain_profile
 
@@ -44,9 +46,11 @@ def generate_data(client, run_id: str, cfg: PretrainConfig, sources: list[Settin
     todo = [(s, k, n) for s, k, n in plan if completed_shard(out, s, k, n, cfg.ecgen) is None]
     print(f"ec-gen: {len(plan)} shards of {cfg.ecgen.episodes_per_shard} attempts, {len(plan) - len(todo)} already "
           f"on disk, {len(todo)} to generate")
-    futures = [(s, k, ecgen_shard.submit(s, k, n, cfg.ecgen)) for s, k, n in todo]
+    code, _ = codeversion.current()
+    shard_task = bounded(ecgen_shard, cfg.timeouts.task_s)
+    futures = [(s, k, shard_task.submit(s, k, n, cfg.ecgen, code)) for s, k, n in todo]
     for i, (s, k, f) in enumerate(futures, 1):
-        files = f.result()
+        files = stages.wait([f], cfg.timeouts.task_s)[0]
         paths = shard_paths(out, s, k)
         paths["h5"].parent.mkdir(parents=True, exist_ok=True)
         for kind in ("h5", "json", "done"):  # the done marker last: a shard is complete only with it
@@ -78,7 +82,7 @@ def generate_data(client, run_id: str, cfg: PretrainConfig, sources: list[Settin
 
 
 @flow(name="pretrain-stages", log_prints=True)
-def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -> dict:
+def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, force: bool = False) -> dict:
     client = tracking.connect(cfg.tracking)
     root = Path(cfg.work_dir) / cfg.tracking.model_name / "pretrain"
     if cfg.checkpoint:
@@ -93,7 +97,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -
     digest_ckpt = checkpoint_digest(ckpt)
     model_uri = tracking.log_policy(run_id, ckpt)
 
-    results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri)
+    results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri, cfg.timeouts.task_s)
     roundlog.log_results(client, [run_id], results, step=0)
     roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})
@@ -101,9 +105,14 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str) -
     tracking.log_matrix(client, run_id, matrix, {})
 
     tags = tracking.versions_tags(0, digest) | {"matrix_run_id": run_id, "checkpoint_digest": digest_ckpt}
-    mv = tracking.register(client, cfg.tracking.model_name, model_uri, f"{cfg.tracking.model_name}:pretrain:"
-                           f"{digest_ckpt}", tags, run_id)
-    tracking.move_alias(client, cfg.tracking.model_name, cfg.tracking.alias, mv.version)
+    name = cfg.tracking.model_name
+    with lineage.writer(name, cfg.timeouts.lock_s):
+        if not force and tracking.has_versions(client, name):
+            raise tracking.TrackingError(
+                f"lineage '{name}' got a version from another writer while this pretraining ran; not registering "
+                f"over it (rerun with force=true to replace '{name}@{cfg.tracking.alias}')")
+        mv = tracking.register(client, name, model_uri, f"{name}:pretrain:{digest_ckpt}", tags, run_id)
+        tracking.move_alias(client, name, cfg.tracking.alias, mv.version)
     return {"version": str(mv.version), "results": [r.model_dump() for r in results]}
 
 
@@ -118,17 +127,25 @@ def pretrain(profile: Literal["smoke", "default"] = "default", config: PretrainC
     if cfg.checkpoint and not (Path(cfg.checkpoint) / "policy.json").exists():
         raise ValueError(f"checkpoint: no policy checkpoint (policy.json) at '{cfg.checkpoint}'")
     client = tracking.connect(cfg.tracking)
-    if tracking.has_alias(client, cfg.tracking) and not force:
-        mv = tracking.resolve_alias(client, cfg.tracking)
-        print(f"'{cfg.tracking.model_name}@{cfg.tracking.alias}' is v{mv.version}; nothing to do (force=True retrains)")
-        return {"version": str(mv.version), "status": "exists"}
+    recovery.reconcile(client, cfg.tracking.experiment)
+    name = cfg.tracking.model_name
+    if not force and tracking.has_versions(client, name):
+        at = tracking.alias_version(client, name, cfg.tracking.alias)
+        where = f"'{name}@{cfg.tracking.alias}' is v{at}" if at else f"lineage '{name}' has versions"
+        print(f"{where}; nothing to do (force=true retrains and moves the alias)")
+        return {"version": str(at) if at else None, "status": "exists"}
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
-    run = client.create_run(exp, run_name="pretrain", tags={"secl.kind": "pretrain", "secl.profile": cfg.profile,
-                                                            "secl.round": "0"})
+    from prefect.runtime import flow_run
+
+    run = client.create_run(exp, run_name="pretrain", tags={
+        "secl.kind": "pretrain", "secl.profile": cfg.profile, "secl.round": "0",
+        "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
     try:
         with dask_address(cfg.runner) as address:
-            out = pretrain_stages.with_options(task_runner=task_runner(address))(cfg, settings, run.info.run_id)
+            stages_flow = pretrain_stages.with_options(task_runner=task_runner(address),
+                                                       timeout_seconds=cfg.timeouts.flow_s)
+            out = stages_flow(cfg, settings, run.info.run_id, force)
     except BaseException as e:
         stages.fail_parent(client, run.info.run_id, e)
         raise

@@ -6,7 +6,13 @@ Each round (a subflow, and a nested MLflow run under the flow run's parent run):
 
 The deployed model is whatever the registry alias points at; round numbers and the
 round x setting matrix continue from it, so nightly runs pick up where the last one ended.
-The alias moves only after a round has finished and everything it produced is logged.
+The alias moves only after a round has finished and everything it produced is logged, under
+the lineage's writer lock, and only if it still names the version the round started from.
+
+Before any compute: the config and grid are validated, the tracking server must answer, what
+an earlier crashed run left in Running is reconciled (`flows/recovery.py`), and a grid that
+differs from the lineage's settings is refused (or recorded, `grid_change: record`). Each
+round is bounded by `timeouts.round_s`, each fan-out task by `timeouts.task_s`.
 """
 from __future__ import annotations
 
@@ -17,24 +23,27 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.runtime import flow_run
 
 from envs.settings import Setting, load_grid
-from flows import stages
+from flows import recovery, stages
 from flows.runner import dask_address, task_runner
 from sentinel import tracking
 from sentinel.config import LoopConfig, loop_profile
 
 
 @flow(name="secl-round", log_prints=True)
-def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> dict:
+def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
+               grid_change: dict[str, list[str]] | None = None) -> dict:
     log = get_run_logger()
     client = tracking.connect(cfg.tracking)
     t_deploy = stages.Clock.now()
     deployed = stages.deploy(client, cfg)
     rnd = stages.open_round(client, cfg, deployed, parent_run_id)
+    stages.record_grid_change(client, rnd, grid_change)
     clock = stages.Clock(client, rnd, start=t_deploy)
     clock.record("deploy", stages.Clock.now() - t_deploy)
     try:
         with clock("measure"):
-            before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri)
+            before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri,
+                                    cfg.timeouts.task_s)
             stages.log_measure(client, rnd, before)
         with clock("select_boundary"):
             boundary = stages.select_boundary(client, rnd, before, cfg.secl)
@@ -51,11 +60,12 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str) -> 
         if cfg.evaluate_online:
             with clock("evaluate_online"):
                 online = stages.evaluate_online(client, rnd, deployed, online_dir,
-                                                [s for s in settings if s.name in boundary])
+                                                [s for s in settings if s.name in boundary], cfg.timeouts.task_s)
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
         with clock("evaluate"):
-            after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri)
+            after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri,
+                                   cfg.timeouts.task_s)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online)
         with clock("register"):
             version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
@@ -73,13 +83,16 @@ def secl(profile: Literal["smoke", "default"] = "default", config: LoopConfig | 
     cfg = config or loop_profile(profile)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
     client = tracking.connect(cfg.tracking)                                   # unreachable server too
-    tracking.resolve_alias(client, cfg.tracking)                              # and an alias with no model
+    recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
+    change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
     parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
     outcomes: list[dict] = []
     try:
         with dask_address(cfg.runner) as address:
             for i in range(cfg.rounds):
-                outcome = secl_round.with_options(task_runner=task_runner(address))(cfg, settings, parent)
+                run_round = secl_round.with_options(task_runner=task_runner(address),
+                                                    timeout_seconds=cfg.timeouts.round_s)
+                outcome = run_round(cfg, settings, parent, change)
                 outcomes.append(outcome)
                 if outcome["status"] != "finished":
                     print(f"stopping after round {outcome['round']}: {outcome['reason']}")

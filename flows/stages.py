@@ -14,13 +14,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from mlflow.tracking import MlflowClient
-from prefect import task
-from prefect.cache_policies import INPUTS, TASK_SOURCE
 
 from envs.settings import Setting, SettingsGrid
-from flows import tasks
+from flows import lineage, tasks
 from reports import forgetting
-from sentinel import learn, roundlog, tracking, workers
+from sentinel import codeversion, learn, roundlog, tracking, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import LoopConfig, SECLConfig
@@ -108,23 +106,49 @@ def deploy(client: MlflowClient, cfg: LoopConfig) -> Deployed:
                     f"models:/{mv.name}/{mv.version}", matrix, history)
 
 
+def check_grid(client: MlflowClient, cfg: LoopConfig, settings: list[Setting]) -> dict[str, list[str]]:
+    """How the grid's settings differ from the deployed lineage's matrix; refused unless
+    `grid_change: record` (raised before any compute)."""
+    mv = tracking.resolve_alias(client, cfg.tracking)
+    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    change = forgetting.grid_change(matrix, [s.name for s in settings])
+    if (change["added"] or change["removed"]) and cfg.grid_change == "refuse":
+        raise ValueError(
+            f"grid: '{cfg.grid}' does not match the settings of lineage '{cfg.tracking.model_name}' "
+            f"(v{mv.version}): it adds {change['added'] or 'none'} and drops {change['removed'] or 'none'}. "
+            f"Run it as its own lineage (config.tracking.model_name), or set config.grid_change='record' "
+            f"to record a grid change in this lineage.")
+    return change if (change["added"] or change["removed"]) else {}
+
+
+def record_grid_change(client: MlflowClient, rnd: "Round", change: dict[str, list[str]] | None) -> None:
+    if change:
+        client.set_tag(rnd.run_id, "secl.grid_change", json.dumps(change))
+        print(f"round {rnd.round}: grid change recorded: added {change['added']}, dropped {change['removed']}")
+
+
 def open_parent(client: MlflowClient, cfg: LoopConfig, run_name: str) -> str:
     from prefect.runtime import flow_run
 
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
     run = client.create_run(exp, run_name=run_name, tags={
         "secl.kind": "loop", "secl.profile": cfg.profile, "prefect.flow_run_id": str(flow_run.get_id() or ""),
-        "mlflow.note.content": f"SECL loop, profile '{cfg.profile}', {cfg.rounds} round(s) on grid '{cfg.grid}'"})
+        "mlflow.note.content": f"SECL loop, profile '{cfg.profile}', {cfg.rounds} round(s) on grid '{cfg.grid}'",
+        **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
     return run.info.run_id
 
 
 def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent_run_id: str) -> Round:
+    """The round's MLflow run, tagged with the round subflow's Prefect id (for reconciliation)."""
+    from prefect.runtime import flow_run
+
     k = deployed.round + 1
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
     run = client.create_run(exp, run_name=f"round-{k}", tags={
         "mlflow.parentRunId": parent_run_id, "secl.kind": "round", "secl.round": str(k),
-        "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest})
+        "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest,
+        "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
     print(f"round {k}: MLflow run {run.info.run_id}")
     return Round(run.info.run_id, k, parent_run_id)
@@ -142,24 +166,40 @@ def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, versio
             "run_id": rnd.run_id, **info}
 
 
+def _mark_failed(client: MlflowClient, run_id: str, error: BaseException) -> None:
+    """Best effort: the original error is what the caller re-raises, even if MLflow is down too
+    (the next run's reconciliation then marks the run FAILED)."""
+    try:
+        client.set_tag(run_id, "secl.status", "failed")
+        client.set_tag(run_id, "secl.error", f"{type(error).__name__}: {error}"[:4000])
+        client.set_terminated(run_id, "FAILED")
+    except Exception as e:  # noqa: BLE001
+        print(f"could not mark MLflow run {run_id} FAILED ({e}); the next flow run will reconcile it")
+
+
 def fail_round(client: MlflowClient, rnd: Round, error: BaseException) -> None:
-    reason = f"{type(error).__name__}: {error}"[:4000]
-    client.set_tag(rnd.run_id, "secl.status", "failed")
-    client.set_tag(rnd.run_id, "secl.error", reason)
-    client.set_terminated(rnd.run_id, "FAILED")
+    _mark_failed(client, rnd.run_id, error)
 
 
 def fail_parent(client: MlflowClient, parent_run_id: str, error: BaseException) -> None:
-    client.set_tag(parent_run_id, "secl.error", f"{type(error).__name__}: {error}"[:4000])
-    client.set_terminated(parent_run_id, "FAILED")
+    _mark_failed(client, parent_run_id, error)
 
 
 # ---------------------------------------------------------------- measure / select
 
-def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str | None) -> list[SettingResult]:
-    """SR per setting, one task per setting on the Dask task runner."""
-    futures = [tasks.measure.submit(checkpoint, digest, s, s.episodes, artifact_uri) for s in settings]
-    results = [f.result() for f in futures]
+def wait(futures: list, timeout_s: float) -> list:
+    """Results of fan-out futures; a task's own timeout fires first (twice, with its retry), this
+    bounds a worker that cannot be interrupted at all."""
+    return [f.result(timeout=2 * timeout_s + 120) for f in futures]
+
+
+def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str | None,
+            timeout_s: float) -> list[SettingResult]:
+    """SR per setting, one task per setting on the Dask task runner (cached on the code version)."""
+    code, _ = codeversion.current()
+    task_ = tasks.bounded(tasks.measure, timeout_s)
+    futures = [task_.submit(checkpoint, digest, s, s.episodes, code, artifact_uri) for s in settings]
+    results = wait(futures, timeout_s)
     for r in results:
         print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
         for line in r.thoughts[:6]:
@@ -185,9 +225,11 @@ def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResul
 
 def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
             cfg: LoopConfig) -> Dataset:
-    futures = [tasks.collect.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, deployed.artifact_uri)
+    code, _ = codeversion.current()
+    task_ = tasks.bounded(tasks.collect, cfg.timeouts.task_s)
+    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, code, deployed.artifact_uri)
                for s in settings]
-    stats = [f.result() for f in futures]
+    stats = wait(futures, cfg.timeouts.task_s)
     rollouts = [r for st in stats for r in st.rollouts]
     per_setting: dict[str, float] = {}
     for st in stats:
@@ -218,25 +260,11 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
 
 # ---------------------------------------------------------------- train / fuse
 
-@task(name="train-adapter", cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "dataset_path" - "out_dir"
-      - "run_id" - "tracking_uri", persist_result=True)
-def _train_task(checkpoint: str, digest: str, dataset_path: str, dataset_digest: str, lora: dict, train: dict,
-                beta: float, out_dir: str, run_id: str, tracking_uri: str) -> str:
-    from sentinel.checkpoint import save_adapter_dir
-    from sentinel.config import LoraConfig, TrainConfig
-
-    client = MlflowClient(tracking_uri, tracking_uri)
-    episodes = workers.load_rollouts(dataset_path)
-    model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
-                                          log_fn=roundlog.train_logger(client, run_id, "train"))
-    return str(save_adapter_dir(model, "online", Path(out_dir) / "online"))
-
-
 def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset: Dataset, cfg: LoopConfig) -> str:
     out = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
-    return _train_task(deployed.checkpoint, deployed.digest, dataset.path, dataset.digest,
-                       cfg.lora.model_dump(), cfg.train.model_dump(), cfg.secl.beta, str(out), rnd.run_id,
-                       client.tracking_uri)
+    return tasks.train_adapter(deployed.checkpoint, deployed.digest, dataset.path, dataset.digest,
+                               cfg.lora.model_dump(), cfg.train.model_dump(), cfg.secl.beta, codeversion.current()[0],
+                               str(out), rnd.run_id, client.tracking_uri)
 
 
 def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, cfg: LoopConfig) -> Candidate:
@@ -256,11 +284,14 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
 
 
 def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str,
-                    settings: list[Setting]) -> list[SettingResult]:
-    """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr.*`."""
+                    settings: list[Setting], timeout_s: float) -> list[SettingResult]:
+    """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr.*`. The
+    merged checkpoint is logged to the round run, so workers on other machines fetch it."""
     ckpt = learn.save_with_online_merged(deployed.checkpoint, online_dir, Path(online_dir).parent / "online_merged",
                                          rnd.round)
-    results = measure(str(ckpt), checkpoint_digest(ckpt), settings, None)
+    client.log_artifacts(rnd.run_id, str(ckpt), "evaluation/online_policy")
+    uri = f"runs:/{rnd.run_id}/evaluation/online_policy"
+    results = measure(str(ckpt), checkpoint_digest(ckpt), settings, uri, timeout_s)
     roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="online_sr")
     return results
 
@@ -274,9 +305,7 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     before / after (/ unfused online) table; returns the new matrix."""
     roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round)
     roundlog.log_thoughts(client, rnd.run_id, after, rnd.round, "evaluate")
-    matrix = deployed.matrix.copy()
-    matrix.loc[rnd.round] = pd.Series({r.setting: r.sr for r in after})
-    matrix = matrix.sort_index()
+    matrix = forgetting.with_row(deployed.matrix, rnd.round, {r.setting: r.sr for r in after})
     roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round)
     online = {r.setting: r for r in online_results or []}
 
@@ -306,8 +335,16 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
     tags = tracking.versions_tags(rnd.round, dataset.digest) | {
         "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest}
     key = f"{cfg.tracking.model_name}:v{deployed.version}:round-{rnd.round}:{candidate.digest}"
-    mv = tracking.register(client, cfg.tracking.model_name, candidate.artifact_uri, key, tags, rnd.run_id)
-    tracking.move_alias(client, cfg.tracking.model_name, cfg.tracking.alias, mv.version)
+    name, alias = cfg.tracking.model_name, cfg.tracking.alias
+    with lineage.writer(name, cfg.timeouts.lock_s):
+        now = tracking.alias_version(client, name, alias)
+        if str(now) != str(deployed.version):
+            raise tracking.TrackingError(
+                f"'{name}@{alias}' moved from v{deployed.version} to v{now} while round {rnd.round} ran (another "
+                f"writer: pretrain/offline with force=true, or a second loop); this round's candidate was not "
+                f"registered. Rerun secl/loop to start a round from v{now}.")
+        mv = tracking.register(client, name, candidate.artifact_uri, key, tags, rnd.run_id)
+        tracking.move_alias(client, name, alias, mv.version)
     client.set_tag(rnd.run_id, "secl.registered_version", mv.version)
     return str(mv.version)
 

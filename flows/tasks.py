@@ -3,7 +3,13 @@
 Fan-out tasks (`measure`, `collect`, `ecgen_shard`) are submitted to the flow's Dask task
 runner; their results are cached on their inputs and persisted, so a rerun after a crash
 reuses them. `measure` is keyed on the checkpoint's content digest, not its path: the same
-model measured in the same setting is never simulated twice, even across flow runs.
+model measured in the same setting is never simulated twice, even across flow runs, unless
+the code changed: every cached task takes `code`, the code version of the flow
+(`sentinel.codeversion`: git commit, uncommitted changes under envs/ and sentinel/, mani-skill,
+sapien and torch versions), as an input, so other code never reuses a result.
+
+Each fan-out task is retried once (a timed-out or crashed attempt gets a fresh one); the flow
+sets `timeout_seconds` from `config.timeouts.task_s` when it submits them (`bounded`).
 """
 from __future__ import annotations
 
@@ -22,20 +28,25 @@ CACHED = dict(cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "out_dir" - "
               cache_expiration=timedelta(days=30))
 
 
+def bounded(task_, timeout_s: float):
+    """`task_` with a per-attempt timeout (a hung simulation is interrupted, then retried once)."""
+    return task_.with_options(timeout_seconds=timeout_s)
+
+
 @task(name="measure", task_run_name="measure-{setting.name}", retries=1, **CACHED)
-def measure(checkpoint: str, digest: str, setting: Setting, episodes: int,
+def measure(checkpoint: str, digest: str, setting: Setting, episodes: int, code: str,
             artifact_uri: str | None = None) -> SettingResult:
     return workers.measure_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, episodes)
 
 
 @task(name="collect", task_run_name="collect-{setting.name}", retries=1, **CACHED)
-def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig,
+def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig, code: str,
             artifact_uri: str | None = None) -> workers.CollectStats:
     return workers.collect_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, cfg)
 
 
 @task(name="ecgen-shard", task_run_name="ecgen-{setting.name}-{shard}", retries=1, **CACHED)
-def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig) -> dict[str, bytes]:
+def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig, code: str) -> dict[str, bytes]:
     """One EC-Gen shard (ManiSkill trajectory h5 + json + done marker), returned as file
     contents so the flow can store them whichever machine the worker ran on."""
     import tempfile
@@ -45,3 +56,22 @@ def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig) -> dict[
     with tempfile.TemporaryDirectory() as tmp:
         generate_shard(setting, shard, n, cfg, tmp)
         return {kind: p.read_bytes() for kind, p in shard_paths(tmp, setting, shard).items()}
+
+
+@task(name="train-adapter", cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "dataset_path" - "out_dir"
+      - "run_id" - "tracking_uri", persist_result=True)
+def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_digest: str, lora: dict, train: dict,
+                  beta: float, code: str, out_dir: str, run_id: str, tracking_uri: str) -> str:
+    """The round's online adapter (in the flow process: it uses every core), saved under `out_dir`."""
+    from pathlib import Path
+
+    from sentinel import learn, roundlog
+    from sentinel.checkpoint import save_adapter_dir
+    from sentinel.config import LoraConfig, TrainConfig
+    from sentinel.tracking import Client
+
+    client = Client(tracking_uri, tracking_uri)
+    episodes = workers.load_rollouts(dataset_path)
+    model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
+                                          log_fn=roundlog.train_logger(client, run_id, "train"))
+    return str(save_adapter_dir(model, "online", Path(out_dir) / "online"))

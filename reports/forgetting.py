@@ -17,6 +17,25 @@ def matrix_from_rows(rows: dict[int, dict[str, float]]) -> pd.DataFrame:
     return m
 
 
+def with_row(matrix: pd.DataFrame, round_: int, row: dict[str, float]) -> pd.DataFrame:
+    """`matrix` with row `round_` set to `row`. Nothing is dropped: settings the matrix has not
+    seen become new columns (empty in earlier rounds), columns missing from `row` stay empty in
+    this round."""
+    m = matrix.copy()
+    for setting in row:
+        if setting not in m.columns:
+            m[setting] = float("nan")
+    m.loc[round_] = pd.Series(row, dtype=float).reindex(m.columns)
+    m.index.name = "round"
+    return m.sort_index()
+
+
+def grid_change(matrix: pd.DataFrame, settings: list[str]) -> dict[str, list[str]]:
+    """Settings a grid adds to, and drops from, the matrix's columns."""
+    return {"added": sorted(set(settings) - set(matrix.columns)),
+            "removed": sorted(set(matrix.columns) - set(settings))}
+
+
 def forgetting(matrix: pd.DataFrame) -> pd.DataFrame:
     best_before = matrix.cummax().shift(1)
     return (best_before - matrix).clip(lower=0).fillna(0.0)
@@ -35,8 +54,9 @@ def round_metrics(matrix: pd.DataFrame) -> pd.DataFrame:
 
 
 def to_long(matrix: pd.DataFrame) -> pd.DataFrame:
-    """Long form (round, setting, success_rate): what mlflow.log_table stores."""
-    long = matrix.reset_index().melt(id_vars="round", var_name="setting", value_name="success_rate")
+    """Long form (round, setting, success_rate): what mlflow.log_table stores; cells never
+    measured (a setting added or dropped by a grid change) are left out."""
+    long = matrix.reset_index().melt(id_vars="round", var_name="setting", value_name="success_rate").dropna()
     return long.sort_values(["round", "setting"]).reset_index(drop=True)
 
 

@@ -130,6 +130,21 @@ class TrackingConfig(_Cfg):
     experiment: str = Field("secl", min_length=1, description="MLflow experiment holding every run.")
     model_name: str = Field("secl-policy", min_length=1, description="Registered model name.")
     alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round finishes.")
+    http_retries: int = Field(5, ge=0, le=10, description="Retries of a transient MLflow HTTP failure (408, 429, "
+                              "5xx, refused connection), with exponential backoff; validation errors are not retried.")
+    http_backoff_factor: float = Field(1.0, ge=0, description="Backoff factor of those retries (waits ~ factor * 2^k s).")
+    http_timeout_s: int = Field(60, gt=0, description="Timeout of one MLflow HTTP request, in seconds.")
+
+
+class TimeoutConfig(_Cfg):
+    """Bounds on hung work. A timed-out task is retried once (a fresh attempt), then fails its round."""
+
+    task_s: float = Field(1800, gt=0, description="Most seconds one measure / collect / EC-Gen task may run.")
+    round_s: float = Field(4 * 3600, gt=0, description="Most seconds one SECL round (subflow) may run.")
+    flow_s: float = Field(12 * 3600, gt=0, description="Most seconds the pretrain flow's stages (EC-Gen, training, round-0 "
+                          "evaluation) may run; a SECL flow run is bounded by rounds x round_s.")
+    lock_s: float = Field(1800, gt=0, description="Most seconds to wait for the lineage's writer lock (registration "
+                          "and alias moves) while another flow run holds it.")
 
 
 class PretrainConfig(_Cfg):
@@ -148,6 +163,7 @@ class PretrainConfig(_Cfg):
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
+    timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
     work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where EC-Gen data and the base checkpoint are kept.")
     checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
                                    "working directory) as W_base instead of generating data and training.")
@@ -171,6 +187,11 @@ class LoopConfig(_Cfg):
         "to tell what the round's training learned apart from what the fusion kept (logged as online_sr.*).")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of measure/collect.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
+    timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
+    grid_change: Literal["refuse", "record"] = Field(
+        "refuse", description="When the grid's settings differ from the deployed lineage's matrix: 'refuse' stops "
+        "before any compute (use another tracking.model_name for a separate lineage); 'record' goes on, adds new "
+        "settings as matrix columns, leaves dropped ones empty for this round and tags the round 'secl.grid_change'.")
     work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where datasets, adapters and candidate checkpoints are kept "
                           "(relative to the working directory); cached task results point into it.")
 

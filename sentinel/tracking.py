@@ -3,46 +3,121 @@
 Runs are addressed by id through `MlflowClient`, so stages never depend on a thread's
 "active run". Model versions are registered idempotently (a `secl.key` tag names the round
 that produced them), so a rerun after a crash finds the version instead of adding a duplicate.
+
+Failures fail. `connect` returns a client whose every call raises `MlflowCallError` (naming the
+server and the call) when MLflow fails; only RESOURCE_DOES_NOT_EXIST is read as "absent"
+(`is_absent`), never any other error. Transient HTTP failures (408, 429, 5xx, refused
+connections) are retried with exponential backoff by MLflow's own HTTP client, configured from
+`TrackingConfig`; validation errors (4xx) are not retried.
 """
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import os
-import subprocess
 import tempfile
+import threading
 import time
 from importlib import metadata
 from pathlib import Path
 
 import mlflow
 import pandas as pd
+import requests
 from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from reports import forgetting
+from sentinel import codeversion
 from sentinel.config import TrackingConfig
 
 MATRIX_JSON = "matrix/matrix.json"
-CACHE = Path(os.environ.get("SECL_CACHE", Path.home() / ".cache" / "secl"))
+ABSENT = "RESOURCE_DOES_NOT_EXIST"
+# MLflow 3.x opens experiments without this tag on its GenAI page
+EXPERIMENT_KIND = {"mlflow.experimentKind": "custom_model_development"}
+
+
+def cache_dir() -> Path:
+    """Where downloaded checkpoints are kept (SECL_CACHE, read at call time)."""
+    return Path(os.environ.get("SECL_CACHE", Path.home() / ".cache" / "secl"))
 
 
 class TrackingError(RuntimeError):
     pass
 
 
-def connect(cfg: TrackingConfig) -> MlflowClient:
-    """Point MLflow at the store and check that it answers, before any compute starts."""
+class MlflowCallError(TrackingError, MlflowException):
+    """An MLflow call that failed; `error_code` is MLflow's (e.g. INTERNAL_ERROR)."""
+
+    def __init__(self, server: str, call: str, error: BaseException):
+        self.server, self.call = server, call
+        self.error_code = getattr(error, "error_code", None) or type(error).__name__
+        first = (str(error).strip().splitlines() or [""])[0][:300]
+        RuntimeError.__init__(self, f"MLflow at {server}: {call} failed ({self.error_code}): {first}")
+        self.message = str(self)
+
+    def __str__(self) -> str:
+        return RuntimeError.__str__(self)
+
+
+def is_absent(error: BaseException) -> bool:
+    """True only for MLflow's RESOURCE_DOES_NOT_EXIST; any other failure is a failure."""
+    return getattr(error, "error_code", None) == ABSENT
+
+
+_outer = threading.local()
+
+
+def _describe(args: tuple, kwargs: dict) -> str:
+    parts = [repr(a) if isinstance(a, (str, int, float)) else type(a).__name__ for a in args]
+    parts += [f"{k}={v!r}" if isinstance(v, (str, int, float)) else f"{k}=..." for k, v in kwargs.items()]
+    return ", ".join(p[:80] for p in parts)
+
+
+def _checked(name: str, fn):
+    @functools.wraps(fn)
+    def call(self, *args, **kwargs):
+        if getattr(_outer, "active", False):  # MLflow's own nested calls keep their exceptions
+            return fn(self, *args, **kwargs)
+        _outer.active = True
+        try:
+            return fn(self, *args, **kwargs)
+        except MlflowCallError:
+            raise
+        except (MlflowException, requests.exceptions.RequestException) as e:
+            raise MlflowCallError(self.tracking_uri, f"{name}({_describe(args, kwargs)})", e) from e
+        finally:
+            _outer.active = False
+    return call
+
+
+class Client(MlflowClient):
+    """MlflowClient whose public calls raise `MlflowCallError` naming the server and the call."""
+
+
+for _name, _fn in inspect.getmembers(MlflowClient, inspect.isfunction):
+    if not _name.startswith("_"):
+        setattr(Client, _name, _checked(_name, _fn))
+
+
+def connect(cfg: TrackingConfig) -> Client:
+    """Point MLflow at the store, configure retries, and check that it answers, before any compute."""
     uri = cfg.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
     if not uri:
         raise TrackingError("tracking.tracking_uri: not set (pass it or export MLFLOW_TRACKING_URI)")
     mlflow.set_tracking_uri(uri)
     mlflow.set_registry_uri(uri)
-    client = MlflowClient(uri, uri)
+    # read by MLflow's HTTP client at every request; an explicit environment wins over the config
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", str(cfg.http_retries))
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", str(cfg.http_backoff_factor))
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", str(cfg.http_timeout_s))
+    client = Client(uri, uri)
     saved = {k: os.environ.get(k) for k in ("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "MLFLOW_HTTP_REQUEST_TIMEOUT")}
     os.environ.update(MLFLOW_HTTP_REQUEST_MAX_RETRIES="1", MLFLOW_HTTP_REQUEST_TIMEOUT="10")  # fail fast here
     try:
-        client.search_experiments(max_results=1)
+        MlflowClient(uri, uri).search_experiments(max_results=1)
     except Exception as e:  # noqa: BLE001 - any failure here means "unreachable"
         raise TrackingError(f"tracking.tracking_uri: cannot reach the MLflow tracking server at '{uri}': "
                             f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from e
@@ -54,55 +129,79 @@ def connect(cfg: TrackingConfig) -> MlflowClient:
 
 def experiment_id(client: MlflowClient, name: str) -> str:
     exp = client.get_experiment_by_name(name)
-    return exp.experiment_id if exp else client.create_experiment(name)
+    if exp is None:
+        return client.create_experiment(name, tags=EXPERIMENT_KIND)
+    if "mlflow.experimentKind" not in exp.tags:
+        client.set_experiment_tag(exp.experiment_id, *next(iter(EXPERIMENT_KIND.items())))
+    return exp.experiment_id
+
+
+def registered_model(client: MlflowClient, name: str):
+    """The registered model, or None if MLflow says it does not exist (any other error raises)."""
+    try:
+        return client.get_registered_model(name)
+    except MlflowException as e:
+        if is_absent(e):
+            return None
+        raise
+
+
+def alias_version(client: MlflowClient, name: str, alias: str) -> str | None:
+    """The version `alias` names, or None (no such model, or no such alias on it)."""
+    rm = registered_model(client, name)
+    return None if rm is None else (rm.aliases or {}).get(alias)
 
 
 def resolve_alias(client: MlflowClient, cfg: TrackingConfig) -> ModelVersion:
-    try:
-        return client.get_model_version_by_alias(cfg.model_name, cfg.alias)
-    except MlflowException as e:
+    version = alias_version(client, cfg.model_name, cfg.alias)
+    if version is None:
         raise TrackingError(f"tracking.alias: alias '{cfg.alias}' names no version of registered model "
-                            f"'{cfg.model_name}' (run the pretrain flow first)") from e
+                            f"'{cfg.model_name}' (run the pretrain flow first)")
+    return client.get_model_version(cfg.model_name, str(version))
 
 
 def has_alias(client: MlflowClient, cfg: TrackingConfig) -> bool:
-    try:
-        client.get_model_version_by_alias(cfg.model_name, cfg.alias)
-        return True
-    except MlflowException:
-        return False
+    return alias_version(client, cfg.model_name, cfg.alias) is not None
+
+
+def has_versions(client: MlflowClient, name: str) -> bool:
+    """Whether the lineage `name` has any registered version."""
+    return registered_model(client, name) is not None and bool(
+        client.search_model_versions(f"name = '{name}'", max_results=1))
 
 
 def download_checkpoint(client: MlflowClient, mv: ModelVersion) -> Path:
     """The version's policy checkpoint on local disk (cached per model version)."""
-    return fetch_checkpoint(f"models:/{mv.name}/{mv.version}", CACHE / "models" / mv.name / str(mv.version))
+    return fetch_checkpoint(f"models:/{mv.name}/{mv.version}", cache_dir() / "models" / mv.name / str(mv.version))
 
 
-def fetch_checkpoint(model_uri: str, dst: Path) -> Path:
-    """Download a logged policy model once into `dst`; returns the checkpoint directory inside."""
-    found = sorted(dst.glob("artifacts/*/policy.json"))
+def fetch_checkpoint(uri: str, dst: Path) -> Path:
+    """Download a logged policy (a model URI, or an artifact URI of a checkpoint directory) once
+    into `dst`; returns the checkpoint directory inside. A partial download is never reused: the
+    files land in a temporary sibling that is renamed into place when complete."""
+    found = sorted(dst.rglob("policy.json"))
     if not found:
-        dst.mkdir(parents=True, exist_ok=True)
-        mlflow.artifacts.download_artifacts(artifact_uri=model_uri, dst_path=str(dst))
-        found = sorted(dst.glob("artifacts/*/policy.json"))
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}-", dir=dst.parent))
+        try:
+            mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(tmp))
+        except MlflowException as e:
+            raise MlflowCallError(mlflow.get_tracking_uri(), f"download_artifacts({uri!r})", e) from e
+        try:
+            tmp.rename(dst)
+        except OSError:  # another process finished the same download first
+            pass
+        found = sorted(dst.rglob("policy.json"))
     if len(found) != 1:
-        raise TrackingError(f"model {model_uri} holds {len(found)} policy checkpoints, expected 1")
+        raise TrackingError(f"{uri} holds {len(found)} policy checkpoints, expected 1")
     return found[0].parent
 
 
 def versions_tags(round_: int, dataset_digest: str) -> dict[str, str]:
-    def ver(pkg: str) -> str:
-        try:
-            return metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            return "absent"
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
-                             cwd=Path(__file__).parent).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        sha = "unknown"
-    return {"round": str(round_), "dataset_digest": dataset_digest, "git_sha": sha,
-            "mani_skill_version": ver("mani-skill"), "sapien_version": ver("sapien"), "torch_version": ver("torch")}
+    key, v = codeversion.current()
+    return {"round": str(round_), "dataset_digest": dataset_digest, "git_sha": v["git_commit"],
+            "code_version": key, "code_dirty": v["dirty"],
+            **{k: val for k, val in v.items() if k.endswith("_version")}}
 
 
 def log_policy(run_id: str, checkpoint: Path) -> str:
@@ -118,23 +217,25 @@ def log_policy(run_id: str, checkpoint: Path) -> str:
     return info.model_uri
 
 
+def find_versions(client: MlflowClient, name: str, key: str) -> list[ModelVersion]:
+    """Versions registered under `key`, oldest first (an unknown model has none)."""
+    found = client.search_model_versions(f"name = '{name}' and tag.`secl.key` = '{key}'")
+    return sorted(found, key=lambda mv: int(mv.version))
+
+
 def find_version(client: MlflowClient, name: str, key: str) -> ModelVersion | None:
-    try:
-        found = client.search_model_versions(f"name = '{name}' and tag.`secl.key` = '{key}'")
-    except MlflowException:
-        return None
+    found = find_versions(client, name, key)
     return found[0] if found else None
 
 
 def register(client: MlflowClient, name: str, model_uri: str, key: str, tags: dict[str, str],
              run_id: str) -> ModelVersion:
-    """Register once per key; a half-created version (error before READY) is deleted."""
+    """Register once per key; a half-created version (error before READY) is deleted, and so
+    is a duplicate that a retried request created under the same key."""
     existing = find_version(client, name, key)
     if existing is not None:
         return existing
-    try:
-        client.get_registered_model(name)
-    except MlflowException:
+    if registered_model(client, name) is None:
         client.create_registered_model(name, description="SECL policy: W_base + consolidated offline adapter")
     from mlflow.store.artifact.utils.models import _parse_model_id_if_present
 
@@ -144,7 +245,10 @@ def register(client: MlflowClient, name: str, model_uri: str, key: str, tags: di
         for _ in range(60):
             mv = client.get_model_version(name, mv.version)
             if mv.status == "READY":
-                return mv
+                first = find_versions(client, name, key)[0]
+                if first.version != mv.version:
+                    client.delete_model_version(name, mv.version)
+                return first
             if mv.status == "FAILED_REGISTRATION":
                 break
             time.sleep(0.5)

@@ -140,11 +140,16 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
 
 
 def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | None = None) -> Path:
-    """The checkpoint on this machine: the given path if present (same host / shared disk),
-    else downloaded once from MLflow (`artifact_uri`) into a per-digest cache."""
-    p = Path(checkpoint)
-    if (p / "policy.json").exists() or artifact_uri is None:
-        return p
-    from sentinel.tracking import CACHE, fetch_checkpoint
+    """The checkpoint on this machine: the given path if it holds exactly that checkpoint (same
+    host or a shared disk; checked by content digest), else downloaded once from MLflow
+    (`artifact_uri`: a model URI or an artifact URI) into a per-digest cache."""
+    from sentinel.checkpoint import checkpoint_digest
+    from sentinel.tracking import cache_dir, fetch_checkpoint
 
-    return fetch_checkpoint(artifact_uri, CACHE / "checkpoints" / digest)
+    p = Path(checkpoint)
+    if (p / "policy.json").exists() and (artifact_uri is None or checkpoint_digest(p) == digest):
+        return p
+    if artifact_uri is None:
+        raise FileNotFoundError(f"checkpoint '{checkpoint}' is not on this machine ({os.uname().nodename}, "
+                                f"cwd {os.getcwd()}) and no MLflow URI was given to fetch it from")
+    return fetch_checkpoint(artifact_uri, cache_dir() / "checkpoints" / digest)

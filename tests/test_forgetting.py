@@ -36,3 +36,23 @@ def test_heatmap_and_markdown():
     assert len(fig.axes) == 2  # image + colorbar
     md = forgetting.markdown_summary(matrix(), {1: ["a"]})
     assert "| 1 | 0.70* | 0.80 |" in md and "BWT" in md
+
+
+def test_a_row_with_new_settings_adds_columns_and_drops_nothing():
+    m = forgetting.with_row(matrix(), 3, {"a": 0.4, "c": 0.2, "d": 1.0})  # b not measured, c and d new
+    assert list(m.index) == [0, 1, 2, 3] and set(m.columns) == {"a", "b", "c", "d"}
+    assert m.loc[3, "a"] == 0.4 and m.loc[3, "c"] == 0.2 and m.loc[3, "d"] == 1.0
+    assert pd.isna(m.loc[3, "b"]) and m.loc[:2, ["c", "d"]].isna().all().all()
+    assert m.loc[:2, ["a", "b"]].equals(matrix().loc[:2, ["a", "b"]])  # history untouched
+    # the long form (what is logged and carried forward) keeps every measured cell, and no empty one
+    long = forgetting.to_long(m)
+    assert len(long) == 6 + 3
+    # forgetting and BWT still come out finite; a setting first seen now has no forgetting
+    f = forgetting.forgetting(m)
+    assert f.loc[3, "c"] == 0.0 and f.loc[3, "a"] == pytest.approx(0.3)
+    assert forgetting.round_metrics(m).notna().all().all()
+
+
+def test_grid_change_names_added_and_removed_settings():
+    assert forgetting.grid_change(matrix(), ["a", "c"]) == {"added": ["c"], "removed": ["b"]}
+    assert forgetting.grid_change(matrix(), ["b", "a"]) == {"added": [], "removed": []}

@@ -1,0 +1,119 @@
+"""Crashes end cleanly: Prefect's zombie automation, and reconciliation of what a crash left behind.
+
+A flow-run process that dies outright (SIGKILL, the OOM killer, a lost machine) runs no
+`except` block. Two mechanisms end what it left in Running:
+
+1. Prefect: every flow run, subflows included, emits `prefect.flow-run.heartbeat` events every
+   `PREFECT_FLOWS_HEARTBEAT_FREQUENCY` seconds (the worker's environment sets it). The automation
+   `ensure_zombie_automation` creates marks a flow run Crashed when its heartbeats stop for
+   `ZOMBIE_AFTER_S` seconds (Prefect's documented zombie-flow recipe).
+2. `reconcile`, at the start of every `secl` and `pretrain` flow run (and `python -m flows.cli
+   reconcile`): subflows still Running under a parent that is already final are marked Crashed,
+   and every MLflow run of the experiment still RUNNING whose `prefect.flow_run_id` names a flow
+   run that is final (or unknown to Prefect) is marked FAILED, with the reason in `secl.error`.
+"""
+from __future__ import annotations
+
+from datetime import timedelta
+from uuid import UUID
+
+from mlflow.tracking import MlflowClient
+
+ZOMBIE_AUTOMATION = "secl: crash flow runs whose heartbeats stopped"
+ZOMBIE_AFTER_S = 90  # three missed heartbeats at the minimum frequency (30 s)
+
+
+def ensure_zombie_automation() -> str:
+    """Create the zombie-flow automation unless one of that name exists; returns its id."""
+    from prefect.automations import Automation
+    from prefect.client.schemas.objects import StateType
+    from prefect.events.actions import ChangeFlowRunState
+    from prefect.events.schemas.automations import EventTrigger, Posture
+    from prefect.events.schemas.events import ResourceSpecification
+
+    try:
+        return str(Automation.read(name=ZOMBIE_AUTOMATION).id)
+    except ValueError:
+        pass
+    automation = Automation(
+        name=ZOMBIE_AUTOMATION,
+        description="A flow run that stops sending heartbeats (its process died) is marked Crashed.",
+        trigger=EventTrigger(
+            after={"prefect.flow-run.heartbeat"},
+            expect={"prefect.flow-run.heartbeat", "prefect.flow-run.Completed", "prefect.flow-run.Failed",
+                    "prefect.flow-run.Cancelled", "prefect.flow-run.Crashed"},
+            match=ResourceSpecification({"prefect.resource.id": ["prefect.flow-run.*"]}),
+            for_each={"prefect.resource.id"}, posture=Posture.Proactive, threshold=1,
+            within=timedelta(seconds=ZOMBIE_AFTER_S)),
+        actions=[ChangeFlowRunState(state=StateType.CRASHED, force=True,
+                                    message=f"no heartbeat for {ZOMBIE_AFTER_S} s: the flow-run process died")],
+    ).create()
+    return str(automation.id)
+
+
+def crash_orphaned_subflows() -> list[str]:
+    """Mark Crashed every Running subflow whose parent flow run is already final."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import (FlowRunFilter, FlowRunFilterParentTaskRunId, FlowRunFilterState,
+                                                FlowRunFilterStateType)
+    from prefect.client.schemas.objects import StateType
+    from prefect.states import Crashed
+
+    crashed: list[str] = []
+    with get_client(sync_client=True) as client:
+        running = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            state=FlowRunFilterState(type=FlowRunFilterStateType(any_=[StateType.RUNNING])),
+            parent_task_run_id=FlowRunFilterParentTaskRunId(is_null_=False)))
+        for fr in running:
+            parent = client.read_flow_run(client.read_task_run(fr.parent_task_run_id).flow_run_id)
+            if parent.state is not None and parent.state.is_final():
+                client.set_flow_run_state(fr.id, Crashed(
+                    message=f"parent flow run {parent.name} ({parent.id}) ended {parent.state.name} while this "
+                            f"subflow was running (reconciled)"), force=True)
+                crashed.append(str(fr.id))
+    return crashed
+
+
+def _prefect_state(flow_run_id: str) -> tuple[bool, str]:
+    """(final, description) of a Prefect flow run; an unknown id counts as final."""
+    from prefect.client.orchestration import get_client
+    from prefect.exceptions import ObjectNotFound
+
+    with get_client(sync_client=True) as client:
+        try:
+            fr = client.read_flow_run(UUID(flow_run_id))
+        except (ObjectNotFound, ValueError):
+            return True, f"Prefect flow run {flow_run_id} does not exist"
+    if fr.state is None:
+        return False, "no state"
+    msg = f": {fr.state.message}" if fr.state.message else ""
+    return fr.state.is_final(), f"Prefect flow run {fr.name} ({flow_run_id}) is {fr.state.name}{msg}"
+
+
+def reconcile_mlflow(client: MlflowClient, experiment: str) -> list[str]:
+    """Mark FAILED the RUNNING MLflow runs whose Prefect flow run is over; returns their ids."""
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    failed: list[str] = []
+    for run in client.search_runs([exp.experiment_id], "attributes.status = 'RUNNING'", max_results=1000):
+        fid = run.data.tags.get("prefect.flow_run_id")
+        if not fid:
+            continue
+        final, why = _prefect_state(fid)
+        if final:
+            client.set_tag(run.info.run_id, "secl.status", "failed")
+            client.set_tag(run.info.run_id, "secl.error", f"reconciled: {why}"[:4000])
+            client.set_terminated(run.info.run_id, "FAILED")
+            failed.append(run.info.run_id)
+    return failed
+
+
+def reconcile(client: MlflowClient, experiment: str) -> dict[str, list[str]]:
+    """Both sides, Prefect first (so MLflow sees the subflows' final states)."""
+    subflows = crash_orphaned_subflows()
+    runs = reconcile_mlflow(client, experiment)
+    if subflows or runs:
+        print(f"reconciled after a crash: {len(subflows)} orphaned subflow run(s) marked Crashed in Prefect, "
+              f"{len(runs)} MLflow run(s) marked FAILED ({', '.join(runs) or '-'})")
+    return {"subflows": subflows, "mlflow_runs": runs}

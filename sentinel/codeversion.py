@@ -1,0 +1,78 @@
+"""The version of the code that produces a result: part of every cache key, recorded on every run.
+
+    git commit  +  hash of uncommitted changes under envs/ and sentinel/  +  simulator and torch versions
+
+A cached measurement or collection is reused only if all of it is unchanged: a change to the
+controller, the policy, a task variant or the simulator gives new keys, so round k+1's "before"
+is never round k's "after" from other code. Without git (an installed copy), the hash covers
+every source file under envs/ and sentinel/ instead.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from functools import lru_cache
+from importlib import metadata
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CODE_DIRS = ("envs", "sentinel")
+PACKAGES = ("mani-skill", "sapien", "torch")
+
+
+def _git(root: Path, *args: str) -> str | None:
+    try:
+        r = subprocess.run(["git", *args], cwd=root, capture_output=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.decode(errors="replace") if r.returncode == 0 else None
+
+
+def _package(name: str) -> str:
+    try:
+        return metadata.version(name)
+    except metadata.PackageNotFoundError:
+        return "absent"
+
+
+def _tree_hash(root: Path, files: list[Path]) -> str:
+    h = hashlib.sha256()
+    for f in sorted(files):
+        h.update(str(f.relative_to(root)).encode() + b"\0")
+        h.update(f.read_bytes() if f.is_file() else b"<deleted>")
+        h.update(b"\0")
+    return h.hexdigest()[:16]
+
+
+def code_version(root: Path = ROOT) -> dict[str, str]:
+    """{'git_commit', 'dirty' (hash of uncommitted changes, or 'clean'), package versions}."""
+    commit = (_git(root, "rev-parse", "HEAD") or "").strip()
+    if commit:
+        status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *CODE_DIRS) or ""
+        changed = [root / line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
+        changed = [p for p in changed if p.suffix in (".py", ".yaml", ".yml", ".json") or not p.exists()]
+        dirty = _tree_hash(root, changed) if changed else "clean"
+    else:
+        commit = "none"
+        dirty = _tree_hash(root, [p for d in CODE_DIRS for p in (root / d).rglob("*")
+                                  if p.suffix in (".py", ".yaml", ".yml") and "__pycache__" not in p.parts])
+    return {"git_commit": commit, "dirty": dirty, **{f"{p.replace('-', '_')}_version": _package(p) for p in PACKAGES}}
+
+
+def key_of(version: dict[str, str]) -> str:
+    return hashlib.sha256(json.dumps(version, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@lru_cache(maxsize=None)
+def current() -> tuple[str, dict[str, str]]:
+    """(key, version) of the code this process runs, computed once per process."""
+    version = code_version()
+    return key_of(version), version
+
+
+def run_tags() -> dict[str, str]:
+    """Tags that record the code version on an MLflow run (MLflow's own git tag included)."""
+    key, v = current()
+    return {"mlflow.source.git.commit": v["git_commit"], "secl.code_version": key,
+            "secl.code_dirty": v["dirty"], **{f"secl.{k}": val for k, val in v.items() if k.endswith("_version")}}
