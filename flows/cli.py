@@ -1,4 +1,9 @@
-"""Small command-line helpers around the flows: `python -m flows.cli has-model --profile smoke`."""
+"""Small command-line helpers around the flows.
+
+    python -m flows.cli has-model --profile smoke     exit 0 if the profile's model has its deployed alias
+    python -m flows.cli ensure-automations            create Prefect's zombie-flow automation (idempotent)
+    python -m flows.cli reconcile --profile default   end what a crashed flow run left in Running
+"""
 from __future__ import annotations
 
 import argparse
@@ -13,10 +18,25 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     hm = sub.add_parser("has-model", help="exit 0 if the profile's registered model has its deployed alias")
     hm.add_argument("--profile", default="default")
+    sub.add_parser("ensure-automations", help="create the automation that marks flow runs without heartbeats Crashed")
+    rc = sub.add_parser("reconcile", help="mark orphaned subflows Crashed and their MLflow runs FAILED")
+    rc.add_argument("--profile", default="default")
     args = ap.parse_args(argv)
     if args.cmd == "has-model":
         cfg = loop_profile(args.profile).tracking
         return 0 if tracking.has_alias(tracking.connect(cfg), cfg) else 1
+    if args.cmd == "ensure-automations":
+        from flows.recovery import ZOMBIE_AUTOMATION, ensure_zombie_automation
+
+        print(f"automation '{ZOMBIE_AUTOMATION}': {ensure_zombie_automation()}")
+        return 0
+    if args.cmd == "reconcile":
+        from flows.recovery import reconcile
+
+        cfg = loop_profile(args.profile).tracking
+        out = reconcile(tracking.connect(cfg), cfg.experiment)
+        print(f"{len(out['subflows'])} subflow run(s) marked Crashed, {len(out['mlflow_runs'])} MLflow run(s) FAILED")
+        return 0
     return 2
 
 

@@ -132,7 +132,7 @@ class TrackingConfig(_Cfg):
     alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round finishes.")
     http_retries: int = Field(5, ge=0, le=10, description="Retries of a transient MLflow HTTP failure (408, 429, "
                               "5xx, refused connection), with exponential backoff; validation errors are not retried.")
-    http_backoff_factor: float = Field(1.0, ge=0, description="Backoff factor of those retries (waits ~ factor * 2^k s).")
+    http_backoff_factor: int = Field(1, ge=0, description="Backoff factor of those retries (waits ~ factor * 2^k s).")
     http_timeout_s: int = Field(60, gt=0, description="Timeout of one MLflow HTTP request, in seconds.")
 
 
