@@ -76,9 +76,9 @@ def _describe(args: tuple, kwargs: dict) -> str:
     return ", ".join(p[:80] for p in parts)
 
 
-def _checked(name: str, fn):
-    @functools.wraps(fn)
+def _checked(name: str):
     def call(self, *args, **kwargs):
+        fn = getattr(MlflowClient, name)  # looked up per call: patching MlflowClient reaches it
         if getattr(_outer, "active", False):  # MLflow's own nested calls keep their exceptions
             return fn(self, *args, **kwargs)
         _outer.active = True
@@ -90,6 +90,8 @@ def _checked(name: str, fn):
             raise MlflowCallError(self.tracking_uri, f"{name}({_describe(args, kwargs)})", e) from e
         finally:
             _outer.active = False
+    call.__name__ = call.__qualname__ = name
+    call.__doc__ = getattr(MlflowClient, name).__doc__
     return call
 
 
@@ -99,7 +101,7 @@ class Client(MlflowClient):
 
 for _name, _fn in inspect.getmembers(MlflowClient, inspect.isfunction):
     if not _name.startswith("_"):
-        setattr(Client, _name, _checked(_name, _fn))
+        setattr(Client, _name, _checked(_name))
 
 
 def connect(cfg: TrackingConfig) -> Client:
