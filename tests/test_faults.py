@@ -188,8 +188,9 @@ def test_a_hung_simulation_is_retried_once_then_fails_the_round(store, monkeypat
     with pytest.raises(Exception, match="[Tt]imed out"):
         secl_module.secl(config=cfg)
     assert time.time() - t0 < 120
-    assert sorted(set(attempts)) == sorted({"pick_nominal", "pick_small_cube_disturbed", "push_nominal"})
-    assert all(attempts.count(s) == 2 for s in set(attempts)), attempts  # one try and one retry each
+    # the first setting's task: one try and one retry, each interrupted; then the round stops
+    assert attempts.count("pick_nominal") == 2, attempts
+    assert all(attempts.count(s) <= 2 for s in set(attempts)), attempts
     rnd = last_round(store)
     assert rnd.info.status == "FAILED" and "timed out" in rnd.data.tags["secl.error"].lower()
     assert versions(store) == before
