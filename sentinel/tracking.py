@@ -16,6 +16,7 @@ import functools
 import inspect
 import json
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -187,12 +188,15 @@ def fetch_checkpoint(uri: str, dst: Path) -> Path:
         tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}-", dir=dst.parent))
         try:
             mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(tmp))
-        except MlflowException as e:
-            raise MlflowCallError(mlflow.get_tracking_uri(), f"download_artifacts({uri!r})", e) from e
+        except BaseException as e:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if isinstance(e, MlflowException):
+                raise MlflowCallError(mlflow.get_tracking_uri(), f"download_artifacts({uri!r})", e) from e
+            raise
         try:
             tmp.rename(dst)
         except OSError:  # another process finished the same download first
-            pass
+            shutil.rmtree(tmp, ignore_errors=True)
         found = sorted(dst.rglob("policy.json"))
     if len(found) != 1:
         raise TrackingError(f"{uri} holds {len(found)} policy checkpoints, expected 1")
