@@ -3,7 +3,10 @@
 PROFILE ?= default
 PREFECT_PORT ?= 4200
 MLFLOW_PORT ?= 5000
-export PROFILE PREFECT_PORT MLFLOW_PORT
+# MLflow's tracking store: sqlite (a file under .secl/mlflow) or postgres (a private PostgreSQL
+# cluster on 127.0.0.1, port SECL_PG_PORT (default 5433), that scripts/services.sh creates and stops).
+BACKEND ?= sqlite
+export PROFILE PREFECT_PORT MLFLOW_PORT BACKEND
 PY := .venv/bin/python
 
 .PHONY: install demo stop status test test-fast bench bench-sentinel checkpoint settings

@@ -127,6 +127,7 @@ def pretrain(profile: Literal["smoke", "default"] = "default", config: PretrainC
     if cfg.checkpoint and not (Path(cfg.checkpoint) / "policy.json").exists():
         raise ValueError(f"checkpoint: no policy checkpoint (policy.json) at '{cfg.checkpoint}'")
     client = tracking.connect(cfg.tracking)
+    recovery.check_heartbeats()
     recovery.reconcile(client, cfg.tracking.experiment)
     name = cfg.tracking.model_name
     if not force and tracking.has_versions(client, name):

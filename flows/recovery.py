@@ -4,9 +4,11 @@ A flow-run process that dies outright (SIGKILL, the OOM killer, a lost machine) 
 `except` block. Two mechanisms end what it left in Running:
 
 1. Prefect: every flow run, subflows included, emits `prefect.flow-run.heartbeat` events every
-   `PREFECT_FLOWS_HEARTBEAT_FREQUENCY` seconds (the worker's environment sets it). The automation
-   `ensure_zombie_automation` creates marks a flow run Crashed when its heartbeats stop for
-   `ZOMBIE_AFTER_S` seconds (Prefect's documented zombie-flow recipe).
+   `PREFECT_FLOWS_HEARTBEAT_FREQUENCY` seconds (scripts/env.sh sets 30 for the worker and the
+   CLI; Prefect's default is 180). The automation `ensure_zombie_automation` creates marks a flow
+   run Crashed when its heartbeats stop for `ZOMBIE_AFTER_S` seconds (Prefect's documented
+   zombie-flow recipe); `check_heartbeats` refuses to start a flow whose own heartbeats would be
+   too slow for that window.
 2. `reconcile`, at the start of every `secl` and `pretrain` flow run (and `python -m flows.cli
    reconcile`): subflows still Running under a parent that is already final are marked Crashed,
    and every MLflow run of the experiment still RUNNING whose `prefect.flow_run_id` names a flow
@@ -49,6 +51,25 @@ def ensure_zombie_automation() -> str:
                                     message=f"no heartbeat for {ZOMBIE_AFTER_S} s: the flow-run process died")],
     ).create()
     return str(automation.id)
+
+
+def check_heartbeats() -> None:
+    """Refuse to run where the zombie automation would take this flow run's own heartbeats for a
+    death: heartbeats must come at least twice per automation window (Prefect's default is one
+    per 180 s; scripts/env.sh sets PREFECT_FLOWS_HEARTBEAT_FREQUENCY=30)."""
+    from prefect.automations import Automation
+    from prefect.settings import get_current_settings
+
+    try:
+        window = Automation.read(name=ZOMBIE_AUTOMATION).trigger.within.total_seconds()
+    except ValueError:
+        return  # no automation on this server: nothing can crash a slow heartbeat
+    freq = get_current_settings().flows.heartbeat_frequency
+    if freq is not None and 2 * freq > window:
+        raise ValueError(f"PREFECT_FLOWS_HEARTBEAT_FREQUENCY={freq}: the automation '{ZOMBIE_AUTOMATION}' marks "
+                         f"a flow run Crashed after {window:.0f} s without a heartbeat, so this run would be crashed "
+                         f"while alive; set PREFECT_FLOWS_HEARTBEAT_FREQUENCY to at most {int(window // 2)} "
+                         f"(scripts/env.sh sets 30)")
 
 
 def crash_orphaned_subflows() -> list[str]:

@@ -83,6 +83,7 @@ def secl(profile: Literal["smoke", "default"] = "default", config: LoopConfig | 
     cfg = config or loop_profile(profile)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
     client = tracking.connect(cfg.tracking)                                   # unreachable server too
+    recovery.check_heartbeats()                                               # heartbeats the zombie automation accepts
     recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
     change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
     parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")

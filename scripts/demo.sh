@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# make demo: servers -> work pool -> deployments -> worker -> pretrain if needed -> secl/loop.
+# make demo: servers -> work pool -> deployments -> automations -> worker -> pretrain if needed -> secl/loop.
+# BACKEND=postgres puts MLflow's tracking store on a private PostgreSQL cluster (scripts/services.sh).
 set -euo pipefail
 . "$(dirname "$0")/env.sh"
 PROFILE=${PROFILE:-default}
@@ -12,6 +13,7 @@ P="$VENV_BIN/prefect"
 env -u SECL_PROJECT_DIR "$P" --no-prompt deploy --all >"$SECL_STATE/logs/deploy.log" 2>&1 \
   || { cat "$SECL_STATE/logs/deploy.log"; exit 1; }
 echo "[demo] deployed secl/loop (nightly 02:00 UTC) and pretrain/offline"
+"$VENV_BIN/python" -m flows.cli ensure-automations
 "$SECL_ROOT/scripts/services.sh" worker
 
 MODEL=$("$VENV_BIN/python" -c "from sentinel.config import loop_profile as p; print(p('$PROFILE').tracking.model_name)")
@@ -25,7 +27,7 @@ echo "[demo] running secl/loop (profile $PROFILE)"
 cat <<MSG
 
 [demo] done.
-  MLflow UI:  http://$SECL_HOST:$MLFLOW_PORT   (experiment 'secl': parent run, round runs, matrix, heatmap; model '$MODEL')
-  Prefect UI: http://$SECL_HOST:$PREFECT_PORT  (deployment secl/loop with its nightly schedule)
+  MLflow UI:  http://$SECL_CLIENT_HOST:$MLFLOW_PORT   (experiment 'secl': parent run, round runs, matrix, heatmap; model '$MODEL'; store: $BACKEND)
+  Prefect UI: http://$SECL_CLIENT_HOST:$PREFECT_PORT  (deployment secl/loop with its nightly schedule)
   The servers and the worker keep running (the nightly schedule needs them); 'make stop' stops them.
 MSG

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh Debian 12/13 machine (root, no GPU):
-#   system Vulkan driver (Mesa >= 25 lavapipe, which SAPIEN accepts), a venv in .venv,
+#   system Vulkan driver (Mesa >= 25 lavapipe, which SAPIEN accepts), Debian's PostgreSQL server
+#   (for BACKEND=postgres; the scripts run their own cluster, not the system one), a venv in .venv,
 #   torch==2.13.0 (CPU build) first, then the project and its pinned dependencies.
 # Re-running is cheap: each step is skipped when its stamp is newer than its inputs.
 set -euo pipefail
@@ -38,6 +39,22 @@ install_vulkan() {
   fi
 }
 
+install_postgres() { # Debian's postgresql (15 on Debian 12, 17 on 13): BACKEND=postgres runs a private cluster
+  local f
+  for f in /usr/lib/postgresql/*/bin/initdb; do [ -x "$f" ] && return 0; done
+  if ! command -v apt-get >/dev/null 2>&1; then
+    echo "[install] no PostgreSQL initdb under /usr/lib/postgresql/<version>/bin and no apt-get: BACKEND=postgres will not work (BACKEND=sqlite does)"
+    return 0
+  fi
+  local S; S=$(need_sudo)
+  echo "[install] PostgreSQL server (Debian's postgresql package)"
+  $S apt-get update -qq
+  $S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql >/dev/null
+  for f in /usr/lib/postgresql/*/bin/initdb; do [ -x "$f" ] && return 0; done
+  echo "[install] apt-get installed postgresql, but no /usr/lib/postgresql/<version>/bin/initdb appeared" >&2
+  return 1
+}
+
 install_python() {
   local stamp="$VENV/.installed"
   if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then return 0; fi
@@ -50,5 +67,6 @@ install_python() {
 }
 
 install_vulkan
+install_postgres
 install_python
 echo "[install] ready: $VENV"

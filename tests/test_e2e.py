@@ -4,14 +4,24 @@ then assertions on the MLflow store. Uses scripts/services.sh, the same script `
 """
 from __future__ import annotations
 
+import json
 import os
+import re
+import shutil
+import signal
 import socket
 import subprocess
 import sys
+import time
+import uuid
 from pathlib import Path
 
 import pytest
+import requests
 from mlflow.tracking import MlflowClient
+
+from sentinel import tracking
+from sentinel.config import loop_profile
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[1]
@@ -24,15 +34,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def newest_pg_bindir() -> Path | None:
+    """Debian's newest /usr/lib/postgresql/<version>/bin with an initdb (what services.sh uses)."""
+    found = [p.parent for p in Path("/usr/lib/postgresql").glob("*/bin/initdb") if os.access(p, os.X_OK)]
+    key = lambda b: tuple(int(x) if x.isdigit() else 0 for x in b.parent.name.split("."))  # noqa: E731
+    return max(found, key=key) if found else None
+
+
+PG_BIN = newest_pg_bindir()
+BACKEND = "postgres" if PG_BIN else "sqlite"  # the module runs against PostgreSQL wherever it is installed
+
+
 @pytest.fixture(scope="module")
 def services(tmp_path_factory):
     state = tmp_path_factory.mktemp("e2e")
-    pp, mp = free_port(), free_port()
+    pp, mp, pgp = free_port(), free_port(), free_port()
+    print(f"[e2e] MLflow backend: {BACKEND}"
+          + (f" (private cluster of {PG_BIN}, port {pgp})" if PG_BIN else " (no initdb under /usr/lib/postgresql/*/bin)"))
     env = dict(os.environ, SECL_STATE=str(state), PREFECT_PORT=str(pp), MLFLOW_PORT=str(mp),
+               BACKEND=BACKEND, SECL_PG_PORT=str(pgp),
                PREFECT_HOME=str(state / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(state / "prefect" / "storage"),
                PREFECT_API_URL=f"http://127.0.0.1:{pp}/api", MLFLOW_TRACKING_URI=f"http://127.0.0.1:{mp}",
                SECL_CACHE=str(state / "cache"), SECL_WORK_DIR=str(state / "work"), PREFECT_WORKER_QUERY_SECONDS="2")
     env.pop("SECL_PROJECT_DIR", None)
+    env.pop("SECL_PG_DATA", None)
 
     def sh(*cmd, check=True, timeout=900):
         r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout)
@@ -44,11 +69,42 @@ def services(tmp_path_factory):
         sh("bash", "scripts/services.sh", "start", timeout=300)
         sh("bash", "scripts/services.sh", "worker", timeout=120)
         sh(str(BIN / "prefect"), "--no-prompt", "deploy", "--all", timeout=300)
+        sh(str(BIN / "python"), "-m", "flows.cli", "ensure-automations", timeout=120)
         yield sh, env
     finally:
         sh("bash", "scripts/services.sh", "stop", check=False, timeout=120)
         for log in (state / "logs").glob("*.log"):
-            print(f"--- {log.name} (tail)\n" + "\n".join(log.read_text(errors="replace").splitlines()[-30:]))
+            if log.exists():  # postgres.log is a link into the cluster's data directory
+                print(f"--- {log.name} (tail)\n" + "\n".join(log.read_text(errors="replace").splitlines()[-30:]))
+        pg_path = state / "pg.path"
+        if pg_path.exists():  # a data directory outside the state (/var/tmp fallback) is not tmp_path's to clean
+            data = Path(pg_path.read_text().strip())
+            if state not in data.parents:
+                shutil.rmtree(data, ignore_errors=True)
+
+
+def test_mlflow_backend_is_postgres(services):
+    """The MLflow server stores runs in the private PostgreSQL cluster: an experiment created
+    through the REST API is a row of `experiments` in database mlflow, read with psql."""
+    if BACKEND != "postgres":
+        pytest.skip("PostgreSQL is not installed (no initdb under /usr/lib/postgresql/*/bin); MLflow ran on sqlite")
+    _, env = services
+    state, uri = Path(env["SECL_STATE"]), env["MLFLOW_TRACKING_URI"]
+    passfile = state / "pg.pgpass"
+    assert passfile.stat().st_mode & 0o777 == 0o600
+    assert not (state / "mlflow" / "mlflow.db").exists()
+    client = MlflowClient(uri, uri)
+    name = f"pg-probe-{uuid.uuid4().hex[:8]}"
+    exp_id = client.create_experiment(name)
+    try:
+        r = subprocess.run(
+            [str(PG_BIN / "psql"), "-X", "-tA", "-h", "127.0.0.1", "-p", env["SECL_PG_PORT"], "-U", "mlflow",
+             "-d", "mlflow", "-c", f"SELECT experiment_id FROM experiments WHERE name = '{name}'"],
+            env=dict(env, PGPASSFILE=str(passfile)), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert r.stdout.strip() == exp_id
+    finally:
+        client.delete_experiment(exp_id)
 
 
 def test_deployments_have_the_nightly_schedule_and_concurrency_limit(services):
@@ -91,3 +147,132 @@ def test_pretrain_then_loop_through_the_worker(services):
     assert mv.tags["matrix_run_id"] == rnd.info.run_id
     art = sh(str(BIN / "prefect"), "artifact", "inspect", "secl-summary").stdout
     assert "Round x setting success rate" in art and "Round 1: finished" in art
+
+
+# ---------------------------------------------------------------- faults, through the real worker
+
+def api(env: dict, path: str, body: dict | None = None):
+    url = env["PREFECT_API_URL"] + path
+    r = requests.post(url, json=body or {}, timeout=30) if body is not None else requests.get(url, timeout=30)
+    r.raise_for_status()
+    return r.json()
+
+
+def flow_run(env: dict, fid: str) -> dict:
+    return api(env, f"/flow_runs/{fid}")
+
+
+def subflows(env: dict, parent_id: str) -> list[dict]:
+    tasks = api(env, "/task_runs/filter", {"flow_runs": {"id": {"any_": [parent_id]}}})
+    ids = [t["id"] for t in tasks]
+    return api(env, "/flow_runs/filter", {"flow_runs": {"parent_task_run_id": {"any_": ids}}}) if ids else []
+
+
+def start_loop(sh, config=None) -> str:
+    params = ["-p", "profile=smoke"] if config is None else ["--params", json.dumps(
+        {"profile": "smoke", "config": json.loads(config.model_dump_json())})]
+    out = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", *params).stdout
+    return re.search(r"UUID: ([0-9a-f-]{36})", out).group(1)
+
+
+def wait_for(what: str, check, seconds: float, every: float = 2.0):
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        got = check()
+        if got:
+            return got
+        time.sleep(every)
+    raise AssertionError(f"{what}: not within {seconds} s")
+
+
+def pids_of_flow_run(fid: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if f"PREFECT__FLOW_RUN_ID={fid}".encode() in (proc / "environ").read_bytes().split(b"\0"):
+                    pids.append(int(proc.name))
+            except OSError:
+                continue
+    return pids
+
+
+def mlflow_runs(env: dict, filt: str):
+    client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
+    exp = client.get_experiment_by_name("secl-smoke")
+    return client, client.search_runs([exp.experiment_id], filt, order_by=["start_time ASC"])
+
+
+def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
+    """SIGKILL the flow-run process (as the OOM killer does) while it measures."""
+    sh, env = services
+    client, _ = mlflow_runs(env, "")
+    versions_before = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
+    # 5 episodes per setting instead of 6: the deployed version's measurement is not in the cache
+    cfg = loop_profile("smoke").model_copy(update={"eval_episodes": 5, "work_dir": env["SECL_WORK_DIR"]})
+    fid = start_loop(sh, cfg)
+
+    def measuring():
+        running = api(env, "/task_runs/filter", {"task_runs": {"name": {"like_": "measure-"},
+                                                               "state": {"type": {"any_": ["RUNNING"]}}}})
+        return [t for t in running if t["flow_run_id"] != fid] and pids_of_flow_run(fid)
+
+    wait_for("a measure task of the loop running", measuring, 300, every=0.5)
+    (sub,) = subflows(env, fid)
+    # the flow-run process itself (the worker starts it as `python -m prefect.engine`), not its children
+    engine = [p for p in pids_of_flow_run(fid) if b"prefect.engine" in Path(f"/proc/{p}/cmdline").read_bytes()]
+    assert engine, pids_of_flow_run(fid)
+    for pid in engine:
+        os.kill(pid, signal.SIGKILL)
+    t_kill = time.time()
+
+    # Prefect: the worker reports the parent Crashed; the heartbeat automation crashes the subflow
+    wait_for("parent flow run Crashed", lambda: flow_run(env, fid)["state"]["type"] == "CRASHED", 120)
+    state = wait_for("round subflow Crashed", lambda: (s := flow_run(env, sub["id"])["state"])["type"] == "CRASHED"
+                     and s, 300, every=5)
+    print(f"subflow Crashed {time.time() - t_kill:.0f} s after the kill: {state['message']}")
+
+    # the next run reconciles MLflow and completes the round, with no duplicate version or matrix row
+    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", "--watch")
+    assert "Completed" in r.stdout + r.stderr
+    client, everything = mlflow_runs(env, "")
+    killed = [run for run in everything if run.data.tags.get("prefect.flow_run_id") in (fid, sub["id"])]
+    assert {run.data.tags["secl.kind"] for run in killed} == {"loop", "round"}
+    for run in killed:
+        assert run.info.status == "FAILED", (run.data.tags, run.info.status)
+        assert run.data.tags["secl.error"].startswith("reconciled: Prefect flow run")
+    _, running = mlflow_runs(env, "attributes.status = 'RUNNING'")
+    assert running == []
+    versions = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
+    assert versions == versions_before + [versions_before[-1] + 1]
+    mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
+    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    assert list(matrix.index) == list(range(len(versions)))
+
+
+def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
+    sh, env = services
+    first, second = start_loop(sh), start_loop(sh)
+    seen_waiting = []
+
+    def both_final():
+        a, b = flow_run(env, first)["state"], flow_run(env, second)["state"]
+        if a["type"] == "RUNNING" and b["name"] == "AwaitingConcurrencySlot":
+            seen_waiting.append(True)
+        return a["type"] in FINAL and b["type"] in FINAL and (a, b)
+
+    a, b = wait_for("both loop runs final", both_final, 900, every=1)
+    assert a["type"] == b["type"] == "COMPLETED", (a, b)
+    assert seen_waiting, "the second run never waited for the first"
+    _, rounds = mlflow_runs(env, f"tags.`secl.kind` = 'round'")
+    parents = {p.info.run_id: p.data.tags["prefect.flow_run_id"]
+               for p in mlflow_runs(env, "tags.`secl.kind` = 'loop'")[1]}
+    ours = [r for r in rounds if parents.get(r.data.tags["mlflow.parentRunId"]) in (first, second)]
+    assert len(ours) == 2
+    r1, r2 = sorted(ours, key=lambda r: r.info.start_time)
+    assert r1.info.end_time <= r2.info.start_time, "rounds interleaved"
+    assert int(r2.data.tags["secl.round"]) == int(r1.data.tags["secl.round"]) + 1
+    assert r2.data.tags["secl.deployed_version"] == r1.data.tags["secl.registered_version"]
+
+
+FINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
