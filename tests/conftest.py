@@ -35,3 +35,12 @@ def smoke_checkpoint() -> Path:
     if not (SMOKE_CHECKPOINT / "policy.json").exists():
         pytest.fail(f"missing committed test checkpoint {SMOKE_CHECKPOINT} (regenerate: make checkpoint)")
     return SMOKE_CHECKPOINT
+
+
+@pytest.fixture(scope="module")
+def harness():
+    """A temporary Prefect server for the flows of one test module (Prefect's own test harness)."""
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=120):
+        yield

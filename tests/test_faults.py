@@ -23,14 +23,6 @@ pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
 
 @pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
-
-
-@pytest.fixture(scope="module")
 def store(tmp_path_factory, harness, smoke_checkpoint) -> TrackingConfig:
     from flows.pretrain import pretrain
 

@@ -15,14 +15,6 @@ pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
 
 @pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
-
-
-@pytest.fixture(scope="module")
 def store(tmp_path_factory) -> TrackingConfig:
     d = tmp_path_factory.mktemp("mlflow")
     uri = f"sqlite:///{d}/mlflow.db"

@@ -44,14 +44,6 @@ def wait_until(check, seconds: float, what: str) -> None:
 
 
 @pytest.fixture(scope="module")
-def harness():
-    from prefect.testing.utilities import prefect_test_harness
-
-    with prefect_test_harness(server_startup_timeout=120):
-        yield
-
-
-@pytest.fixture(scope="module")
 def cluster(tmp_path_factory, harness):
     from prefect.settings import PREFECT_API_URL
 
