@@ -261,10 +261,21 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
 # ---------------------------------------------------------------- train / fuse
 
 def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset: Dataset, cfg: LoopConfig) -> str:
-    out = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
-    return tasks.train_adapter(deployed.checkpoint, deployed.digest, dataset.path, dataset.digest,
-                               cfg.lora.model_dump(), cfg.train.model_dump(), cfg.secl.beta, codeversion.current()[0],
-                               str(out), rnd.run_id, client.tracking_uri)
+    out_dir = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
+    args = (deployed.checkpoint, deployed.digest, dataset.path, dataset.digest, cfg.lora.model_dump(),
+            cfg.train.model_dump(), cfg.secl.beta, codeversion.current()[0], str(out_dir), rnd.run_id,
+            client.tracking_uri)
+    out = tasks.train_adapter(*args)
+    if not Path(out["online_dir"]).exists():  # a cached result whose files are gone (another machine, a clean-up)
+        out = tasks.train_adapter.with_options(refresh_cache=True)(*args)
+    if not any(k.startswith("train.") for k in client.get_run(rnd.run_id).data.metrics):
+        # a cached adapter (a rerun, or the same data and code in another run): log its curves here too
+        log = roundlog.train_logger(client, rnd.run_id, "train")
+        for step, metrics in out["history"]:
+            log(metrics, step)
+        client.set_tag(rnd.run_id, "secl.train_cached", "true")
+        print(f"train: reused the cached adapter of identical inputs ({len(out['history'])} logged points)")
+    return out["online_dir"]
 
 
 def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, cfg: LoopConfig) -> Candidate:

@@ -61,8 +61,9 @@ def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig, code: st
 @task(name="train-adapter", cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "dataset_path" - "out_dir"
       - "run_id" - "tracking_uri", persist_result=True)
 def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_digest: str, lora: dict, train: dict,
-                  beta: float, code: str, out_dir: str, run_id: str, tracking_uri: str) -> str:
-    """The round's online adapter (in the flow process: it uses every core), saved under `out_dir`."""
+                  beta: float, code: str, out_dir: str, run_id: str, tracking_uri: str) -> dict:
+    """The round's online adapter (in the flow process: it uses every core), saved under `out_dir`.
+    Losses go to `run_id` live and come back as `history`, so a cached result can log them too."""
     from pathlib import Path
 
     from sentinel import learn, roundlog
@@ -70,8 +71,14 @@ def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_diges
     from sentinel.config import LoraConfig, TrainConfig
     from sentinel.tracking import Client
 
-    client = Client(tracking_uri, tracking_uri)
+    live = roundlog.train_logger(Client(tracking_uri, tracking_uri), run_id, "train")
+    history: list[tuple[int, dict[str, float]]] = []
+
+    def log(metrics: dict[str, float], step: int) -> None:
+        history.append((step, dict(metrics)))
+        live(metrics, step)
+
     episodes = workers.load_rollouts(dataset_path)
     model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
-                                          log_fn=roundlog.train_logger(client, run_id, "train"))
-    return str(save_adapter_dir(model, "online", Path(out_dir) / "online"))
+                                          log_fn=log)
+    return {"online_dir": str(save_adapter_dir(model, "online", Path(out_dir) / "online")), "history": history}

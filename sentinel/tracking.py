@@ -50,17 +50,26 @@ class TrackingError(RuntimeError):
 
 
 class MlflowCallError(TrackingError, MlflowException):
-    """An MLflow call that failed; `error_code` is MLflow's (e.g. INTERNAL_ERROR)."""
+    """An MLflow call that failed; `error_code` is MLflow's (e.g. INTERNAL_ERROR). Picklable, so a
+    Dask worker's failure reaches the flow intact."""
 
-    def __init__(self, server: str, call: str, error: BaseException):
+    def __init__(self, server: str, call: str, error: BaseException | None = None, *,
+                 error_code: str | None = None, detail: str | None = None):
         self.server, self.call = server, call
-        self.error_code = getattr(error, "error_code", None) or type(error).__name__
-        first = (str(error).strip().splitlines() or [""])[0][:300]
-        RuntimeError.__init__(self, f"MLflow at {server}: {call} failed ({self.error_code}): {first}")
+        self.error_code = error_code or getattr(error, "error_code", None) or type(error).__name__
+        self.detail = detail if detail is not None else (str(error).strip().splitlines() or [""])[0][:300]
+        RuntimeError.__init__(self, f"MLflow at {server}: {call} failed ({self.error_code}): {self.detail}")
         self.message = str(self)
+
+    def __reduce__(self):
+        return _rebuild_call_error, (self.server, self.call, self.error_code, self.detail)
 
     def __str__(self) -> str:
         return RuntimeError.__str__(self)
+
+
+def _rebuild_call_error(server: str, call: str, error_code: str, detail: str) -> MlflowCallError:
+    return MlflowCallError(server, call, error_code=error_code, detail=detail)
 
 
 def is_absent(error: BaseException) -> bool:

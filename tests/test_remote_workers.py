@@ -59,7 +59,9 @@ def cluster(tmp_path_factory, harness):
         procs.append(subprocess.Popen(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,
                                       start_new_session=True))
 
-    base = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_TRACKING_URI=uri)
+    # MLflow's set_tracking_uri / set_registry_uri (earlier tests) also export them: override both
+    base = dict(os.environ, MLFLOW_SERVER_ENABLE_JOB_EXECUTION="false", MLFLOW_TRACKING_URI=uri,
+                MLFLOW_REGISTRY_URI=uri)
     start("mlflow", [str(BIN / "mlflow"), "server", "--host", "127.0.0.1", "--port", str(mlflow_port),
                      "--workers", "1", "--backend-store-uri", f"sqlite:///{root}/mlflow.db",
                      "--artifacts-destination", str(root / "artifacts")], root, base)
@@ -109,7 +111,11 @@ def test_a_round_on_an_existing_dask_cluster_fetches_every_checkpoint(cluster, s
     pre.runner.address = cluster["address"]
     assert pretrain(config=pre)["status"] == "trained"
 
-    cfg = loop_profile("smoke").model_copy(update={"tracking": store, "work_dir": "work"})
+    # Inputs no other test module uses: Prefect hands the flow's result storage to the tasks it
+    # sends to Dask, so on this one machine an identical measurement cached by another module
+    # would be reused instead of fetched and simulated.
+    cfg = loop_profile("smoke").model_copy(update={"tracking": store, "work_dir": "work", "eval_episodes": 4})
+    cfg.collect.starts = 3
     cfg.runner.address = cluster["address"]
     assert cfg.evaluate_online
     out = secl(config=cfg)

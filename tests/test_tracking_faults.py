@@ -119,3 +119,17 @@ def test_a_persistent_server_error_fails_instead_of_reading_as_absent(fake):
 def test_an_unreachable_server_is_reported_before_any_compute():
     with pytest.raises(tracking.TrackingError, match="cannot reach the MLflow tracking server at 'http://127.0.0.1:9'"):
         tracking.connect(TrackingConfig(tracking_uri="http://127.0.0.1:9"))
+
+
+def test_a_call_error_survives_pickling():
+    """Dask sends a worker's exception to the flow pickled."""
+    import pickle
+
+    from mlflow.exceptions import MlflowException
+    from mlflow.protos.databricks_pb2 import RESOURCE_DOES_NOT_EXIST
+
+    e = tracking.MlflowCallError("http://mlflow:5000", "download_artifacts('models:/m/1')",
+                                 MlflowException("no such model", error_code=RESOURCE_DOES_NOT_EXIST))
+    back = pickle.loads(pickle.dumps(e))
+    assert type(back) is tracking.MlflowCallError and str(back) == str(e)
+    assert back.error_code == "RESOURCE_DOES_NOT_EXIST" and tracking.is_absent(back)
