@@ -37,10 +37,10 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
     t_deploy = stages.Clock.now()
     deployed = stages.deploy(client, cfg)
     rnd = stages.open_round(client, cfg, deployed, parent_run_id)
-    stages.record_grid_change(client, rnd, grid_change)
     clock = stages.Clock(client, rnd, start=t_deploy)
-    clock.record("deploy", stages.Clock.now() - t_deploy)
     try:
+        clock.record("deploy", stages.Clock.now() - t_deploy)
+        stages.record_grid_change(client, rnd, grid_change)
         with clock("measure"):
             before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri,
                                     cfg.timeouts.task_s)
