@@ -2,7 +2,7 @@
 
 Wrapper stack, inside out::
 
-    ManiSkill task (gym.make: state obs, pd_ee_delta_pos, TimeLimit = setting.max_episode_steps)
+    ManiSkill task (gym.make: no obs of its own, pd_ee_delta_pos, TimeLimit = setting.max_episode_steps)
       -> SECLObservation            obs -> (num_envs, 32) state vector
       -> setting.wrappers, in order (observation_noise, action_disturbance)
       -> RecordEpisode              only with record_dir: ManiSkill h5 + json, no video
@@ -25,7 +25,8 @@ __all__ = ["CONTROL_MODE", "OBS_MODE", "make_env", "resolve_backend"]
 
 CONTROL_MODE = "pd_ee_delta_pos"
 """4-d action in [-1, 1]: TCP dx, dy, dz (1 = 10 cm target offset) and gripper (-1 closed, +1 open)."""
-OBS_MODE = "state"
+OBS_MODE = "none"
+"""ManiSkill computes no observation of its own: `SECLObservation` builds the state vector."""
 Backend = Literal["auto", "cpu", "gpu"]
 
 

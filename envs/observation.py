@@ -33,7 +33,7 @@ import torch
 
 from envs.families import INSTRUCTIONS, Family
 
-__all__ = ["INSTRUCTIONS", "LAYOUT", "STATE_DIM", "TaskState", "observe", "state_vector", "task_state"]
+__all__ = ["GRASP_INFO", "INSTRUCTIONS", "LAYOUT", "STATE_DIM", "TaskState", "observe", "state_vector", "task_state"]
 
 STATE_DIM = 32
 LAYOUT: dict[str, slice] = {
@@ -70,8 +70,14 @@ class TaskState:
     goal_tolerance: float
 
 
-def task_state(env, family: Family) -> TaskState:
-    """Read the task state of `env` (any wrapper of a ManiSkill env of `family`)."""
+GRASP_INFO: dict[str, str] = {"pick_cube": "is_grasped", "stack_cube": "is_cubeA_grasped"}
+"""The `info` key under which a family's `evaluate()` already reports the is-grasped flag of its
+primary object (the same `agent.is_grasping` query `task_state` would make)."""
+
+
+def task_state(env, family: Family, is_grasped: torch.Tensor | None = None) -> TaskState:
+    """Read the task state of `env` (any wrapper of a ManiSkill env of `family`); `is_grasped`,
+    when given, is used instead of a contact query."""
     base = env.unwrapped
     agent = base.agent
     if family == "pick_cube":
@@ -97,7 +103,7 @@ def task_state(env, family: Family) -> TaskState:
         gripper_opening=(qpos[:, -2:].sum(-1) / finger_max).clamp(0.0, 1.0),
         object_pos=obj.pose.p,
         target_pos=target,
-        is_grasped=agent.is_grasping(obj),
+        is_grasped=agent.is_grasping(obj) if is_grasped is None else is_grasped,
         secondary_pos=None if secondary is None else secondary.pose.p,
         qpos=qpos,
         cube_half_size=half,
@@ -133,6 +139,6 @@ def state_vector(state: TaskState) -> torch.Tensor:
     return vec
 
 
-def observe(env, family: Family) -> torch.Tensor:
-    """The (num_envs, 32) state vector of `env`."""
-    return state_vector(task_state(env, family))
+def observe(env, family: Family, is_grasped: torch.Tensor | None = None) -> torch.Tensor:
+    """The (num_envs, 32) state vector of `env` (`is_grasped`: see `task_state`)."""
+    return state_vector(task_state(env, family, is_grasped))

@@ -19,7 +19,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from envs.families import Family
-from envs.observation import STATE_DIM, observe
+from envs.observation import GRASP_INFO, STATE_DIM, observe
 
 __all__ = [
     "ActionDisturbance", "ActionDisturbanceParams", "ObservationNoise", "ObservationNoiseParams",
@@ -61,8 +61,17 @@ class _SeededWrapper(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
-class SECLObservation(gym.ObservationWrapper):
-    """Replace the observation by the (num_envs, 32) state vector of `envs.observation`."""
+class SECLObservation(gym.Wrapper):
+    """Replace the observation by the (num_envs, 32) state vector of `envs.observation`.
+
+    Two things make it cheaper and exact:
+    * the is-grasped entry comes from the step's own `evaluate()` when the task reports it
+      (PickCube `is_grasped`, StackCube `is_cubeA_grasped`), instead of a second contact query;
+    * at reset it is 0. PhysX contacts are those of the last simulation step, and a reset runs no
+      step: a contact query there reports the previous episode's grasp, so a reused env would
+      start some episodes with is-grasped = 1 (measured: 4 of 6 PickCube seeds after another
+      episode). No setting starts with an object in the gripper.
+    """
 
     def __init__(self, env: gym.Env, family: Family):
         super().__init__(env)
@@ -71,8 +80,15 @@ class SECLObservation(gym.ObservationWrapper):
         self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (STATE_DIM,), np.float32)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n, STATE_DIM), np.float32)
 
-    def observation(self, observation: Any) -> torch.Tensor:
-        return observe(self.env, self.family)
+    def reset(self, *, seed=None, options=None):
+        _, info = self.env.reset(seed=seed, options=options)
+        none = torch.zeros(self.env.unwrapped.num_envs, dtype=torch.bool, device=self.env.unwrapped.device)
+        return observe(self.env, self.family, is_grasped=none), info
+
+    def step(self, action):
+        _, reward, terminated, truncated, info = self.env.step(action)
+        grasped = info.get(GRASP_INFO.get(self.family, ""))
+        return observe(self.env, self.family, is_grasped=grasped), reward, terminated, truncated, info
 
 
 class ObservationNoise(_SeededWrapper):

@@ -97,7 +97,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
     digest_ckpt = checkpoint_digest(ckpt)
     model_uri = tracking.log_policy(run_id, ckpt)
 
-    results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri, cfg.timeouts.task_s)
+    results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri, cfg.timeouts.task_s, cfg.rollout)
     roundlog.log_results(client, [run_id], results, step=0)
     roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})

@@ -43,10 +43,12 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         stages.record_grid_change(client, rnd, grid_change)
         with clock("measure"):
             before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri,
-                                    cfg.timeouts.task_s)
+                                    cfg.timeouts.task_s, cfg.rollout)
             stages.log_measure(client, rnd, before)
         with clock("select_boundary"):
-            boundary = stages.select_boundary(client, rnd, before, cfg.secl)
+            basis = before if cfg.selection.rule == "fixed" else \
+                stages.measure_for_selection(client, rnd, deployed, settings, cfg)
+            boundary = stages.select_boundary(client, rnd, basis, cfg.secl)
         if not boundary:
             return stages.end_round(client, rnd, "empty-boundary",
                                     f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
@@ -60,12 +62,13 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         if cfg.evaluate_online:
             with clock("evaluate_online"):
                 online = stages.evaluate_online(client, rnd, deployed, online_dir,
-                                                [s for s in settings if s.name in boundary], cfg.timeouts.task_s)
+                                                [s for s in settings if s.name in boundary], cfg.timeouts.task_s,
+                                                cfg.rollout)
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
         with clock("evaluate"):
             after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri,
-                                   cfg.timeouts.task_s)
+                                   cfg.timeouts.task_s, cfg.rollout)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online)
         with clock("register"):
             version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)

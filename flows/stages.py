@@ -21,7 +21,7 @@ from reports import forgetting
 from sentinel import codeversion, learn, roundlog, tracking, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
-from sentinel.config import LoopConfig, SECLConfig
+from sentinel.config import LoopConfig, RolloutConfig, SECLConfig
 
 
 def grid_settings(grid: SettingsGrid, episodes: int | None) -> list[Setting]:
@@ -194,11 +194,14 @@ def wait(futures: list, timeout_s: float) -> list:
 
 
 def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str | None,
-            timeout_s: float) -> list[SettingResult]:
-    """SR per setting, one task per setting on the Dask task runner (cached on the code version)."""
+            timeout_s: float, rollout: RolloutConfig | None = None, rule: dict | None = None,
+            seed_offset: int = 0) -> list[SettingResult]:
+    """SR per setting, one task per setting on the Dask task runner (cached on the code version);
+    with a sequential `rule`, each setting stops once its boundary class is decided."""
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.measure, timeout_s)
-    futures = [task_.submit(checkpoint, digest, s, s.episodes, code, artifact_uri) for s in settings]
+    futures = [task_.submit(checkpoint, digest, s, s.episodes, code, artifact_uri, rollout, rule, seed_offset)
+               for s in settings]
     results = wait(futures, timeout_s)
     for r in results:
         print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
@@ -210,6 +213,23 @@ def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri:
 def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
     roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure.sr")
     roundlog.log_thoughts(client, rnd.run_id, before, rnd.round, "measure")
+
+
+def measure_for_selection(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
+                          cfg: LoopConfig) -> list[SettingResult]:
+    """`selection.rule = sequential`: each setting on the selection seed block, stopped by the
+    SPRT once its class is decided; logs `select.sr.*`, `select.episodes.*` and the fraction of
+    the fixed budget used."""
+    rule = {"tau_low": cfg.secl.tau_low, "tau_high": cfg.secl.tau_high, "delta": cfg.selection.delta,
+            "alpha": cfg.selection.alpha}
+    results = measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri, cfg.timeouts.task_s,
+                      cfg.rollout, rule, cfg.selection.seed_offset)
+    used, budget = sum(r.episodes for r in results), sum(s.episodes for s in settings)
+    roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="select.sr")
+    roundlog.log_step_metrics(client, rnd.run_id, {f"select.episodes.{r.setting}": r.episodes for r in results}
+                              | {"select.episode_fraction": used / budget}, rnd.round)
+    print(f"sequential selection: {used} of {budget} episodes ({used / budget:.0%} of the fixed budget)")
+    return results
 
 
 def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResult], cfg: SECLConfig) -> list[str]:
@@ -227,8 +247,8 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
             cfg: LoopConfig) -> Dataset:
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.collect, cfg.timeouts.task_s)
-    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, code, deployed.artifact_uri)
-               for s in settings]
+    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, code, deployed.artifact_uri,
+                            cfg.rollout) for s in settings]
     stats = wait(futures, cfg.timeouts.task_s)
     rollouts = [r for st in stats for r in st.rollouts]
     per_setting: dict[str, float] = {}
@@ -295,14 +315,15 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
 
 
 def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str,
-                    settings: list[Setting], timeout_s: float) -> list[SettingResult]:
+                    settings: list[Setting], timeout_s: float,
+                    rollout: RolloutConfig | None = None) -> list[SettingResult]:
     """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr.*`. The
     merged checkpoint is logged to the round run, so workers on other machines fetch it."""
     ckpt = learn.save_with_online_merged(deployed.checkpoint, online_dir, Path(online_dir).parent / "online_merged",
                                          rnd.round)
     client.log_artifacts(rnd.run_id, str(ckpt), "evaluation/online_policy")
     uri = f"runs:/{rnd.run_id}/evaluation/online_policy"
-    results = measure(str(ckpt), checkpoint_digest(ckpt), settings, uri, timeout_s)
+    results = measure(str(ckpt), checkpoint_digest(ckpt), settings, uri, timeout_s, rollout)
     roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="online_sr")
     return results
 

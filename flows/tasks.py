@@ -22,7 +22,7 @@ from envs.ecgen import ECGenConfig
 from envs.settings import Setting
 from sentinel import workers
 from sentinel.boundary import SettingResult
-from sentinel.config import CollectConfig
+from sentinel.config import CollectConfig, RolloutConfig
 
 CACHED = dict(cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "out_dir" - "artifact_uri", persist_result=True,
               cache_expiration=timedelta(days=30))
@@ -35,14 +35,26 @@ def bounded(task_, timeout_s: float):
 
 @task(name="measure", task_run_name="measure-{setting.name}", retries=1, **CACHED)
 def measure(checkpoint: str, digest: str, setting: Setting, episodes: int, code: str,
-            artifact_uri: str | None = None) -> SettingResult:
-    return workers.measure_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, episodes)
+            artifact_uri: str | None = None, rollout: RolloutConfig | None = None,
+            rule: dict | None = None, seed_offset: int = 0) -> SettingResult:
+    """SR over `episodes` seeded episodes; with `rule` (SequentialRule fields but the batch, which
+    is the worker's K), stopped as soon as it decides the setting's class."""
+    rollout = rollout or RolloutConfig()
+    seq = None
+    if rule is not None:
+        from sentinel.sequential import SequentialRule
+
+        batch = episodes if workers.use_gpu(rollout) else min(rollout.envs_per_worker, episodes)
+        seq = SequentialRule(**rule, batch=batch, max_episodes=episodes)
+    return workers.measure_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, episodes,
+                                   seed_offset=seed_offset, rollout=rollout, rule=seq)
 
 
 @task(name="collect", task_run_name="collect-{setting.name}", retries=1, **CACHED)
 def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig, code: str,
-            artifact_uri: str | None = None) -> workers.CollectStats:
-    return workers.collect_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, cfg)
+            artifact_uri: str | None = None, rollout: RolloutConfig | None = None) -> workers.CollectStats:
+    return workers.collect_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, cfg,
+                                   rollout=rollout)
 
 
 @task(name="ecgen-shard", task_run_name="ecgen-{setting.name}-{shard}", retries=1, **CACHED)

@@ -116,6 +116,39 @@ class CollectConfig(_Cfg):
     seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
 
 
+class RolloutConfig(_Cfg):
+    """How a worker runs the episodes of a setting (measure, collect, evaluate)."""
+
+    envs_per_worker: int = Field(8, gt=0, le=64, description="CPU envs a worker steps side by side, their states "
+                                 "stacked into one policy call (K). Outcomes do not depend on it (same seeds, same "
+                                 "episodes); chosen by `python -m bench.rollout --sweep`.")
+    backend: Literal["auto", "cpu", "gpu"] = Field(
+        "auto", description="'auto': with CUDA, all episodes of a setting run as one physx_cuda batch (one sampler "
+        "seed per env); without it, K CPU envs. 'cpu' / 'gpu' force one.")
+    precision: Literal["float64", "float32"] = Field(
+        "float64", description="Inference precision. float64 keeps a row's actions independent of the batch it is "
+        "in (float32 products differ in the last bits with the batch size); the policy is small enough that it "
+        "costs little on a CPU.")
+    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.3 s an "
+                              "episode): episodes become bit-identical whatever ran before in the env. Off, CPU "
+                              "PhysX keeps some solver state across resets (rare 1e-5 drifts at first contact).")
+    thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
+                                "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
+
+
+class SelectionConfig(_Cfg):
+    """How boundary settings are chosen from the deployed policy's success rates."""
+
+    rule: Literal["fixed", "sequential"] = Field(
+        "fixed", description="'fixed': from the round's fixed-budget measurement (usually a cached result of the "
+        "previous round's evaluation: no new episodes). 'sequential': its own episodes on a selection seed block, "
+        "stopped per setting as soon as an SPRT decides below / inside / above the band (sentinel/sequential.py).")
+    delta: float = Field(0.15, gt=0, lt=0.5, description="Half-width of the SPRT's indifference zone at each edge.")
+    alpha: float = Field(0.05, gt=0, lt=0.5, description="Error rate of each one-sided SPRT.")
+    seed_offset: int = Field(50_000, ge=0, description="Selection seeds start here, apart from evaluation and "
+                             "collection seeds.")
+
+
 class RunnerConfig(_Cfg):
     """Where the measure/collect fan-out runs (Dask through prefect-dask)."""
 
@@ -161,6 +194,7 @@ class PretrainConfig(_Cfg):
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
     train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=3000), description="Optimisation.")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
+    rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
     timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
@@ -177,6 +211,8 @@ class LoopConfig(_Cfg):
     rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
     secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
+    selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
+    rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
     lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
     train: TrainConfig = Field(

@@ -1,7 +1,7 @@
-"""Sentinel inference (paper Algorithm 1) as an env controller: monitor -> think if needed -> act.
+"""Sentinel inference (paper Algorithm 1) as a controller of N env rows at once.
 
-At each policy call (every `execute` env steps, when the executed part of the last action chunk
-is used up) and for each env row:
+At each policy call of a row (every `execute` env steps, when the executed part of its last
+action chunk is used up), for all rows that need one, in one batched pass:
 
 1. K_t, V_t <- E_vlm(state, instruction, M_{t-1})          (prefix k/v cached per memory)
 2. S_t <- E_sm([MONITOR], K_t, V_t)                        ('token' monitor: the encoder's token)
@@ -11,21 +11,37 @@ is used up) and for each env row:
 
 `reasoning='never'` skips 2-3 (base policy, empty memory); `'always'` calls the policy at every
 env step and thinks every time (ECoT-style): on Normal it regenerates the task plan without
-applying it (the cost of re-reasoning, memory kept). Every thought is kept in `log` as
-readable text; `step_status` / `step_memory` give, per env step, what the executed action was
-conditioned on (the SECL collect stage stores them with the rollout).
+applying it (the cost of re-reasoning, memory kept).
+
+Rows are independent: each has its own sampler generator (`reset(seeds)`), memory, action queue
+and step counter, and `act(state, rows)` serves any subset of them (envs that finished leave
+the batch). With `precision='float64'` (the default) the policy runs in double precision and
+its actions are rounded to float32 for the simulator, so a row's actions do not depend on
+which other rows share its batch (float32 matrix products differ in the last bits with the
+batch size, and contact physics amplifies that into different episodes).
+
+`thought_reuse=True` is an option beside Algorithm 1: a row whose status repeats the status of
+its last thought, with its memory unchanged since that thought, re-applies that thought instead
+of generating it again (counted in `reused`). `repeats` counts generated thoughts equal to the
+row's previous thought for the same status, which is what the option saves.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
+from typing import Literal, Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from envs.thoughts import INITIAL, NORMAL, STATUSES, Memory, apply_thought
-from sentinel.config import PolicyConfig
 from sentinel.attention import Prefix
+from sentinel.config import PolicyConfig
 from sentinel.policy import SentinelPolicy, core_policy
+
+Precision = Literal["float32", "float64"]
+_DOUBLE: dict[int, tuple[SentinelPolicy, SentinelPolicy]] = {}  # id(policy) -> (policy, float64 copy)
 
 
 @dataclass(frozen=True)
@@ -40,53 +56,79 @@ class ThoughtRecord:
         return f"step {self.step:3d} [{self.status}] {self.thought}"
 
 
+def inference_policy(policy: SentinelPolicy, precision: Precision) -> SentinelPolicy:
+    """The policy in the given precision (a float64 copy is made once per policy object)."""
+    if precision == "float32":
+        return policy
+    if precision != "float64":
+        raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
+    key = id(policy)
+    if key not in _DOUBLE or _DOUBLE[key][0] is not policy:
+        _DOUBLE[key] = (policy, copy.deepcopy(policy).double().eval())
+    return _DOUBLE[key][1]
+
+
 class SentinelController:
-    """Steps a Sentinel policy in an env; seeded per episode (`reset(seed)`): same model, env
-    seed and sampler seed -> same actions and thoughts."""
+    """Steps a Sentinel policy in N env rows; seeded per row (`reset(seeds)`): same model, env
+    seed and sampler seed -> same actions and thoughts, whatever else is in the batch."""
 
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
-                 reasoning: str | None = None):
-        self.policy: SentinelPolicy = core_policy(policy)
-        self.cfg, self.temperature = cfg, temperature
+                 reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False):
+        self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
+        self.dtype = torch.float64 if precision == "float64" else torch.float32
+        self.cfg, self.temperature, self.thought_reuse = cfg, temperature, thought_reuse
         self.reasoning = reasoning or cfg.reasoning
         if self.reasoning not in ("on_demand", "never", "always"):
             raise ValueError(f"reasoning must be 'on_demand', 'never' or 'always', got {self.reasoning!r}")
         self.instr = self.policy.tokenizer.batch([instruction])
-        self.generator = torch.Generator()
         self._prefix_cache: dict[str, list[Prefix]] = {}
         self.reset(0)
 
-    def reset(self, seed: int) -> None:
-        self.queue: list[torch.Tensor] = []
-        self.generator.manual_seed(seed)
-        self.memories: list[Memory] = []
-        self.t = 0
+    def reset(self, seeds: int | Sequence[int]) -> None:
+        """Start new episodes: one row per sampler seed (an int: one row)."""
+        seeds = [seeds] if isinstance(seeds, int) else list(seeds)
+        n = len(seeds)
+        self.generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
+        self.memories: list[Memory] = [Memory() for _ in range(n)]
+        self.queue = torch.zeros(n, self.cfg.execute, 4)
+        self.left = torch.zeros(n, dtype=torch.long)       # actions left in each row's queue
+        self.t = torch.zeros(n, dtype=torch.long)          # env steps taken by each row
+        self.status = torch.full((n,), NORMAL, dtype=torch.long)
+        self.last_thought: list[tuple[int, str, str] | None] = [None] * n  # (status, thought, memory after)
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
-        self._status = torch.zeros(0, dtype=torch.long)
+        self.thinking_rows = self.repeats = self.reused = 0
+        self._rows = torch.arange(n)
 
-    # per env step, what the executed action was conditioned on
+    # per env step, what the executed action of each row served by the last `act` was conditioned on
     @property
     def step_status(self) -> list[int]:
-        return [int(s) for s in self._status]
+        return [int(s) for s in self.status[self._rows]]
 
     @property
     def step_memory(self) -> list[str]:
-        return [m.render() for m in self.memories]
+        return [self.memories[int(r)].render() for r in self._rows]
 
-    def act(self, state: torch.Tensor) -> torch.Tensor:
-        """state (N, 32) -> action (N, 4)."""
-        if not self.memories:
-            self.memories = [Memory() for _ in range(state.shape[0])]
-        if not self.queue or self.reasoning == "always":
+    def act(self, state: torch.Tensor, rows: torch.Tensor | Sequence[int] | None = None) -> torch.Tensor:
+        """state (len(rows), 32) of the given rows (default: all) -> their actions (len(rows), 4)."""
+        rows = torch.arange(len(self.memories)) if rows is None else torch.as_tensor(rows, dtype=torch.long)
+        if state.shape[0] != len(rows):
+            raise ValueError(f"act: state has {state.shape[0]} rows, rows names {len(rows)}")
+        self._rows = rows
+        need = self.left[rows] == 0 if self.reasoning != "always" else torch.ones(len(rows), dtype=torch.bool)
+        if bool(need.any()):
+            sel = need.nonzero().flatten()
             with torch.inference_mode():
-                chunk = self.call(state.float())
-            self.queue = list(chunk[:, : self.cfg.execute].unbind(1))
-        self.t += 1
-        return self.queue.pop(0)
+                chunk = self.call(state[sel].to(self.dtype), rows[sel])
+            self.queue[rows[sel]] = chunk[:, : self.cfg.execute].float()
+            self.left[rows[sel]] = self.cfg.execute
+        action = self.queue[rows, self.cfg.execute - self.left[rows]]
+        self.left[rows] -= 1
+        self.t[rows] += 1
+        return action
 
-    def _prefix(self, memory: Memory) -> list[Prefix]:
-        text = memory.render()
+    # -- encoding with a per-memory prefix cache ----------------------------------------------
+    def _prefix(self, text: str) -> list[Prefix]:
         if text not in self._prefix_cache:
             if len(self._prefix_cache) > 256:
                 self._prefix_cache.clear()
@@ -94,38 +136,69 @@ class SentinelController:
             self._prefix_cache[text] = self.policy.encoder.prefix(self.policy.prefix_tokens(self.instr, mem))
         return self._prefix_cache[text]
 
-    def _encode(self, state: torch.Tensor):
-        texts = [m.render() for m in self.memories]
+    def _encode(self, state: torch.Tensor, rows: torch.Tensor):
+        texts = [self.memories[int(r)].render() for r in rows]
         uniq = list(dict.fromkeys(texts))
-        per = [self._prefix(self.memories[texts.index(u)]) for u in uniq]
-        prefix_kv = per[0] if len(per) == 1 else [
-            Prefix(*(torch.cat([getattr(p[layer], f) for p in per]) for f in ("k", "v", "pad")))
-            for layer in range(len(per[0]))]
+        per = [self._prefix(u) for u in uniq]
+        if len(per) == 1:
+            prefix_kv = per[0]
+        else:  # distinct memories have prefixes of different lengths: pad (masked, so exact)
+            longest = max(p[0].k.shape[2] for p in per)
+            prefix_kv = [Prefix(
+                torch.cat([F.pad(p[layer].k, (0, 0, 0, longest - p[layer].k.shape[2])) for p in per]),
+                torch.cat([F.pad(p[layer].v, (0, 0, 0, longest - p[layer].v.shape[2])) for p in per]),
+                torch.cat([F.pad(p[layer].pad, (0, longest - p[layer].pad.shape[1]), value=True) for p in per]))
+                for layer in range(len(per[0]))]
         inverse = torch.tensor([uniq.index(t) for t in texts])
         return self.policy.encode_with(state, prefix_kv, inverse)
 
-    def call(self, state: torch.Tensor) -> torch.Tensor:
+    # -- one policy call for the rows that need a chunk -----------------------------------------
+    def call(self, state: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         self.calls += 1
         n = state.shape[0]
-        feats, context = self._encode(state)
+        feats, context = self._encode(state, rows)
         if self.reasoning == "never":
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
             status = self.policy.status_logits(context).argmax(-1)
-        think = status != NORMAL if self.reasoning == "on_demand" else torch.full((n,), self.reasoning == "always")
+        think = status != NORMAL if self.reasoning == "on_demand" else torch.ones(n, dtype=torch.bool)
+        if self.thought_reuse and self.reasoning == "on_demand":
+            think &= ~self._reuse(status, rows)
         if bool(think.any()):
-            rows = think.nonzero().flatten()
+            sel = think.nonzero().flatten()
             # 'always' on a Normal step: re-reason from scratch (the plan), memory kept
-            gen_status = torch.where(status[rows] == NORMAL, torch.full_like(status[rows], INITIAL), status[rows])
-            ids = self.policy.generate_thought([c.rows(rows) for c in context], gen_status)
+            gen_status = torch.where(status[sel] == NORMAL, torch.full_like(status[sel], INITIAL), status[sel])
+            ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status)
             self.reasoning_calls += 1
-            for r, tok in zip(rows.tolist(), ids):
+            changed = False
+            for i, tok in zip(sel.tolist(), ids):
+                r, s = int(rows[i]), int(status[i])
                 text = self.policy.tokenizer.decode(tok)
                 self.thought_tokens += len(tok) + 1
-                if int(status[r]) != NORMAL:
-                    self.memories[r] = apply_thought(self.memories[r], int(status[r]), text)
-                self.log.append(ThoughtRecord(self.t, r, STATUSES[int(status[r])], text, self.memories[r].render()))
-            if bool((status[rows] != NORMAL).any()):
-                feats, _ = self._encode(state)
-        self._status = status
-        return self.policy.sample_actions(self.policy.act_context(feats, status), self.generator, self.temperature)
+                self.thinking_rows += 1
+                last = self.last_thought[r]
+                self.repeats += last is not None and last[0] == s and last[1] == text
+                if s != NORMAL:
+                    self.memories[r] = apply_thought(self.memories[r], s, text)
+                    self.last_thought[r] = (s, text, self.memories[r].render())
+                    changed = True
+                self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[s], text, self.memories[r].render()))
+            if changed:
+                feats, _ = self._encode(state, rows)
+        self.status[rows] = status
+        noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
+        ctx = self.policy.act_context(feats, status)
+        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype))
+
+    def _reuse(self, status: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """Rows whose status repeats their last thought's, memory unchanged since: re-apply it."""
+        hit = torch.zeros(len(rows), dtype=torch.bool)
+        for i, r in enumerate(rows.tolist()):
+            last, s = self.last_thought[r], int(status[i])
+            if s != NORMAL and last is not None and last[0] == s and last[2] == self.memories[r].render():
+                self.memories[r] = apply_thought(self.memories[r], s, last[1])
+                self.reused += 1
+                self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[s], last[1] + " (reused)",
+                                              self.memories[r].render()))
+                hit[i] = True
+        return hit

@@ -190,7 +190,7 @@ class ResidualLinear(nn.Module):
 
 def time_embedding(t: torch.Tensor, dim: int = 32) -> torch.Tensor:
     half = dim // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32) / half)
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=t.dtype) / half)
     ang = t[:, None] * freqs[None] * 2 * math.pi
     return torch.cat([ang.sin(), ang.cos()], dim=-1)
 
@@ -217,7 +217,7 @@ class ActionExpert(nn.Module):
         """Euler integration t: 0 -> 1. With a plain (merged) input layer, the context and time
         parts of its matmul are computed once instead of at every step (same function)."""
         dt = 1.0 / steps
-        ts = torch.arange(steps, dtype=torch.float32) * dt
+        ts = torch.arange(steps, dtype=ctx.dtype) * dt
         if type(self.inp) is not nn.Linear:  # LoRA-wrapped during training: the generic path
             for t in ts:
                 x = x + dt * self(ctx, x, t.expand(x.shape[0]))
@@ -283,6 +283,10 @@ class SentinelPolicy(nn.Module):
     def sample_actions(self, ctx: torch.Tensor, generator: torch.Generator | None = None,
                        temperature: float = 1.0) -> torch.Tensor:
         x = temperature * torch.randn((ctx.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
+        return self.integrate(ctx, x.to(ctx.dtype))
+
+    def integrate(self, ctx: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Action chunk (B, chunk, 4) in [-1, 1] from initial noise x (B, chunk, 4)."""
         return self.expert.integrate(ctx, x, self.cfg.flow_steps).clamp(-1.0, 1.0)
 
     def thought_start(self, status: torch.Tensor) -> torch.Tensor:

@@ -1,14 +1,25 @@
 """Policy rollouts in a setting: the measure, collect and evaluate stages all run through here.
 
-One environment per call (the factory's CPU simulation by default, or a batch of `num_envs`
-GPU-simulated envs); episode i of a setting resets with env seed `setting.seed + offset + i`
-and sampler seed derived from it, so the same model in the same setting sees the same starts
-and the same flow noise: evaluations are reproducible and comparable across rounds.
+Episodes run K at a time: K separate CPU envs in this process (ManiSkill has no CPU
+vectorisation), or one GPU-simulated env of K sub-envs. At every env step the states of the
+running episodes are stacked into one controller call, so monitor, thoughts and action chunks
+are batched; an episode that ends leaves the batch. Episode i of a setting resets with env seed
+`setting.seed + offset + i` and its own sampler seed derived from it, and the controller keeps
+each row's state apart, so the same model in the same setting sees the same starts and the same
+flow noise whatever K is (`tests/test_rollout_sim.py` checks K = 1 against K = 8): evaluations
+are reproducible and comparable across rounds.
+
+CPU PhysX keeps some solver state across resets (measured: after other episodes, 1 of 12
+PickCube episodes drifted by 1e-5 at its first contact), so an episode can depend on what its
+env ran before. `fresh_scene=True` rebuilds the scene at every reset (ManiSkill's reconfigure,
+about 0.3 s an episode on a CPU) and makes every episode independent of its history; the
+default reuses the scene.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -37,71 +48,121 @@ def sampler_seed(env_seed: int, attempt: int = 0) -> int:
     return (env_seed * 1_000_003 + attempt * 7919) % (2**31 - 1)
 
 
+class EnvBatch:
+    """K episodes side by side: a list of single CPU envs, or one env with num_envs = K (GPU)."""
+
+    def __init__(self, envs, fresh_scene: bool = False):
+        self.envs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
+        self.vector = len(self.envs) == 1 and getattr(self.envs[0].unwrapped, "num_envs", 1) > 1
+        self.size = self.envs[0].unwrapped.num_envs if self.vector else len(self.envs)
+        self.fresh_scene = fresh_scene
+
+    def reset(self, seeds: Sequence[int]) -> torch.Tensor:
+        opts = {"reconfigure": True} if self.fresh_scene else None
+        if self.vector:
+            obs, _ = self.envs[0].reset(seed=list(seeds) + [seeds[0]] * (self.size - len(seeds)), options=opts)
+            return torch.as_tensor(obs)[: len(seeds)].cpu()
+        return torch.cat([torch.as_tensor(self.envs[j].reset(seed=int(s), options=opts)[0]).cpu()
+                          for j, s in enumerate(seeds)])
+
+    def step(self, actions: torch.Tensor, rows: torch.Tensor):
+        """Step the episodes `rows` with `actions` (len(rows), 4) -> obs, success, done of those rows."""
+        if self.vector:
+            full = torch.zeros(self.size, actions.shape[1])
+            full[rows] = actions
+            obs, _, term, trunc, info = self.envs[0].step(full.to(self.envs[0].unwrapped.device))
+            pick = lambda x: torch.as_tensor(x).reshape(self.size, -1)[rows].cpu()  # noqa: E731
+            success = pick(info["success"]).reshape(-1)
+            return pick(obs), success, success | pick(term).reshape(-1) | pick(trunc).reshape(-1)
+        out = [self.envs[int(r)].step(actions[i:i + 1]) for i, r in enumerate(rows)]
+        obs = torch.cat([torch.as_tensor(o[0]).cpu() for o in out])
+        success = torch.cat([torch.as_tensor(o[4]["success"]).reshape(-1).cpu() for o in out])
+        done = success | torch.cat([torch.as_tensor(o[2]).reshape(-1).cpu() | torch.as_tensor(o[3]).reshape(-1).cpu()
+                                    for o in out])
+        return obs, success, done
+
+
 def run_episodes(
-    env,
+    envs,
     controller: SentinelController,
     setting,
     env_seeds: list[int],
     attempts: list[int] | None = None,
     record: bool = False,
+    fresh_scene: bool = False,
+    stop: Callable[[list["Rollout"]], bool] | None = None,
 ) -> list[Rollout]:
-    """Run one episode per env seed (sequentially on CPU; `num_envs` at a time on GPU)."""
+    """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed
+    order. `stop(results so far)`, checked after every K episodes, ends the run early."""
     attempts = attempts if attempts is not None else [0] * len(env_seeds)
-    n_env = getattr(env.unwrapped, "num_envs", 1)
+    batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
     out: list[Rollout] = []
-    for start in range(0, len(env_seeds), n_env):
-        seeds, atts = env_seeds[start:start + n_env], attempts[start:start + n_env]
-        out += _run_batch(env, controller, setting, seeds, atts, record)
+    for start in range(0, len(env_seeds), batch.size):
+        seeds, atts = env_seeds[start:start + batch.size], attempts[start:start + batch.size]
+        out += _run_group(batch, controller, setting, seeds, atts, record)
+        if stop is not None and stop(out):
+            break
     return out
 
 
-def _run_batch(env, controller, setting, seeds, attempts, record) -> list[Rollout]:
+def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record) -> list[Rollout]:
     n = len(seeds)
-    obs, _ = env.reset(seed=seeds if n > 1 else seeds[0])
-    controller.reset(sampler_seed(seeds[0], attempts[0]))
-    obs = torch.as_tensor(obs)[:n]
-    done = torch.zeros(n, dtype=torch.bool)
+    obs = batch.reset(seeds)
+    controller.reset([sampler_seed(s, a) for s, a in zip(seeds, attempts)])
+    active = torch.arange(n)
     success = torch.zeros(n, dtype=torch.bool)
     steps = torch.zeros(n, dtype=torch.long)
-    obs_hist, act_hist, status_hist, mem_hist = [obs.cpu().numpy()], [], [], []
+    obs_hist: list[list[np.ndarray]] = [[obs[i].numpy()] for i in range(n)]
+    act_hist: list[list[np.ndarray]] = [[] for _ in range(n)]
+    status_hist: list[list[int]] = [[] for _ in range(n)]
+    mem_hist: list[list[str]] = [[] for _ in range(n)]
     for _ in range(setting.max_episode_steps):
-        action = controller.act(obs.cpu())
-        status_hist.append(controller.step_status)
-        mem_hist.append(controller.step_memory)
-        obs, _, terminated, truncated, info = env.step(action)
-        obs = torch.as_tensor(obs)[:n]
-        s = torch.as_tensor(info["success"]).reshape(-1)[:n].cpu()
-        steps += (~done).long()
-        success |= s & ~done
-        done |= s | torch.as_tensor(terminated).reshape(-1)[:n].cpu() | torch.as_tensor(truncated).reshape(-1)[:n].cpu()
+        action = controller.act(obs[active], active)
+        for i, r in enumerate(active.tolist()):
+            status_hist[r].append(controller.step_status[i])
+            mem_hist[r].append(controller.step_memory[i])
+        o, s, d = batch.step(action, active)
+        steps[active] += 1
+        success[active] |= s
         if record:
-            obs_hist.append(obs.cpu().numpy())
-            act_hist.append(action.cpu().numpy())
-        if bool(done.all()):
+            for i, r in enumerate(active.tolist()):
+                obs_hist[r].append(o[i].numpy())
+                act_hist[r].append(action[i].numpy())
+        obs = obs.clone()
+        obs[active] = o
+        active = active[~d]
+        if not len(active):
             break
     res = []
     for i in range(n):
         T = int(steps[i])
-        o = np.stack([h[i] for h in obs_hist[: T + 1]]) if record else np.zeros((0, 32), np.float32)
-        a = np.stack([h[i] for h in act_hist[:T]]) if record and T else np.zeros((0, 4), np.float32)
+        o = np.stack(obs_hist[i][: T + 1]) if record else np.zeros((0, 32), np.float32)
+        a = np.stack(act_hist[i][:T]) if record and T else np.zeros((0, 4), np.float32)
         log = tuple(r.line() for r in controller.log if r.env == i and r.step < T)
         res.append(Rollout(setting.name, setting.instruction, seeds[i], sampler_seed(seeds[i], attempts[i]),
                            bool(success[i]), T, o.astype(np.float32), a.astype(np.float32),
-                           np.array([h[i] for h in status_hist[:T]], np.int8),
-                           tuple(h[i] for h in mem_hist[:T]), log))
+                           np.array(status_hist[i][:T], np.int8), tuple(mem_hist[i][:T]), log))
     return res
 
 
-def evaluate(env, controller, setting, episodes: int, seed_offset: int = 0) -> SettingResult:
-    """Success rate of the controller's policy over `episodes` seeded episodes."""
+def evaluate(envs, controller, setting, episodes: int, seed_offset: int = 0, fresh_scene: bool = False,
+             rule=None) -> SettingResult:
+    """Success rate of the controller's policy over `episodes` seeded episodes; with a
+    sequential `rule` (`sentinel.sequential.SequentialRule`), stopped as soon as it decides."""
     t0 = time.perf_counter()
     seeds = [setting.seed + seed_offset + i for i in range(episodes)]
+    batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
     calls = reasoning = 0
     rolls: list[Rollout] = []
-    n_env = getattr(env.unwrapped, "num_envs", 1)
-    for start in range(0, len(seeds), n_env):  # one batch at a time, to count its policy calls
-        rolls += run_episodes(env, controller, setting, seeds[start:start + n_env])
+
+    def stop(done: list[Rollout]) -> bool:
+        return rule is not None and rule.decide(sum(r.success for r in done), len(done)) is not None
+
+    for start in range(0, len(seeds), batch.size):  # one group at a time, to count its policy calls
+        rolls += run_episodes(batch, controller, setting, seeds[start:start + batch.size])
         calls, reasoning = calls + controller.calls, reasoning + controller.reasoning_calls
+        if stop(rolls):
+            break
     return SettingResult(
         setting=setting.name,
         successes=sum(r.success for r in rolls),

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
+from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,10 +22,10 @@ from envs.factory import make_env
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.checkpoint import load_deployed
-from sentinel.config import CollectConfig
+from sentinel.config import CollectConfig, RolloutConfig
 from sentinel.controller import SentinelController
 from sentinel.policy import SentinelPolicy
-from sentinel.rollout import Rollout, evaluate, run_episodes
+from sentinel.rollout import EnvBatch, Rollout, evaluate, run_episodes
 
 _POLICIES: dict[str, SentinelPolicy] = {}
 
@@ -40,21 +43,60 @@ def deployed_policy(checkpoint: str | Path) -> SentinelPolicy:
     return _POLICIES[key]
 
 
-# A fresh env per call, on purpose: ManiSkill's CPU PhysX keeps state across resets (an env
-# reused after other episodes reproduces reset observations but not trajectories, measured on
-# PickCube), so reuse would make a measurement depend on what the worker ran before.
+# Envs are kept per worker process and setting, across tasks: building K envs costs 1.7-2.2 s
+# (and closing them 1.3 s), as much as the episodes of a small task; 152 kept envs (19 settings
+# x 8) hold about 1 GB. With `fresh_scene` every episode is also independent of what ran before.
+_POOLS: OrderedDict[str, list] = OrderedDict()
+MAX_POOLS = int(os.environ.get("SECL_ENV_POOLS", "32"))
+_POOL_LOCK = threading.Lock()
+
+
+def use_gpu(rollout: RolloutConfig) -> bool:
+    if rollout.backend == "gpu" and not torch.cuda.is_available():
+        raise ValueError("rollout.backend: 'gpu' needs CUDA, but torch.cuda.is_available() is False on "
+                         f"{os.uname().nodename}")
+    return rollout.backend == "gpu" or (rollout.backend == "auto" and torch.cuda.is_available())
+
+
+@contextmanager
+def env_batch(setting: Setting, rollout: RolloutConfig, episodes: int):
+    """The envs a task runs `episodes` of `setting` in: on GPU one physx_cuda env of `episodes`
+    sub-envs, on CPU K = rollout.envs_per_worker envs; taken from this worker's pool and put
+    back after use (a task running beside it in another thread builds its own)."""
+    gpu = use_gpu(rollout)
+    k = episodes if gpu else min(rollout.envs_per_worker, episodes)
+    key = f"{'gpu' if gpu else 'cpu'}:{k if gpu else ''}:{setting.model_dump_json()}"
+    with _POOL_LOCK:
+        pool = _POOLS.pop(key, [])
+    if gpu and not pool:
+        pool = [make_env(setting, backend="gpu", num_envs=k)]
+    while not gpu and len(pool) < k:
+        pool.append(make_env(setting, backend="cpu"))
+    yield EnvBatch(pool if gpu else pool[:k], rollout.fresh_scene)
+    with _POOL_LOCK:
+        spare = _POOLS.pop(key, [])
+        _POOLS[key] = pool
+        while len(_POOLS) > MAX_POOLS:
+            spare += _POOLS.popitem(last=False)[1]
+    for env in spare:
+        env.close()
+
+
+def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
+               temperature: float = 1.0) -> SentinelController:
+    return SentinelController(policy, policy.cfg, setting.instruction, temperature=temperature,
+                              precision=rollout.precision, thought_reuse=rollout.thought_reuse)
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
-                    seed_offset: int = 0) -> SettingResult:
-    """SR of the deployed policy in one setting, over seeded episodes."""
+                    seed_offset: int = 0, rollout: RolloutConfig | None = None, rule=None) -> SettingResult:
+    """SR of the deployed policy in one setting, over seeded episodes (stopped early by a
+    sequential `rule` once it decides)."""
+    rollout = rollout or RolloutConfig()
     policy = deployed_policy(checkpoint)
-    env = make_env(setting)
-    try:
-        ctl = SentinelController(policy, policy.cfg, setting.instruction)
-        return evaluate(env, ctl, setting, episodes or setting.episodes, seed_offset)
-    finally:
-        env.close()
+    n = episodes or setting.episodes
+    with env_batch(setting, rollout, n) as envs:
+        return evaluate(envs, controller(policy, setting, rollout), setting, n, seed_offset, rule=rule)
 
 
 @dataclass
@@ -72,30 +114,30 @@ class CollectStats:
     rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept successes
 
 
-def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig) -> CollectStats:
+def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
+                    rollout: RolloutConfig | None = None) -> CollectStats:
     """Successful rollouts of the deployed policy in a boundary setting (returned, not written:
     the worker may be on another machine)."""
     t0 = time.perf_counter()
+    rollout = rollout or RolloutConfig()
     policy = deployed_policy(checkpoint)
-    env = make_env(setting)
-    try:
-        ctl = SentinelController(policy, policy.cfg, setting.instruction, temperature=cfg.temperature)
-        base = setting.seed + cfg.seed_offset
-        if cfg.strategy == "successes":
-            seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
-            rolls = run_episodes(env, ctl, setting, seeds, record=True)
-            kept = [r for r in rolls if r.success]
-            per_start = [[r.success] for r in rolls]
-        else:
-            seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
-            atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
-            rolls = run_episodes(env, ctl, setting, seeds, atts, record=True)
-            per_start = [[r.success for r in rolls[i:i + cfg.attempts]] for i in range(0, len(rolls), cfg.attempts)]
-            kept = [r for i in range(0, len(rolls), cfg.attempts)
-                    for r in rolls[i:i + cfg.attempts]
-                    if r.success and not all(x.success for x in rolls[i:i + cfg.attempts])]
-    finally:
-        env.close()
+    ctl = controller(policy, setting, rollout, cfg.temperature)
+    base = setting.seed + cfg.seed_offset
+    if cfg.strategy == "successes":
+        seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
+        with env_batch(setting, rollout, len(seeds)) as envs:
+            rolls = run_episodes(envs, ctl, setting, seeds, record=True)
+        kept = [r for r in rolls if r.success]
+        per_start = [[r.success] for r in rolls]
+    else:
+        seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
+        atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
+        with env_batch(setting, rollout, len(seeds)) as envs:
+            rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True)
+        per_start = [[r.success for r in rolls[i:i + cfg.attempts]] for i in range(0, len(rolls), cfg.attempts)]
+        kept = [r for i in range(0, len(rolls), cfg.attempts)
+                for r in rolls[i:i + cfg.attempts]
+                if r.success and not all(x.success for x in rolls[i:i + cfg.attempts])]
     kept = kept[: cfg.budget]
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy == "multi_attempt" else None
     return CollectStats(

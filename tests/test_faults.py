@@ -166,7 +166,7 @@ def test_a_hung_simulation_is_retried_once_then_fails_the_round(store, monkeypat
 
     attempts: list[str] = []
 
-    def hang(checkpoint, setting, episodes=None, seed_offset=0):
+    def hang(checkpoint, setting, episodes=None, seed_offset=0, **kw):
         attempts.append(setting.name)
         while True:  # a simulation that never returns
             time.sleep(0.05)
@@ -199,7 +199,7 @@ def test_a_code_change_invalidates_the_measure_cache(store, monkeypatch, smoke_c
 
     simulated: list[str] = []
 
-    def fake_measure(checkpoint, setting, episodes=None, seed_offset=0):
+    def fake_measure(checkpoint, setting, episodes=None, seed_offset=0, **kw):
         simulated.append(setting.name)
         return SettingResult(setting=setting.name, successes=1, episodes=2)
 

@@ -45,3 +45,57 @@ def test_paper_strategy_keeps_every_success_up_to_budget(smoke_checkpoint, pick,
     assert [r.env_seed for r in back] == [r.env_seed for r in st.rollouts]
     for a, b in zip(back, st.rollouts):
         assert np.array_equal(a.obs, b.obs) and np.array_equal(a.actions, b.actions)
+
+
+@pytest.mark.parametrize("setting_name", ["pick_nominal", "stack_nominal"])
+def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoint, setting_name):
+    """K = 1 (one env, episodes in turn) and K = 8 (eight envs, one batched policy call per step,
+    finished episodes leaving the batch) give the same episodes, bit for bit, on the same seeds."""
+    from envs.factory import make_env
+    from sentinel.controller import SentinelController
+    from sentinel.rollout import run_episodes
+
+    setting = load_grid("default")[setting_name]
+    policy = workers.deployed_policy(smoke_checkpoint)
+    seeds = list(range(8))
+    runs = {}
+    for k in (1, 8):
+        envs = [make_env(setting) for _ in range(k)]
+        try:
+            ctl = SentinelController(policy, policy.cfg, setting.instruction)
+            runs[k] = run_episodes(envs, ctl, setting, seeds, record=True, fresh_scene=True)
+        finally:
+            for e in envs:
+                e.close()
+    one, eight = runs[1], runs[8]
+    assert [r.env_seed for r in one] == [r.env_seed for r in eight] == seeds
+    lengths = {r.steps for r in eight}
+    assert len(lengths) > 1, "every episode ran equally long: nothing left the batch early"
+    for a, b in zip(one, eight):
+        assert (a.success, a.steps, a.thoughts) == (b.success, b.steps, b.thoughts), a.env_seed
+        assert np.array_equal(a.actions, b.actions) and np.array_equal(a.obs, b.obs), a.env_seed
+        assert np.array_equal(a.status, b.status) and a.step_memory == b.step_memory
+
+
+def test_sequential_measurement_stops_at_the_first_look_that_decides(smoke_checkpoint):
+    from envs.factory import make_env
+    from sentinel.config import RolloutConfig
+    from sentinel.controller import SentinelController
+    from sentinel.rollout import run_episodes
+    from sentinel.sequential import SequentialRule
+
+    setting = load_grid("smoke")["pick_nominal"].model_copy(update={"episodes": 24})
+    rule = SequentialRule(tau_low=0.2, tau_high=0.8, batch=6, max_episodes=24)
+    r = workers.measure_setting(smoke_checkpoint, setting, 24, rollout=RolloutConfig(envs_per_worker=6, fresh_scene=True),
+                               rule=rule)
+    # the same seeds, all 24 episodes: the rule must have stopped at its first deciding look
+    envs = [make_env(setting) for _ in range(6)]
+    try:
+        policy = workers.deployed_policy(smoke_checkpoint)
+        full = run_episodes(envs, SentinelController(policy, policy.cfg, setting.instruction), setting,
+                            [setting.seed + i for i in range(24)], fresh_scene=True)
+    finally:
+        for e in envs:
+            e.close()
+    stop = next(n for n in (6, 12, 18, 24) if rule.decide(sum(x.success for x in full[:n]), n) is not None)
+    assert (r.episodes, r.successes) == (stop, sum(x.success for x in full[:stop]))
