@@ -9,10 +9,15 @@ flow sampling), not the simulator's. Modes:
 
 * sentinel (`on_demand`): Algorithm 1: monitor at every policy call, think only when not Normal;
 * base (`never`): no monitor, no thoughts (the flow-matching policy alone, like PI0);
-* always: the policy is called and thinks at every env step (ECoT-style reasoning per action).
+* always: the policy is called and thinks at every env step (ECoT-style reasoning per action);
+* sentinel_reuse: `on_demand` with `thought_reuse` (a row whose status repeats its last
+  thought's, memory unchanged, re-applies that thought instead of generating it): not Algorithm 1.
+
+`thought_repeat_fraction` is the share of the Sentinel's generated thoughts that equal the same
+row's previous thought for the same status (what `thought_reuse` saves).
 
 Last line: JSON with `sentinel_ms`, `base_ms`, `always_ms`, `overhead_ratio` (sentinel / base,
-target <= 1.25), `speedup_vs_always` (always / sentinel, target >= 10), `reasoning_call_fraction`
+target <= 1.5, the paper's 13 ms vs 8.5 ms), `speedup_vs_always` (always / sentinel, target >= 10), `reasoning_call_fraction`
 (share of the Sentinel's policy calls that generated a thought) and `reasoning_step_fraction`
 (share of env steps on which a thought was generated).
 """
@@ -30,7 +35,7 @@ from sentinel.checkpoint import load_deployed
 from sentinel.config import SMOKE_CHECKPOINT
 from sentinel.controller import SentinelController
 
-MODES = {"sentinel": "on_demand", "base": "never", "always": "always"}
+MODES = {"sentinel": "on_demand", "base": "never", "always": "always", "sentinel_reuse": "on_demand"}
 
 
 def run_episode(env, ctl: SentinelController, setting, seed: int) -> dict:
@@ -47,7 +52,8 @@ def run_episode(env, ctl: SentinelController, setting, seed: int) -> dict:
         if success or bool(terminated[0]) or bool(truncated[0]):
             break
     return {"policy_s": policy_s, "steps": steps, "success": success, "calls": ctl.calls,
-            "reasoning_calls": ctl.reasoning_calls, "tokens": ctl.thought_tokens, "log": [r.line() for r in ctl.log]}
+            "reasoning_calls": ctl.reasoning_calls, "tokens": ctl.thought_tokens, "thinking_rows": ctl.thinking_rows,
+            "repeats": ctl.repeats, "log": [r.line() for r in ctl.log]}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -61,13 +67,14 @@ def main(argv: list[str] | None = None) -> dict:
     policy = load_deployed(args.checkpoint)
     grid = load_grid(args.grid)
     settings = [grid[name] for name in args.settings]
-    totals = {m: {"policy_s": 0.0, "steps": 0, "success": 0, "calls": 0, "reasoning_calls": 0, "tokens": 0}
-              for m in MODES}
+    totals = {m: {"policy_s": 0.0, "steps": 0, "success": 0, "calls": 0, "reasoning_calls": 0, "tokens": 0,
+                  "thinking_rows": 0, "repeats": 0} for m in MODES}
     example: list[str] = []
     for setting in settings:
         env = make_env(setting)
         try:
-            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r) for m, r in MODES.items()}
+            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r,
+                                          thought_reuse=m == "sentinel_reuse") for m, r in MODES.items()}
             run_episode(env, ctls["sentinel"], setting, setting.seed)  # warm-up, not counted
             for i in range(args.episodes):
                 for m, ctl in ctls.items():
@@ -89,6 +96,10 @@ def main(argv: list[str] | None = None) -> dict:
         "reasoning_call_fraction": round(s["reasoning_calls"] / max(s["calls"], 1), 3),
         "reasoning_step_fraction": round(s["reasoning_calls"] / max(s["steps"], 1), 3),
         "thought_tokens_per_episode": round(s["tokens"] / (args.episodes * len(settings)), 1),
+        "thought_repeat_fraction": round(s["repeats"] / max(s["thinking_rows"], 1), 3),
+        "reuse_ms": round(ms["sentinel_reuse"], 3),
+        "reuse_overhead_ratio": round(ms["sentinel_reuse"] / ms["base"], 3),
+        "reuse_thought_tokens_per_episode": round(totals["sentinel_reuse"]["tokens"] / (args.episodes * len(settings)), 1),
         "success": {m: t["success"] for m, t in totals.items()},
         "episodes_per_mode": args.episodes * len(settings),
         "steps": {m: t["steps"] for m, t in totals.items()},

@@ -1,6 +1,6 @@
 """Sequential boundary test against the fixed budget, simulated on the measured base-policy SRs.
 
-    python -m bench.sequential [--budget 30] [--batch 6] [--trials 20000] [--seed 0] [--uniform]
+    python -m bench.sequential [--budget 30] [--batch 8] [--trials 20000] [--seed 0] [--uniform]
                                [--delta 0.15] [--alpha 0.05]
 
 Each trial draws a true success probability p (one of the measured settings' SRs, or p ~ U(0, 1)
@@ -22,6 +22,7 @@ import json
 
 import numpy as np
 
+from sentinel.config import RolloutConfig
 from sentinel.sequential import ALPHA, DELTA, SequentialRule, classify
 
 # Successes of 30 episodes per setting of the committed base policy (the Sentinel W_base) on the
@@ -51,7 +52,8 @@ def simulate(rule: SequentialRule, p: np.ndarray, rng: np.random.Generator) -> d
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.sequential", description=__doc__.split("\n\n")[0])
     ap.add_argument("--budget", type=int, default=30, help="fixed budget = the sequential rule's cap")
-    ap.add_argument("--batch", type=int, default=6, help="episodes per look (parallel envs)")
+    ap.add_argument("--batch", type=int, default=RolloutConfig().envs_per_worker,
+                    help="episodes per look: the K envs a worker runs side by side (rollout.envs_per_worker)")
     ap.add_argument("--trials", type=int, default=20000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--uniform", action="store_true", help="draw p ~ U(0, 1) instead of the measured SRs")

@@ -58,7 +58,7 @@ class ThoughtRecord:
 
 def inference_policy(policy: SentinelPolicy, precision: Precision) -> SentinelPolicy:
     """The policy in the given precision (a float64 copy is made once per policy object)."""
-    if precision == "float32":
+    if precision == "float32" or (precision == "float64" and policy.state_mean.dtype == torch.float64):
         return policy
     if precision != "float64":
         raise ValueError(f"precision must be 'float32' or 'float64', got {precision!r}")
@@ -119,8 +119,8 @@ class SentinelController:
         if bool(need.any()):
             sel = need.nonzero().flatten()
             with torch.inference_mode():
-                chunk = self.call(state[sel].to(self.dtype), rows[sel])
-            self.queue[rows[sel]] = chunk[:, : self.cfg.execute].float()
+                chunk = self.call(state[sel], rows[sel])
+            self.queue[rows[sel]] = chunk[:, : self.cfg.execute]
             self.left[rows[sel]] = self.cfg.execute
         action = self.queue[rows, self.cfg.execute - self.left[rows]]
         self.left[rows] -= 1
@@ -153,15 +153,18 @@ class SentinelController:
         return self.policy.encode_with(state, prefix_kv, inverse)
 
     # -- one policy call for the rows that need a chunk -----------------------------------------
-    def call(self, state: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    def call(self, state: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """One policy call for `rows` (default: all) -> their action chunks (n, chunk, 4), float32."""
         self.calls += 1
         n = state.shape[0]
+        rows = torch.arange(n) if rows is None else rows
+        state = state.to(self.dtype)
         feats, context = self._encode(state, rows)
         if self.reasoning == "never":
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
             status = self.policy.status_logits(context).argmax(-1)
-        think = status != NORMAL if self.reasoning == "on_demand" else torch.ones(n, dtype=torch.bool)
+        think = status != NORMAL if self.reasoning == "on_demand" else torch.full((n,), self.reasoning == "always")
         if self.thought_reuse and self.reasoning == "on_demand":
             think &= ~self._reuse(status, rows)
         if bool(think.any()):
@@ -188,7 +191,7 @@ class SentinelController:
         self.status[rows] = status
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)
-        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype))
+        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype)).float()
 
     def _reuse(self, status: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Rows whose status repeats their last thought's, memory unchanged since: re-apply it."""

@@ -84,15 +84,17 @@ class Block(nn.Module):
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x)))), (k, v)
 
 
-    def decode(self, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor, valid: torch.Tensor, n: int):
+    def decode(self, x: torch.Tensor, keys: torch.Tensor, vals: torch.Tensor, bias: torch.Tensor, n: int):
         """One new token per row (B, 1, d) with a preallocated cache: writes its k/v at slot n,
-        attends to slots 0..n where `valid`. Same function as `forward` with `earlier`, fewer ops."""
+        attends to slots 0..n (`bias` (B * heads, 1, S): 0 where a slot may be attended, -inf
+        where not). Same function as `forward` with `earlier`, with as few ops as a step allows."""
         b, _, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(b, 3, self.n_heads, d // self.n_heads).unbind(1)
         keys[:, :, n], vals[:, :, n] = k, v
-        att = F.scaled_dot_product_attention(q[:, :, None], keys[:, :, : n + 1], vals[:, :, : n + 1],
-                                             attn_mask=valid[:, None, None, : n + 1])
-        x = x + self.proj(att.reshape(b, 1, d))
+        scores = torch.baddbmm(bias[:, :, : n + 1], q.reshape(b * self.n_heads, 1, -1),
+                               keys[:, :, : n + 1].flatten(0, 1).transpose(1, 2), alpha=q.shape[-1] ** -0.5)
+        att = torch.bmm(scores.softmax(-1), vals[:, :, : n + 1].flatten(0, 1))
+        x = x + self.proj(att.view(b, 1, d))
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
 
 
@@ -312,23 +314,31 @@ class SentinelPolicy(nn.Module):
             keys = parts_k[0].new_empty(b, k.shape[1], n0 + max_new, k.shape[3])
             vals = torch.empty_like(keys)
             keys[:, :, :n0], vals[:, :, :n0] = torch.cat(parts_k, 2), torch.cat(parts_v, 2)
-            valid = torch.cat([~c.prefix.pad[c.inverse], torch.ones(b, n0 - c.prefix.pad.shape[1] + max_new,
-                                                                   dtype=torch.bool)], 1)
-            caches.append((keys, vals, valid, n0))
-        out: list[list[int]] = [[] for _ in range(b)]
+            caches.append((keys, vals))
+        # padding of the prefix: -inf; every state / thought slot may be attended (causality is
+        # the slot order: a step only sees slots 0..n)
+        pad = torch.cat([context[0].prefix.pad[context[0].inverse],
+                         torch.zeros(b, n0 - context[0].prefix.pad.shape[1] + max_new, dtype=torch.bool)], 1)
+        heads = caches[0][0].shape[1]
+        bias = torch.zeros(pad.shape, dtype=h.dtype).masked_fill_(pad, float("-inf"))
+        bias = bias.repeat_interleave(heads, 0)[:, None]  # (B * heads, 1, S), the layout of decode's bmm
+        toks = torch.full((b, max_new), EOS, dtype=torch.long)
         done = torch.zeros(b, dtype=torch.bool)
-        pos = tokens.shape[1]
+        pos, steps = tokens.shape[1], 0
         for i in range(max_new):
             nxt = self.lm_head(h[:, -1]).argmax(-1)
+            toks[:, i] = nxt
             done |= nxt == EOS
-            for r in (~done).nonzero().flatten().tolist():
-                out[r].append(int(nxt[r]))
+            steps = i + 1
             if bool(done.all()) or pos + i >= self.encoder.thought_pos.shape[0]:
                 break
             x = self.encoder.tok(nxt[:, None]) + self.encoder.thought_pos[pos + i]
-            for blk, (keys, vals, valid, n0) in zip(self.encoder.blocks, caches):
-                x = blk.decode(x, keys, vals, valid, n0 + i)
+            for blk, (keys, vals) in zip(self.encoder.blocks, caches):
+                x = blk.decode(x, keys, vals, bias, n0 + i)
             h = self.encoder.ln(x)
+        out = []
+        for row in toks[:, :steps].tolist():  # a row's thought: its tokens before the first <eos>
+            out.append(row[: row.index(EOS)] if EOS in row else row)
         return out
 
     # -- training -------------------------------------------------------------------------------

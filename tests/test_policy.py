@@ -290,3 +290,34 @@ def test_generated_thought_is_what_teacher_forcing_predicts(monitor):
         h, _ = policy.encoder.thoughts(seq, [c.rows(torch.tensor([r])) for c in context])
         pred = policy.lm_head(h[0, start.shape[1] - 1:-1]).argmax(-1)
         assert len(ids[r]) > 3 and pred.tolist() == ids[r]
+
+
+def test_controller_rows_are_independent_of_their_batch():
+    """A row's actions and thoughts are the same alone or batched with rows that hold other
+    memories, and rows may leave the batch (finished episodes)."""
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, ERROR)  # every call thinks
+    gen = torch.Generator().manual_seed(1)
+    states = torch.randn(12, 6, STATE_DIM, generator=gen)  # (step, row, 32)
+    seeds = [11, 12, 13, 14, 15, 16]
+    start = [Memory(("a", "b"), "a"), Memory(), Memory(("grasp",), "grasp", "reach lower"), Memory(), Memory(now="b"),
+             Memory(("a", "b", "c"), "c")]  # prefixes of different lengths in one batch
+    batched = SentinelController(policy, CFG, "push the cube")
+    batched.reset(seeds)
+    batched.memories = list(start)
+    rows = torch.arange(6)
+    got: dict[int, list[torch.Tensor]] = {r: [] for r in range(6)}
+    for t in range(12):
+        if t == 5:
+            rows = torch.tensor([0, 2, 3, 5])  # rows 1 and 4 finished
+        for r, a in zip(rows.tolist(), batched.act(states[t, rows], rows)):
+            got[r].append(a)
+    assert batched.thinking_rows > 6
+    for r in range(6):
+        alone = SentinelController(policy, CFG, "push the cube")
+        alone.reset(seeds[r])
+        alone.memories = [start[r]]
+        mine = [alone.act(states[t, r:r + 1])[0] for t in range(len(got[r]))]
+        assert torch.equal(torch.stack(mine), torch.stack(got[r])), r
+        assert [x.thought for x in alone.log] == [x.thought for x in batched.log if x.env == r]
