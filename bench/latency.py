@@ -61,7 +61,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
     ap.add_argument("--grid", default="default")
     ap.add_argument("--settings", nargs="*", default=["pick_nominal", "push_nominal", "pull_nominal", "stack_nominal"])
-    ap.add_argument("--episodes", type=int, default=4, help="episodes per setting (each run in all three modes)")
+    ap.add_argument("--episodes", type=int, default=4, help="episodes per setting (each run in every mode)")
+    ap.add_argument("--precision", choices=["float64", "float32"], default="float64", help="inference precision")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)  # as in the measure workers: one sim + one small model per process
     policy = load_deployed(args.checkpoint)
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     for setting in settings:
         env = make_env(setting)
         try:
-            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r,
+            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r, precision=args.precision,
                                           thought_reuse=m == "sentinel_reuse") for m, r in MODES.items()}
             run_episode(env, ctls["sentinel"], setting, setting.seed)  # warm-up, not counted
             for i in range(args.episodes):
@@ -103,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
         "success": {m: t["success"] for m, t in totals.items()},
         "episodes_per_mode": args.episodes * len(settings),
         "steps": {m: t["steps"] for m, t in totals.items()},
-        "checkpoint": str(args.checkpoint),
+        "checkpoint": str(args.checkpoint), "precision": args.precision,
     }
     print("thoughts of the first Sentinel episode:")
     for line in example:

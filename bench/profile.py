@@ -30,12 +30,16 @@ class Timers:
         self.calls: dict[str, int] = defaultdict(int)
         self._stack: list[list] = []
 
-    def wrap(self, owner, name: str, label: str) -> None:
+    def wrap(self, owner, name: str, label: str, opaque: bool = False) -> None:
+        """Time `owner.name` under `label`; inside an `opaque` one, nothing else is timed (its
+        own calls, e.g. the reset that builds a new env's scene, count as its time)."""
         fn = getattr(owner, name)
         timers = self
 
         def timed(*a, **k):
-            frame = [label, 0.0]  # label, time of tracked children
+            if timers._stack and timers._stack[-1][2]:
+                return fn(*a, **k)
+            frame = [label, 0.0, opaque]  # label, time of tracked children, opaque
             timers._stack.append(frame)
             t0 = time.perf_counter()
             try:
@@ -52,12 +56,12 @@ class Timers:
 
 
 COMPONENTS = {
-    "env construction (make_env; pooled per worker)": [("sentinel.workers", "make_env")],
+    "env construction (make_env: scene, robot; once per env of a worker's pool)": [("sentinel.workers", "make_env")],
     "simulator: controller + IK (set_action)": [("mani_skill.agents.base_agent:BaseAgent", "set_action")],
     "simulator: physics (scene.step)": [("mani_skill.envs.scene:ManiSkillScene", "_gpu_apply_all"),
                                         ("mani_skill.envs.scene:ManiSkillScene", "step")],
     "simulator: task evaluate (success, grasp)": [("mani_skill.envs.sapien_env:BaseEnv", "get_info")],
-    "simulator: reset": [("mani_skill.envs.sapien_env:BaseEnv", "reset")],
+    "simulator: episode reset": [("mani_skill.envs.sapien_env:BaseEnv", "reset")],
     "state observation (envs/observation.py)": [("envs.wrappers", "observe")],
     "policy: encoder (prefix + state tokens)": [("sentinel.controller:SentinelController", "_encode")],
     "policy: status monitor": [("sentinel.policy:SentinelPolicy", "status_logits")],
@@ -80,14 +84,14 @@ def install(timers: Timers) -> None:
         for owner, name in targets:
             obj = _resolve(owner)
             if hasattr(obj, name):
-                timers.wrap(obj, name, label)
+                timers.wrap(obj, name, label, opaque=label.startswith("env construction"))
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.profile", description=__doc__.split("\n\n")[0])
     ap.add_argument("--grid", default="default")
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
-    ap.add_argument("--episodes", type=int, default=8, help="episodes per setting")
+    ap.add_argument("--episodes", type=int, default=30, help="episodes per setting (the default grid's budget)")
     ap.add_argument("--envs", type=int, default=RolloutConfig().envs_per_worker, help="K envs side by side")
     ap.add_argument("--settings", nargs="*", default=None, help="default: every setting of the grid")
     args = ap.parse_args(argv)

@@ -75,9 +75,9 @@ def dask_throughput(n_workers: int, checkpoint: str, settings, episodes: int) ->
     with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
                       host="127.0.0.1") as cluster, Client(cluster) as client:
         # warm-up: every worker loads the policy and builds its env pool for every setting
-        for w in client.scheduler_info()["workers"]:
-            client.gather(client.map(_measure, [(checkpoint, s, episodes, 90_000) for s in settings],
-                                     workers=[w], pure=False, allow_other_workers=False))
+        warm = [client.map(_measure, [(checkpoint, s, episodes, 90_000) for s in settings], workers=[w],
+                           pure=False, allow_other_workers=False) for w in client.scheduler_info()["workers"]]
+        client.gather([f for fs in warm for f in fs])
         t0 = time.perf_counter()
         out = client.gather(client.map(_measure, [(checkpoint, s, episodes, 0) for s in settings], pure=False))
         dt = time.perf_counter() - t0
