@@ -3,7 +3,7 @@
     python -m bench.gpu [--grid default] [--settings ...] [--gpu-episodes 128] [--cpu-episodes 16]
 
 Per setting, the measure stage's worker function (`workers.measure_setting`, Sentinel policy
-`on_demand`): once with `rollout.backend=cpu` (K = 8 CPU envs in this process) and once with
+`on_demand`): once with `rollout.backend=cpu` (K = rollout.envs_per_worker CPU envs in this process) and once with
 `rollout.backend=gpu` (all episodes of the setting as one `physx_cuda` batch, one sampler seed
 per env). Each path is warmed up first (env construction and GPU initialisation are not timed).
 Episodes per second of each and their ratio; SRs side by side (the two simulators differ, so

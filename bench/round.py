@@ -2,7 +2,8 @@
 
     python -m bench.round [--profile smoke] [--checkpoint DIR]
 
-Side by side on one warm local Dask cluster (same workers, same cores):
+Each on a fresh local Dask cluster (same worker count, same cores; imports and the policy
+loaded in every worker first, env pools empty, as in a flow run):
 1. the round as plain function calls: measure -> select -> collect -> train -> fuse -> evaluate
    (Dask `client.map` of the same worker functions, no Prefect, no MLflow);
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
@@ -87,18 +88,28 @@ def main(argv: list[str] | None = None) -> dict:
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
     checkpoint = str(Path(args.checkpoint or SMOKE_CHECKPOINT).resolve())
 
-    with LocalCluster(n_workers=loop.runner.n_workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, host="127.0.0.1") as cluster, Client(cluster) as dask:
-        loop.runner.address = cluster.scheduler_address
-        # warm the workers (imports, env construction) so neither side pays it
-        dask.gather(dask.map(workers.measure_setting, [checkpoint] * len(settings), settings, [1] * len(settings),
-                             pure=False))
+    def cluster():
+        # a fresh cluster per round, as each flow run starts its own: env pools start empty
+        return LocalCluster(n_workers=loop.runner.n_workers, threads_per_worker=1, processes=True,
+                            dashboard_address=None, host="127.0.0.1")
+
+    def warm(dask) -> None:
+        # imports and the policy in every worker (not timed in either round); no env pools
+        dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
+                     for w in dask.scheduler_info()["workers"]])
+
+    with cluster() as c, Client(c) as dask:
+        warm(dask)
         bare = bare_round(dask, loop, checkpoint, settings, tmp)
-        bare_s = sum(bare.values())
-        with prefect_test_harness(server_startup_timeout=120):
+    bare_s = sum(bare.values())
+    with prefect_test_harness(server_startup_timeout=120):
+        with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
             pre = pretrain_profile(args.profile).model_copy(update={"tracking": tracking, "checkpoint": checkpoint})
-            pre.runner.address = cluster.scheduler_address
+            pre.runner.address = c.scheduler_address
             pretrain(config=pre)
+        with cluster() as c, Client(c) as dask:
+            warm(dask)
+            loop.runner.address = c.scheduler_address
             out = secl(config=loop)["rounds"][0]
     flow_stages = out["seconds"]
     round_s = out["round_seconds"]

@@ -200,9 +200,11 @@ def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri:
     with a sequential `rule`, each setting stops once its boundary class is decided."""
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.measure, timeout_s)
-    futures = [task_.submit(checkpoint, digest, s, s.episodes, code, artifact_uri, rollout, rule, seed_offset)
-               for s in settings]
-    results = wait(futures, timeout_s)
+    # longest first (Dask runs tasks in submission order), so a long setting does not start last
+    order = sorted(range(len(settings)), key=lambda i: -settings[i].max_episode_steps * settings[i].episodes)
+    futures = {i: task_.submit(checkpoint, digest, settings[i], settings[i].episodes, code, artifact_uri, rollout,
+                               rule, seed_offset) for i in order}
+    results = wait([futures[i] for i in range(len(settings))], timeout_s)
     for r in results:
         print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
         for line in r.thoughts[:6]:

@@ -119,9 +119,10 @@ class CollectConfig(_Cfg):
 class RolloutConfig(_Cfg):
     """How a worker runs the episodes of a setting (measure, collect, evaluate)."""
 
-    envs_per_worker: int = Field(8, gt=0, le=64, description="CPU envs a worker steps side by side, their states "
+    envs_per_worker: int = Field(4, gt=0, le=64, description="CPU envs a worker steps side by side, their states "
                                  "stacked into one policy call (K). Outcomes do not depend on it (same seeds, same "
-                                 "episodes); chosen by `python -m bench.rollout --sweep`.")
+                                 "episodes). Chosen by `python -m bench.rollout --sweep`: K = 4 ran as fast as 8 and "
+                                 "builds half the envs (about 0.36 s each, once per setting and worker).")
     backend: Literal["auto", "cpu", "gpu"] = Field(
         "auto", description="'auto': with CUDA, all episodes of a setting run as one physx_cuda batch (one sampler "
         "seed per env); without it, K CPU envs. 'cpu' / 'gpu' force one.")
