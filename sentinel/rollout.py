@@ -118,9 +118,9 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record) ->
     mem_hist: list[list[str]] = [[] for _ in range(n)]
     for _ in range(setting.max_episode_steps):
         action = controller.act(obs[active], active)
-        for i, r in enumerate(active.tolist()):
-            status_hist[r].append(controller.step_status[i])
-            mem_hist[r].append(controller.step_memory[i])
+        for r, st, mem in zip(active.tolist(), controller.step_status, controller.step_memory):
+            status_hist[r].append(st)
+            mem_hist[r].append(mem)
         o, s, d = batch.step(action, active)
         steps[active] += 1
         success[active] |= s
