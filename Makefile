@@ -29,9 +29,12 @@ test: install
 test-fast: install
 	$(PY) -m pytest -q -ra -m "not sim and not e2e"
 
+# Rollout throughput and round time (README "Rollout throughput"); bench.gpu needs CUDA.
 bench: install
+	$(PY) -m bench.profile
 	$(PY) -m bench.rollout
-	$(PY) -m bench.round
+	$(PY) -m bench.sequential
+	$(PY) -m bench.round --profile default
 
 settings: install
 	$(PY) -m envs list $(if $(GRID),$(GRID),default)
