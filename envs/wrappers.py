@@ -11,7 +11,6 @@ Their parameters are pydantic models (`WRAPPER_PARAMS`) so settings validate the
 """
 from __future__ import annotations
 
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
