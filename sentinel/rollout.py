@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -90,18 +90,14 @@ def run_episodes(
     attempts: list[int] | None = None,
     record: bool = False,
     fresh_scene: bool = False,
-    stop: Callable[[list["Rollout"]], bool] | None = None,
 ) -> list[Rollout]:
-    """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed
-    order. `stop(results so far)`, checked after every K episodes, ends the run early."""
+    """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed order."""
     attempts = attempts if attempts is not None else [0] * len(env_seeds)
     batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
     out: list[Rollout] = []
     for start in range(0, len(env_seeds), batch.size):
         seeds, atts = env_seeds[start:start + batch.size], attempts[start:start + batch.size]
         out += _run_group(batch, controller, setting, seeds, atts, record)
-        if stop is not None and stop(out):
-            break
     return out
 
 
