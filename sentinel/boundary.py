@@ -26,6 +26,16 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     return lo, hi
 
 
+class Episode(BaseModel):
+    """One evaluated episode: what a paired comparison joins on (setting, seed) and compares."""
+
+    seed: int = Field(description="Env seed of the episode (its sampler seed derives from it).")
+    success: bool = Field(description="The task succeeded at some step (success_once).")
+    steps: int = Field(ge=0, description="Steps the episode ran.")
+    reasoning: float = Field(0.0, ge=0, le=1, description="Share of the episode's policy calls with a non-Normal "
+                             "status (on which the policy thought).")
+
+
 class SettingResult(BaseModel):
     """Outcome of evaluating one model in one setting."""
 
@@ -36,6 +46,8 @@ class SettingResult(BaseModel):
     seconds: float = Field(0.0, ge=0, description="Wall time of the evaluation.")
     reasoning_fraction: float = Field(0.0, ge=0, le=1, description="Share of policy calls on which the policy thought.")
     thoughts: list[str] = Field(default_factory=list, description="Thought log of the first episode (readable text).")
+    outcomes: list[Episode] = Field(default_factory=list, description="Per-episode outcomes, in seed order "
+                                    "(empty for results made without them).")
 
     @property
     def sr(self) -> float:
@@ -44,6 +56,21 @@ class SettingResult(BaseModel):
     @property
     def ci(self) -> tuple[float, float]:
         return wilson(self.successes, self.episodes)
+
+    def merged(self, more: "SettingResult") -> "SettingResult":
+        """This result and `more` (further seeds of the same setting) as one result."""
+        if more.setting != self.setting:
+            raise ValueError(f"merged: settings differ, '{self.setting}' and '{more.setting}'")
+        seen = {e.seed for e in self.outcomes}
+        if any(e.seed in seen for e in more.outcomes):
+            raise ValueError(f"merged: '{self.setting}' results share seeds; they must be disjoint")
+        n = self.episodes + more.episodes
+        return SettingResult(
+            setting=self.setting, successes=self.successes + more.successes, episodes=n,
+            mean_steps=(self.mean_steps * self.episodes + more.mean_steps * more.episodes) / n,
+            seconds=self.seconds + more.seconds,
+            reasoning_fraction=(self.reasoning_fraction * self.episodes + more.reasoning_fraction * more.episodes) / n,
+            thoughts=self.thoughts or more.thoughts, outcomes=self.outcomes + more.outcomes)
 
     def describe(self) -> str:
         lo, hi = self.ci

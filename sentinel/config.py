@@ -82,6 +82,11 @@ class LoraConfig(_Cfg):
         default_factory=lambda: ["state_in", "qkv", "proj", "fc1", "fc2", "inp", "lin", "head"],
         description="Names (suffixes) of the nn.Linear layers that get adapters.",
     )
+    scope: Literal["all", "action"] = Field(
+        "all", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
+        "only the action expert E_act's layers, so the status monitor and the thoughts stay exactly the deployed "
+        "model's (SECL rows carry no status or thought labels), and training reads the frozen encoder's context "
+        "once instead of at every step.")
 
 
 class SECLConfig(_Cfg):
@@ -114,6 +119,11 @@ class CollectConfig(_Cfg):
     temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
     budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
     seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
+    rows: Literal["every_step", "decisions"] = Field(
+        "every_step", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
+        "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
+        "'decisions': one row per policy call, at the step it was made, with the `execute` actions of that one "
+        "sample (the rest of the chunk masked).")
 
 
 class RolloutConfig(_Cfg):

@@ -51,6 +51,12 @@ class ChunkDataset:
                 "supervised": self.supervised[idx], "mem_in": self.memories[self.mem_in[idx]],
                 "mem_out": self.memories[self.mem_out[idx]], "thought": self.thoughts[self.thought[idx]]}
 
+    def subset(self, idx: torch.Tensor) -> "ChunkDataset":
+        """The rows `idx` (token tables shared)."""
+        return ChunkDataset(self.state[idx], self.instr[idx], self.actions[idx], self.action_mask[idx].clone(),
+                            self.status[idx], self.supervised[idx], self.mem_in[idx], self.mem_out[idx],
+                            self.thought[idx], self.memories, self.thoughts)
+
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
         """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
         memory M_{t-1}: an anchor row uniformly at random, then rows uniformly among those with
@@ -94,9 +100,15 @@ def step_labels(ep) -> tuple[np.ndarray, list[str | None], list[str], list[str],
     return status, thoughts, before, after, True
 
 
-def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig) -> ChunkDataset:
+def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig,
+                  rows: str = "every_step") -> ChunkDataset:
+    """Training rows of `episodes`; `rows='decisions'` keeps only the policy's decision steps
+    (every `cfg.execute` steps from 0), each with the `execute` actions of that one sampled
+    chunk (the later actions of the window, which another sample chose, are masked)."""
     if not episodes:
         raise ValueError("build_dataset: no episodes to train on")
+    if rows not in ("every_step", "decisions"):
+        raise ValueError(f"build_dataset: rows must be 'every_step' or 'decisions', got {rows!r}")
     chunk = cfg.chunk
     states, instrs, acts, masks, stats, sups, m_in, m_out, th_idx = ([] for _ in range(9))
     memory_ids: dict[str, int] = {}
@@ -128,13 +140,19 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig) -
     memories = torch.stack([tokenizer.fixed(m, cfg.memory_len) for m in memory_ids])
     thought_table = torch.stack([tokenizer.fixed(t or "", cfg.thought_len, eos=t is not None) for t in thought_ids])
     cat = lambda xs, dt: torch.from_numpy(np.concatenate([np.asarray(x, dt) for x in xs]))  # noqa: E731
-    return ChunkDataset(
+    data = ChunkDataset(
         state=torch.from_numpy(np.concatenate(states)), instr=torch.cat(instrs),
         actions=torch.from_numpy(np.concatenate(acts)), action_mask=torch.from_numpy(np.concatenate(masks)),
         status=cat(stats, np.int64), supervised=cat(sups, np.float32),
         mem_in=cat(m_in, np.int64), mem_out=cat(m_out, np.int64), thought=cat(th_idx, np.int64),
         memories=memories, thoughts=thought_table,
     )
+    if rows == "decisions":
+        t = torch.from_numpy(np.concatenate([np.arange(len(ep.actions)) for ep in episodes]))
+        keep = (t % cfg.execute == 0).nonzero().flatten()
+        data = data.subset(keep)
+        data.action_mask[:, cfg.execute:] = 0
+    return data
 
 
 def vocabulary_texts(episodes: Sequence) -> list[str]:

@@ -24,7 +24,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from sentinel.boundary import SettingResult
+from sentinel.boundary import Episode, SettingResult
 from sentinel.controller import SentinelController
 
 
@@ -167,4 +167,14 @@ def evaluate(envs, controller, setting, episodes: int, seed_offset: int = 0, fre
         seconds=time.perf_counter() - t0,
         reasoning_fraction=reasoning / max(calls, 1),
         thoughts=list(rolls[0].thoughts) if rolls else [],
+        outcomes=[Episode(seed=r.env_seed, success=r.success, steps=r.steps,
+                          reasoning=decision_reasoning(r.status, controller.cfg.execute)) for r in rolls],
     )
+
+
+def decision_reasoning(status: np.ndarray, execute: int) -> float:
+    """Share of an episode's policy calls (every `execute` steps) made with a non-Normal status."""
+    from envs.thoughts import NORMAL
+
+    calls = np.asarray(status)[::execute]
+    return float((calls != NORMAL).mean()) if len(calls) else 0.0

@@ -321,3 +321,64 @@ def test_controller_rows_are_independent_of_their_batch():
         mine = [alone.act(states[t, r:r + 1])[0] for t in range(len(got[r]))]
         assert torch.equal(torch.stack(mine), torch.stack(got[r])), r
         assert [x.thought for x in alone.log] == [x.thought for x in batched.log if x.env == r]
+
+
+class OwnEp(Ep):
+    """A SECL rollout: the policy's own statuses and memories, no labels."""
+
+    self_labelled = True
+
+    def __init__(self, T: int = 9, seed: int = 0):
+        super().__init__(T, "pick up the cube", seed)
+        self.status = np.array([INITIAL] + [NORMAL] * (T - 1), np.int8)
+        self.step_memory = tuple(["now : reach"] * T)
+
+
+def test_decision_rows_keep_one_row_per_policy_call_with_its_own_sample():
+    every, dec = build_dataset([OwnEp(9)], TOK, CFG), build_dataset([OwnEp(9)], TOK, CFG, rows="decisions")
+    assert len(every) == 9 and len(dec) == 5                      # steps 0, 2, 4, 6, 8 (execute = 2)
+    assert torch.equal(dec.state, every.state[::2])
+    assert torch.equal(dec.actions, every.actions[::2])
+    assert dec.action_mask[:, CFG.execute:].sum() == 0           # what the next sample chose is masked
+    assert torch.equal(dec.action_mask[:, :CFG.execute], every.action_mask[::2, :CFG.execute])
+    with pytest.raises(ValueError, match="'chunks'"):
+        build_dataset([OwnEp(9)], TOK, CFG, rows="chunks")
+
+
+def test_action_scope_adapts_only_the_action_expert_and_keeps_status_and_thoughts(tmp_path):
+    from sentinel.learn import ActionLoss, ContextRows, train_online_adapter
+
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    save_base(policy, tmp_path / "ck")
+    lora = LoraConfig(r=4, scope="action")
+    assert set(lora_spec(lora, policy).target_modules) == {
+        n for n, m in policy.named_modules() if isinstance(m, torch.nn.Linear) and n.startswith("expert.")}
+    with pytest.raises(ValueError, match="none of \\['qkv'\\]"):
+        lora_spec(LoraConfig(target_modules=["qkv"], scope="action"), policy)
+
+    eps = [OwnEp(9, seed=i) for i in range(3)]
+    model, _ = train_online_adapter(tmp_path / "ck", eps, lora, TrainConfig(steps=30, batch_size=16, lr=1e-2,
+                                                                            log_every=10), beta=0.5, progress=None)
+    core = model.get_base_model()
+    b = fake_batch(CFG, TOK)
+    prefix = policy.prefix_tokens(b["instr"], b["mem_in"])
+    with torch.no_grad():
+        f0, c0 = policy.encode(b["state"], prefix)
+        f1, c1 = core.encode(b["state"], prefix)
+        assert torch.equal(f0, f1) and torch.equal(policy.status_logits(c0), core.status_logits(c1))
+        s = torch.tensor([INITIAL, ERROR])
+        assert policy.generate_thought([c.rows(torch.arange(2)) for c in c0], s) == \
+            core.generate_thought([c.rows(torch.arange(2)) for c in c1], s)
+        x = torch.randn(4, CFG.chunk, ACTION_DIM)
+        assert not torch.allclose(policy.integrate(policy.act_context(f0, b["status"]), x),
+                                  core.integrate(core.act_context(f1, b["status"]), x))
+        # the precomputed context gives the same flow loss as the full forward on the same rows
+        data = build_dataset(eps, TOK, CFG)
+        rows = ContextRows(core, data)
+        torch.manual_seed(5)
+        fast, _ = ActionLoss(model)({"ctx": rows.ctx, "actions": data.actions, "action_mask": data.action_mask})
+        torch.manual_seed(5)
+        full = core._flow_loss(core.act_context(core.encode(data.state, core.prefix_tokens(
+            data.instr, data.memories[data.mem_out]))[0], data.status), data.actions, data.action_mask)
+        assert torch.allclose(fast, full, atol=1e-6)
