@@ -2,12 +2,18 @@
 
 Each round (a subflow, and a nested MLflow run under the flow run's parent run):
 
-    deploy -> measure -> select_boundary -> collect -> train_adapter -> fuse -> evaluate -> register
+    deploy -> measure -> select_boundary -> measure_boundary -> collect -> train_adapter -> fuse
+           -> evaluate -> verdict -> register (promote, or reject)
 
 The deployed model is whatever the registry alias points at; round numbers and the
 round x setting matrix continue from it, so nightly runs pick up where the last one ended.
-The alias moves only after a round has finished and everything it produced is logged, under
-the lineage's writer lock, and only if it still names the version the round started from.
+The verdict compares the candidate with the deployed model on identical held-out starts
+(evaluation seeds, which selection and collection never use), paired. The alias moves only
+after a round has finished and everything it produced is logged, under the lineage's writer
+lock, only if it still names the version the round started from, and only if the promotion
+gate passes (`gate.max_drop` on the mastered settings); a rejected candidate is registered
+with its reason, and the next round starts again from the deployed version on new
+collection seeds.
 
 Before any compute: the config and grid are validated, the tracking server must answer, what
 an earlier crashed run left in Running is reconciled (`flows/recovery.py`), and a grid that
@@ -46,12 +52,17 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
                                     cfg.timeouts.task_s, cfg.rollout)
             stages.log_measure(client, rnd, before)
         with clock("select_boundary"):
-            basis = before if cfg.selection.rule == "fixed" else \
-                stages.measure_for_selection(client, rnd, deployed, settings, cfg)
-            boundary = stages.select_boundary(client, rnd, basis, cfg.secl)
+            if cfg.selection.rule == "fixed":
+                boundary = stages.select_boundary(client, rnd, before, cfg.secl)
+            else:
+                basis = stages.measure_for_selection(client, rnd, deployed, settings, cfg)
+                boundary = stages.select_boundary(client, rnd, basis, cfg.secl, cfg.selection, settings)
         if not boundary:
             return stages.end_round(client, rnd, "empty-boundary",
                                     f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
+        with clock("measure_boundary"):  # the verdict's episode budget: boundary settings get more
+            before = stages.extend(deployed.checkpoint, deployed.digest, deployed.artifact_uri, before, settings,
+                                   boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
         with clock("collect"):
             dataset = stages.collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
         if dataset.episodes == 0:
@@ -69,9 +80,17 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         with clock("evaluate"):
             after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri,
                                    cfg.timeouts.task_s, cfg.rollout)
+            after = stages.extend(candidate.checkpoint, candidate.digest, candidate.artifact_uri, after, settings,
+                                  boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online)
+        with clock("verdict"):
+            judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary)
         with clock("register"):
-            version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix)
+            version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix, judgement)
+        if not judgement.promote:
+            log.warning("round %d: candidate v%s rejected (%s); '%s' stays on v%s", rnd.round, version,
+                        judgement.reason, cfg.tracking.alias, deployed.version)
+            return stages.end_round(client, rnd, "rejected", judgement.reason, version=version)
         log.info("round %d finished: %s v%s is now '%s'", rnd.round, cfg.tracking.model_name, version,
                  cfg.tracking.alias)
         return stages.end_round(client, rnd, "finished", f"registered version {version}", version=version)
@@ -98,7 +117,9 @@ def secl(profile: Literal["smoke", "default"] = "default", config: LoopConfig | 
                                                     timeout_seconds=cfg.timeouts.round_s)
                 outcome = run_round(cfg, settings, parent, change)
                 outcomes.append(outcome)
-                if outcome["status"] != "finished":
+                if outcome["status"] == "rejected":  # the next round starts again from the deployed version
+                    print(f"round {outcome['round']} rejected: {outcome['reason']}")
+                elif outcome["status"] != "finished":
                     print(f"stopping after round {outcome['round']}: {outcome['reason']}")
                     break
         summary = stages.close_parent(client, cfg, parent, outcomes)

@@ -18,10 +18,10 @@ from mlflow.tracking import MlflowClient
 from envs.settings import Setting, SettingsGrid
 from flows import lineage, tasks
 from reports import forgetting
-from sentinel import codeversion, learn, roundlog, tracking, workers
+from sentinel import codeversion, learn, roundlog, tracking, verdict, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
-from sentinel.config import LoopConfig, RolloutConfig, SECLConfig
+from sentinel.config import LoopConfig, RolloutConfig, SECLConfig, SelectionConfig
 
 
 def grid_settings(grid: SettingsGrid, episodes: int | None) -> list[Setting]:
@@ -144,14 +144,18 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent
     from prefect.runtime import flow_run
 
     k = deployed.round + 1
+    # candidates of this deployed version the gate already rejected: this attempt collects on new seeds
+    attempt = len(tracking.rejected_versions(client, cfg.tracking.model_name, deployed.version))
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
-    run = client.create_run(exp, run_name=f"round-{k}", tags={
+    run = client.create_run(exp, run_name=f"round-{k}" + (f"-attempt-{attempt + 1}" if attempt else ""), tags={
         "mlflow.parentRunId": parent_run_id, "secl.kind": "round", "secl.round": str(k),
+        "secl.attempt": str(attempt),
         "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest,
         "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
-    print(f"round {k}: MLflow run {run.info.run_id}")
-    return Round(run.info.run_id, k, parent_run_id)
+    print(f"round {k}: MLflow run {run.info.run_id}" + (f" (attempt {attempt + 1}: the gate rejected "
+                                                        f"{attempt} candidate(s) of v{deployed.version})" if attempt else ""))
+    return Round(run.info.run_id, k, parent_run_id, {"attempt": attempt})
 
 
 def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, version: str | None = None) -> dict:
@@ -212,6 +216,26 @@ def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri:
     return results
 
 
+def extend(checkpoint: str, digest: str, artifact_uri: str | None, results: list[SettingResult],
+           settings: list[Setting], names: list[str], episodes: int, timeout_s: float,
+           rollout: RolloutConfig | None = None) -> list[SettingResult]:
+    """`results` with each setting in `names` topped up to `episodes` evaluation episodes: the
+    seeds after those already run (one cached task per setting and count, so the same model's
+    extension is simulated once, and the next round's "before" reuses this round's "after")."""
+    have = {r.setting: r for r in results}
+    todo = [s.model_copy(update={"episodes": episodes - have[s.name].episodes}) for s in settings
+            if s.name in names and have[s.name].episodes < episodes]
+    if not todo:
+        return results
+    offsets = {have[s.name].episodes for s in todo}
+    more: dict[str, SettingResult] = {}
+    for off in sorted(offsets):  # settings whose grid counts differ start their extension elsewhere
+        group = [s for s in todo if have[s.name].episodes == off]
+        more |= {r.setting: r for r in measure(checkpoint, digest, group, artifact_uri, timeout_s, rollout,
+                                               seed_offset=off)}
+    return [r.merged(more[r.setting]) if r.setting in more else r for r in results]
+
+
 def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
     roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure.sr")
     roundlog.log_thoughts(client, rnd.run_id, before, rnd.round, "measure")
@@ -234,8 +258,19 @@ def measure_for_selection(client: MlflowClient, rnd: Round, deployed: Deployed, 
     return results
 
 
-def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResult], cfg: SECLConfig) -> list[str]:
-    boundary = boundary_rule(results, cfg.tau_low, cfg.tau_high)
+def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResult], cfg: SECLConfig,
+                    selection: SelectionConfig | None = None, settings: list[Setting] | None = None) -> list[str]:
+    """The settings in [tau_low, tau_high]; for a sequential `selection` (with the `settings`
+    measured, for their budgets) the class its SPRT decided, the point estimate's only at the cap."""
+    if selection is None:
+        boundary = boundary_rule(results, cfg.tau_low, cfg.tau_high)
+    else:
+        from sentinel.sequential import decide
+
+        budget = {s.name: s.episodes for s in settings or []}
+        boundary = [r.setting for r in results
+                    if decide(r.successes, r.episodes, cfg.tau_low, cfg.tau_high, delta=selection.delta,
+                              alpha=selection.alpha, max_episodes=budget.get(r.setting, r.episodes)) == "inside"]
     client.set_tag(rnd.run_id, "secl.boundary", ",".join(boundary) or "(empty)")
     roundlog.log_step_metrics(client, rnd.run_id, {"boundary_size": len(boundary)}, rnd.round)
     rnd.info["boundary"] = boundary
@@ -245,11 +280,16 @@ def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResul
 
 # ---------------------------------------------------------------- collect
 
+COLLECT_BLOCK = 10_000  # collection seeds of attempt a: collect.seed_offset + a * COLLECT_BLOCK + ...
+
 def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
             cfg: LoopConfig) -> Dataset:
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.collect, cfg.timeouts.task_s)
-    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, cfg.collect, code, deployed.artifact_uri,
+    # a retry after a rejected candidate collects on the next block of starts
+    attempt = rnd.info.get("attempt", 0)
+    collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + attempt * COLLECT_BLOCK})
+    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, collect_cfg, code, deployed.artifact_uri,
                             cfg.rollout) for s in settings]
     stats = wait(futures, cfg.timeouts.task_s)
     rollouts = [r for st in stats for r in st.rollouts]
@@ -286,7 +326,7 @@ def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset:
     out_dir = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
     args = (deployed.checkpoint, deployed.digest, dataset.path, dataset.digest, cfg.lora.model_dump(),
             cfg.train.model_dump(), cfg.secl.beta, codeversion.current()[0], str(out_dir), rnd.run_id,
-            client.tracking_uri)
+            client.tracking_uri, cfg.collect.rows)
     out = tasks.train_adapter(*args)
     if not Path(out["online_dir"]).exists():  # a cached result whose files are gone (another machine, a clean-up)
         out = tasks.train_adapter.with_options(refresh_cache=True)(*args)
@@ -362,12 +402,68 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     return matrix
 
 
+@dataclass
+class Judgement:
+    promote: bool
+    reason: str
+    table: pd.DataFrame
+
+
+def judge(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deployed, before: list[SettingResult],
+          after: list[SettingResult], boundary: list[str]) -> Judgement:
+    """The paired verdict (candidate vs deployed, same held-out seeds) and the promotion gate.
+
+    Logs the per-episode outcomes of both models (`evaluation/episodes.json`), the verdict table
+    per setting and pooled over the boundary and the mastered settings (`evaluation/verdict.json`),
+    and `verdict.<group>.*` metrics. The gate promotes unless the pooled paired SR of the settings
+    the deployed model had mastered dropped by more than `gate.max_drop`."""
+    pairs = verdict.pair(before, after)
+    mastered = [r.setting for r in before if r.sr >= cfg.gate.mastered and r.setting not in boundary]
+    table = verdict.verdict_table(pairs, {"boundary": boundary, "mastered": mastered}, cfg.verdict.bootstrap)
+    episodes = pd.concat([verdict.outcomes_table(before, f"v{deployed.version}"),
+                          verdict.outcomes_table(after, "candidate")], ignore_index=True)
+    client.log_table(rnd.run_id, data=episodes, artifact_file="evaluation/episodes.json")
+    client.log_table(rnd.run_id, data=table, artifact_file="evaluation/verdict.json")
+    metrics: dict[str, float] = {}
+    for row in table.to_dict("records"):
+        if row["pooled"]:
+            metrics |= {f"verdict.{row['scope']}.{k}": float(row[k])
+                        for k in ("diff", "ci_low", "ci_high", "p_value", "n", "discordance", "sr_before", "sr_after")}
+        else:
+            metrics[f"verdict.diff.{row['scope']}"] = float(row["diff"])
+    roundlog.log_step_metrics(client, rnd.run_id, metrics, rnd.round)
+    pooled = {row["scope"]: row for row in table[table.pooled].to_dict("records")}
+    for scope in ("boundary", "mastered"):
+        if scope in pooled:
+            r = pooled[scope]
+            print(f"verdict {scope} ({r['settings']} settings, {r['n']} paired episodes): {r['sr_before']:.3f} -> "
+                  f"{r['sr_after']:.3f}, {r['diff']:+.3f} [{r['ci_low']:+.3f}, {r['ci_high']:+.3f}], "
+                  f"{r['gained']} gained / {r['lost']} lost, McNemar p = {r['p_value']:.3g}")
+    rnd.info["verdict"] = {k: {f: v[f] for f in ("diff", "ci_low", "ci_high", "p_value", "n", "settings")}
+                           for k, v in pooled.items()}
+    drop = -pooled["mastered"]["diff"] if "mastered" in pooled else 0.0
+    if not cfg.gate.enabled:
+        return Judgement(True, "gate disabled", table)
+    if drop > cfg.gate.max_drop + 1e-12:
+        m = pooled["mastered"]
+        return Judgement(False, f"mastered settings lost {drop:.3f} pooled (paired, {m['n']} episodes, 95% CI of the "
+                         f"change [{m['ci_low']:+.3f}, {m['ci_high']:+.3f}]) > gate.max_drop {cfg.gate.max_drop}",
+                         table)
+    return Judgement(True, f"mastered settings changed by {-drop:+.3f} pooled (gate.max_drop {cfg.gate.max_drop})",
+                     table)
+
+
 def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deployed, candidate: Candidate,
-             dataset: Dataset, matrix: pd.DataFrame) -> str:
+             dataset: Dataset, matrix: pd.DataFrame, judgement: Judgement | None = None) -> str:
+    """Register the candidate; move the alias to it unless the gate rejected it (then the version
+    is tagged `secl.rejected` with the reason, and the alias stays on the deployed version)."""
     history = {**deployed.boundary_history, rnd.round: rnd.info.get("boundary", [])}
     tracking.log_matrix(client, rnd.run_id, matrix, history)
     tags = tracking.versions_tags(rnd.round, dataset.digest) | {
         "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest}
+    promote = judgement is None or judgement.promote
+    if not promote:
+        tags |= {"secl.rejected": "true", "secl.rejected_reason": judgement.reason}
     key = f"{cfg.tracking.model_name}:v{deployed.version}:round-{rnd.round}:{candidate.digest}"
     name, alias = cfg.tracking.model_name, cfg.tracking.alias
     with lineage.writer(name, cfg.timeouts.lock_s):
@@ -378,8 +474,11 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
                 f"writer: pretrain/offline with force=true, or a second loop); this round's candidate was not "
                 f"registered. Rerun secl/loop to start a round from v{now}.")
         mv = tracking.register(client, name, candidate.artifact_uri, key, tags, rnd.run_id)
-        tracking.move_alias(client, name, alias, mv.version)
+        if promote:
+            tracking.move_alias(client, name, alias, mv.version)
     client.set_tag(rnd.run_id, "secl.registered_version", mv.version)
+    if not promote:
+        client.set_tag(rnd.run_id, "secl.rejected_version", mv.version)
     return str(mv.version)
 
 
@@ -399,6 +498,9 @@ def summary_markdown(cfg: LoopConfig, outcomes: list[dict], matrix: pd.DataFrame
     for o in outcomes:
         lines.append(f"## Round {o['round']}: {o['status']}")
         lines.append(o["reason"])
+        for scope, v in (o.get("verdict") or {}).items():
+            lines += ["", f"Paired verdict, {scope} ({v['settings']} settings, {v['n']} held-out episode pairs): "
+                      f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], McNemar p = {v['p_value']:.3g}"]
         rows = [r for r in o.get("before_after", []) if r["boundary"]]
         if rows:
             lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | online adapter, unfused |",

@@ -151,13 +151,34 @@ class SelectionConfig(_Cfg):
     """How boundary settings are chosen from the deployed policy's success rates."""
 
     rule: Literal["fixed", "sequential"] = Field(
-        "fixed", description="'fixed': from the round's fixed-budget measurement (usually a cached result of the "
-        "previous round's evaluation: no new episodes). 'sequential': its own episodes on a selection seed block, "
-        "stopped per setting as soon as an SPRT decides below / inside / above the band (sentinel/sequential.py).")
+        "sequential", description="'sequential': its own episodes on the selection seed block, stopped per setting "
+        "as soon as an SPRT decides below / inside / above the band (sentinel/sequential.py), so the verdict's "
+        "held-out seeds never choose the boundary. 'fixed': from the round's fixed-budget measurement on the "
+        "evaluation seeds (no new episodes, but the verdict then judges on the seeds that chose the boundary).")
     delta: float = Field(0.15, gt=0, lt=0.5, description="Half-width of the SPRT's indifference zone at each edge.")
     alpha: float = Field(0.05, gt=0, lt=0.5, description="Error rate of each one-sided SPRT.")
     seed_offset: int = Field(50_000, ge=0, description="Selection seeds start here, apart from evaluation and "
                              "collection seeds.")
+
+
+class VerdictConfig(_Cfg):
+    """The round's verdict: the candidate against the deployed model on identical held-out starts."""
+
+    boundary_episodes: int = Field(60, gt=0, description="Evaluation episodes of each boundary setting, before and "
+                                   "after (the others keep the grid's count): the episodes go where the round "
+                                   "decides something. Seeds 0.. of the evaluation block, which neither "
+                                   "selection (`selection.seed_offset`) nor collection (`collect.seed_offset`) use.")
+    bootstrap: int = Field(10_000, gt=0, description="Resamples of the paired bootstrap interval.")
+
+
+class GateConfig(_Cfg):
+    """Promotion gate: the alias moves only if the candidate keeps what the deployed model mastered."""
+
+    enabled: bool = Field(True, description="Off: every finished round moves the alias (the paper's loop).")
+    max_drop: float = Field(0.02, ge=0, le=1, description="Most pooled, paired SR loss on the mastered settings "
+                            "(point estimate, candidate vs deployed on the same seeds) that still promotes.")
+    mastered: float = Field(0.8, ge=0, le=1, description="A setting is mastered when the deployed model's held-out "
+                            "SR is at least this.")
 
 
 class RunnerConfig(_Cfg):
@@ -223,6 +244,8 @@ class LoopConfig(_Cfg):
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
     secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
     selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
+    verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")
+    gate: GateConfig = Field(default_factory=GateConfig, description="Promotion gate.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
     lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
@@ -252,6 +275,7 @@ def _smoke_loop() -> LoopConfig:
         profile="smoke", grid="smoke", rounds=1, eval_episodes=6,
         # the smoke grid is tiny; a wide band makes sure the round exercises every stage
         secl=SECLConfig(tau_low=0.0, tau_high=1.0),
+        verdict=VerdictConfig(boundary_episodes=8, bootstrap=2000),
         collect=CollectConfig(strategy="successes", starts=4, attempts=2, budget=8),
         train=TrainConfig(steps=20, batch_size=64, lr=5e-4, log_every=5),
         tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),

@@ -247,3 +247,34 @@ def test_a_round_on_another_grid_is_refused_or_recorded(store, tmp_path):
     assert matrix.loc[k, "push_nominal"] != matrix.loc[k, "push_nominal"]  # not measured: empty, not dropped
     assert matrix.loc[0, "push_nominal"] == matrix.loc[0, "push_nominal"]  # its history stays
     assert "push_tight_goal" in last_round(store).data.tags["secl.grid_change"]
+
+
+def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_round_retries(store, monkeypatch):
+    from flows import stages
+    from flows.secl import secl
+
+    real = stages.judge
+
+    def reject(*a, **kw):  # the real verdict, then a gate that always says no
+        j = real(*a, **kw)
+        return stages.Judgement(False, "test: mastered settings lost 0.100 pooled", j.table)
+
+    monkeypatch.setattr(stages, "judge", reject)
+    was, n_versions = deployed(store), len(versions(store))
+    out = secl(config=loop_cfg(store, rounds=2))
+    assert [r["status"] for r in out["rounds"]] == ["rejected", "rejected"], out
+    assert deployed(store) == was                       # the alias never moved
+    assert len(versions(store)) == n_versions + 2       # both candidates registered, tagged with the reason
+    c = client(store)
+    rejected = tracking.rejected_versions(c, store.model_name, was)
+    assert len(rejected) >= 2
+    assert all(v.tags["secl.rejected_reason"].startswith("test: mastered") for v in rejected)
+    exp = c.get_experiment_by_name(store.experiment)
+    rounds = c.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{out['parent_run_id']}'",
+                           order_by=["start_time ASC"])
+    assert [r.data.tags["secl.status"] for r in rounds] == ["rejected", "rejected"]
+    assert rounds[0].data.tags["secl.round"] == rounds[1].data.tags["secl.round"]  # the same round, again
+    a0, a1 = (int(r.data.tags["secl.attempt"]) for r in rounds)
+    assert a1 == a0 + 1
+    digests = [r.inputs.dataset_inputs[0].dataset.digest for r in rounds]
+    assert digests[0] != digests[1]                     # the retry collected on new seeds

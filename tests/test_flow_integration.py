@@ -75,6 +75,18 @@ def test_a_round_end_to_end(harness, store):
     assert "train.l_ortho" in rnd.data.metrics and "train.flow_loss" in rnd.data.metrics
     assert any(k.startswith("online_sr.") for k in rnd.data.metrics)  # the unfused online adapter, measured
     assert "stage_seconds.collect" in rnd.data.metrics
+    # the paired verdict on held-out seeds: every boundary setting topped up to verdict.boundary_episodes
+    cfg = loop_cfg(store)
+    assert rnd.data.metrics["verdict.boundary.n"] == 3 * cfg.verdict.boundary_episodes
+    assert rnd.data.metrics["verdict.boundary.ci_low"] <= rnd.data.metrics["verdict.boundary.diff"] \
+        <= rnd.data.metrics["verdict.boundary.ci_high"]
+    assert all(rnd.data.metrics[f"sr_episodes.{s}"] == cfg.verdict.boundary_episodes
+               for s in ("pick_nominal", "pick_small_cube_disturbed", "push_nominal"))
+    assert any(k.startswith("select.episodes.") for k in rnd.data.metrics)  # sequential selection, own seeds
+    episodes = client.load_table(rnd.info.experiment_id, "evaluation/episodes.json", run_ids=[rnd.info.run_id])
+    assert len(episodes) == 2 * 3 * cfg.verdict.boundary_episodes and set(episodes["model"]) == {"v1", "candidate"}
+    seeds = episodes.groupby(["setting", "model"])["seed"].apply(sorted)
+    assert all(seeds[(s, "v1")] == seeds[(s, "candidate")] for s, _ in seeds.index)  # identical starts
     arts = {a.path for a in client.list_artifacts(rnd.info.run_id, "adapters")}
     assert {"adapters/online", "adapters/offline"} <= arts
     assert rnd.inputs.dataset_inputs, "the training dataset is logged as a run input"
