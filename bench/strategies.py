@@ -19,7 +19,9 @@ From one deployed checkpoint, with plain functions (no Prefect, no MLflow), on 2
 
 Strategies: `paper` (adapters on every layer, one row per env step: the loop's default),
 `action` (`lora.scope: action`: only the action expert adapts, monitor and thoughts stay the
-deployed ones), `action_decisions` (that, with `collect.rows: decisions`), `all_decisions`.
+deployed ones), `action_decisions` (that, with `collect.rows: decisions`), `all_decisions`;
+positive controls on EC-Gen episodes instead of the policy's own (`collect.strategy: expert`):
+`expert` (every layer) and `expert_action`.
 Prints one JSON line per (strategy, alpha) and a last JSON line with the A/A discordance and the
 best candidate; `--out` keeps everything (per-episode outcomes, verdict tables) as JSON.
 """
@@ -40,10 +42,13 @@ from sentinel.config import LoopConfig, RolloutConfig
 from sentinel.sequential import SequentialRule
 
 STRATEGIES = {
-    "paper": {"scope": "all", "rows": "every_step"},
-    "action": {"scope": "action", "rows": "every_step"},
-    "action_decisions": {"scope": "action", "rows": "decisions"},
-    "all_decisions": {"scope": "all", "rows": "decisions"},
+    "paper": {"scope": "all", "rows": "every_step", "data": "own"},
+    "action": {"scope": "action", "rows": "every_step", "data": "own"},
+    "action_decisions": {"scope": "action", "rows": "decisions", "data": "own"},
+    "all_decisions": {"scope": "all", "rows": "decisions", "data": "own"},
+    # positive controls (`collect.strategy: expert`): EC-Gen episodes, not the policy's own
+    "expert": {"scope": "all", "rows": "every_step", "data": "expert"},
+    "expert_action": {"scope": "action", "rows": "every_step", "data": "expert"},
 }
 
 
@@ -117,17 +122,22 @@ def main(argv: list[str] | None = None) -> dict:
         record |= {"boundary": boundary, "mastered": mastered, "selection": [r.model_dump() for r in sel],
                    "aa": aa.as_dict(), "models": {"deployed": [r.model_dump() for r in base],
                                                   "deployed_again": [r.model_dump() for r in again]}}
-        t_collect = time.perf_counter()
-        futs = [pool.submit(_collect, args.checkpoint, s, cfg.collect, cfg.rollout)
-                for s in settings if s.name in boundary]
-        stats = [f.result() for f in futs]
-        episodes = [r for st in stats for r in st.rollouts]
-        record["collect"] = {st.setting: {"kept": st.kept, "successes": st.successes} for st in stats}
-        print(f"collect: {len(episodes)} trajectories in {time.perf_counter() - t_collect:.0f} s "
-              f"({record['collect']})", flush=True)
+        datasets: dict[str, list] = {}
+        record["collect"] = {}
+        for source in dict.fromkeys(STRATEGIES[n]["data"] for n in strategies):
+            t_collect = time.perf_counter()
+            ccfg = cfg.collect if source == "own" else cfg.collect.model_copy(update={"strategy": "expert"})
+            futs = [pool.submit(_collect, args.checkpoint, s, ccfg, cfg.rollout)
+                    for s in settings if s.name in boundary]
+            stats = [f.result() for f in futs]
+            datasets[source] = [r for st in stats for r in st.rollouts]
+            record["collect"][source] = {st.setting: {"kept": st.kept, "successes": st.successes} for st in stats}
+            print(f"collect ({source}): {len(datasets[source])} trajectories in "
+                  f"{time.perf_counter() - t_collect:.0f} s ({record['collect'][source]})", flush=True)
         lines = []
         for name in strategies:
             spec = STRATEGIES[name]
+            episodes = datasets[spec["data"]]
             lora = cfg.lora.model_copy(update={"scope": spec["scope"]})
             t_train = time.perf_counter()
             model, _ = learn.train_online_adapter(args.checkpoint, episodes, lora, cfg.train, cfg.secl.beta,

@@ -108,11 +108,14 @@ class SECLConfig(_Cfg):
 class CollectConfig(_Cfg):
     """How successful rollouts are gathered in boundary settings."""
 
-    strategy: Literal["successes", "multi_attempt"] = Field(
+    strategy: Literal["successes", "multi_attempt", "expert"] = Field(
         "multi_attempt",
         description="'successes': the paper's rule, every success in a boundary setting. 'multi_attempt': "
         "several attempts per initial state with a sampling temperature; keep successes only from starts "
-        "whose outcome varies (the policy's own randomness decided them).",
+        "whose outcome varies (the policy's own randomness decided them). 'expert': the positive control, not "
+        "the policy's own experience: `starts` EC-Gen episodes (scripted expert with injected errors and "
+        "recoveries) in each boundary setting, their labelled memories as the rows' memories, through the same "
+        "adapter, fusion, verdict and registration path.",
     )
     starts: int = Field(24, gt=0, description="Initial states (env seeds) tried per boundary setting.")
     attempts: int = Field(4, gt=0, description="Attempts per initial state ('multi_attempt').")

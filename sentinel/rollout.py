@@ -41,6 +41,7 @@ class Rollout:
     status: np.ndarray = field(default=None, repr=False)  # (steps,) int8: status the action was conditioned on
     step_memory: tuple[str, ...] = field(default=(), repr=False)  # thought memory in effect per step
     thoughts: tuple[str, ...] = field(default=(), repr=False)  # readable thought log ("step k [status] text")
+    action_mask: np.ndarray | None = field(default=None, repr=False)  # (steps,) 0: not imitated (None: all 1)
     self_labelled = True  # statuses and memories are the policy's own, not labels
 
 

@@ -119,6 +119,8 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     """Successful rollouts of the deployed policy in a boundary setting (returned, not written:
     the worker may be on another machine)."""
     t0 = time.perf_counter()
+    if cfg.strategy == "expert":
+        return collect_expert(setting, cfg, t0)
     rollout = rollout or RolloutConfig()
     policy = deployed_policy(checkpoint)
     ctl = controller(policy, setting, rollout, cfg.temperature)
@@ -151,6 +153,38 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     )
 
 
+def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None) -> CollectStats:
+    """The positive control: `cfg.starts` EC-Gen attempts in `setting` (on the collection seed
+    block), kept when the task succeeded, as rollouts whose memory per step is EC-Gen's label
+    (what W_base was pretrained on) and whose actions are the expert's, the injected erroneous
+    segment masked out as in pretraining (the recovery after it is imitated)."""
+    import tempfile
+
+    from envs.ecgen import ECGenConfig
+    from envs.ecgen_data import generate_shard, load_ecgen
+    from sentinel.data import step_labels
+
+    t0 = time.perf_counter() if t0 is None else t0
+    ecgen = ECGenConfig()
+    moved = setting.model_copy(update={"seed": setting.seed + cfg.seed_offset})
+    episodes = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for shard in range(-(-cfg.starts // ecgen.episodes_per_shard)):
+            n = min(ecgen.episodes_per_shard, cfg.starts - shard * ecgen.episodes_per_shard)
+            generate_shard(moved, shard, n, ecgen, tmp)
+        episodes = load_ecgen(tmp)
+    kept = []
+    for ep in episodes[: cfg.budget]:
+        status, _, _, after, _ = step_labels(ep)
+        T = len(ep.actions)
+        kept.append(Rollout(setting.name, ep.instruction, int(ep.seed or 0), 0, True, T, ep.obs, ep.actions,
+                            status.astype(np.int8), tuple(after), action_mask=ep.action_mask))
+    return CollectStats(setting=setting.name, strategy="expert", starts=cfg.starts, attempts=1,
+                        successes=len(episodes), kept=len(kept), varying_start_fraction=None,
+                        always_success_starts=len(episodes), never_success_starts=cfg.starts - len(episodes),
+                        seconds=time.perf_counter() - t0, rollouts=kept)
+
+
 def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -164,6 +198,9 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         status=np.concatenate([r.status for r in rolls]) if rolls else np.zeros(0, np.int8),
         step_memory=np.array([json.dumps(r.step_memory) for r in rolls]),
         thoughts=np.array([json.dumps(r.thoughts) for r in rolls]),
+        action_mask=np.concatenate([np.ones(r.steps, np.float32) if r.action_mask is None else
+                                    np.asarray(r.action_mask, np.float32) for r in rolls]) if rolls
+        else np.zeros(0, np.float32),
     )
     return path
 
@@ -176,7 +213,8 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
         out.append(Rollout(str(z["setting"][i]), str(z["instruction"][i]), int(z["env_seed"][i]),
                            int(z["sampler_seed"][i]), True, T, z["obs"][o:o + T + 1], z["actions"][a:a + T],
                            z["status"][a:a + T], tuple(json.loads(str(z["step_memory"][i]))),
-                           tuple(json.loads(str(z["thoughts"][i])))))
+                           tuple(json.loads(str(z["thoughts"][i]))),
+                           z["action_mask"][a:a + T] if "action_mask" in z.files else None))
         o, a = o + T + 1, a + T
     return out
 

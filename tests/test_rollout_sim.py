@@ -99,3 +99,19 @@ def test_sequential_measurement_stops_at_the_first_look_that_decides(smoke_check
             e.close()
     stop = next(n for n in (6, 12, 18, 24) if rule.decide(sum(x.success for x in full[:n]), n) is not None)
     assert (r.episodes, r.successes) == (stop, sum(x.success for x in full[:stop]))
+
+
+def test_the_expert_control_keeps_labelled_successes_with_their_masks(tmp_path):
+    from sentinel.checkpoint import load_deployed
+    from sentinel.data import build_dataset
+
+    setting = next(s for s in load_grid("default").settings if s.name == "pick_distractor")
+    st = workers.collect_expert(setting, CollectConfig(strategy="expert", starts=4, budget=3))
+    assert st.strategy == "expert" and 1 <= st.kept <= 3 and st.kept <= st.successes <= 4
+    back = workers.load_rollouts(workers.save_rollouts(st.rollouts, tmp_path / "d.npz"))
+    for a, b in zip(st.rollouts, back):
+        assert b.success and b.self_labelled and np.array_equal(a.action_mask, b.action_mask)
+        assert b.step_memory[0].startswith("plan :") and len(b.step_memory) == b.steps == len(b.actions)
+    policy = load_deployed("tests/data/smoke_policy")
+    data = build_dataset(back, policy.tokenizer, policy.cfg)
+    assert len(data) == sum(r.steps for r in back) and float(data.supervised.sum()) == 0  # action loss only
