@@ -117,7 +117,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
 
 
 @flow(name="pretrain", log_prints=True)
-def pretrain(profile: Literal["smoke", "default"] = "default", config: PretrainConfig | None = None,
+def pretrain(profile: Literal["smoke", "default", "paper"] = "default", config: PretrainConfig | None = None,
              force: bool = False) -> dict:
     """Train W_base from EC-Gen data and register it (round 0) unless a deployed version exists."""
     cfg = config or pretrain_profile(profile)

@@ -100,13 +100,14 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
 
 
 @flow(name="secl", log_prints=True)
-def secl(profile: Literal["smoke", "default"] = "default", config: LoopConfig | None = None) -> dict:
+def secl(profile: Literal["smoke", "default", "paper"] = "default", config: LoopConfig | None = None) -> dict:
     """Run `rounds` SECL rounds on the deployed policy. `config` overrides the named profile."""
     cfg = config or loop_profile(profile)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
     client = tracking.connect(cfg.tracking)                                   # unreachable server too
     recovery.check_heartbeats()                                               # heartbeats the zombie automation accepts
     recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
+    stages.fork_lineage(client, cfg)                                          # an arm's first run: W_base of base_model
     change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
     parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
     outcomes: list[dict] = []

@@ -106,6 +106,29 @@ def deploy(client: MlflowClient, cfg: LoopConfig) -> Deployed:
                     f"models:/{mv.name}/{mv.version}", matrix, history)
 
 
+def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
+    """A lineage with no deployed version and a `tracking.base_model` starts from that model's
+    round-0 version: the same logged model registered as its v1 (tags, matrix run and all), under
+    the new lineage's writer lock. Returns the new version, or None when nothing was forked."""
+    t = cfg.tracking
+    if t.base_model is None or tracking.has_alias(client, t):
+        return None
+    found = [v for v in client.search_model_versions(f"name = '{t.base_model}'") if v.tags.get("round") == "0"] \
+        if tracking.registered_model(client, t.base_model) is not None else []
+    if not found:
+        raise tracking.TrackingError(f"tracking.base_model: '{t.base_model}' has no round-0 version to start lineage "
+                                     f"'{t.model_name}' from (run the pretrain flow first)")
+    src = min(found, key=lambda v: int(v.version))
+    tags = {k: v for k, v in src.tags.items() if k != "secl.key"} | {
+        "forked_from": f"{t.base_model}/v{src.version}", "secl.variant": cfg.variant}
+    with lineage.writer(t.model_name, cfg.timeouts.lock_s):
+        mv = tracking.register(client, t.model_name, src.source, f"{t.model_name}:fork:{t.base_model}:v{src.version}",
+                               tags, src.run_id)
+        tracking.move_alias(client, t.model_name, t.alias, mv.version)
+    print(f"lineage '{t.model_name}' (variant '{cfg.variant}') starts from {t.base_model} v{src.version}: v{mv.version}")
+    return str(mv.version)
+
+
 def check_grid(client: MlflowClient, cfg: LoopConfig, settings: list[Setting]) -> dict[str, list[str]]:
     """How the grid's settings differ from the deployed lineage's matrix; refused unless
     `grid_change: record` (raised before any compute)."""
@@ -132,7 +155,8 @@ def open_parent(client: MlflowClient, cfg: LoopConfig, run_name: str) -> str:
 
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
     run = client.create_run(exp, run_name=run_name, tags={
-        "secl.kind": "loop", "secl.profile": cfg.profile, "prefect.flow_run_id": str(flow_run.get_id() or ""),
+        "secl.kind": "loop", "secl.profile": cfg.profile, "secl.variant": cfg.variant,
+        "prefect.flow_run_id": str(flow_run.get_id() or ""),
         "mlflow.note.content": f"SECL loop, profile '{cfg.profile}', {cfg.rounds} round(s) on grid '{cfg.grid}'",
         **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
@@ -149,7 +173,7 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
     run = client.create_run(exp, run_name=f"round-{k}" + (f"-attempt-{attempt + 1}" if attempt else ""), tags={
         "mlflow.parentRunId": parent_run_id, "secl.kind": "round", "secl.round": str(k),
-        "secl.attempt": str(attempt),
+        "secl.attempt": str(attempt), "secl.variant": cfg.variant,
         "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest,
         "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
@@ -460,7 +484,8 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
     history = {**deployed.boundary_history, rnd.round: rnd.info.get("boundary", [])}
     tracking.log_matrix(client, rnd.run_id, matrix, history)
     tags = tracking.versions_tags(rnd.round, dataset.digest) | {
-        "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest}
+        "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest,
+        "secl.variant": cfg.variant}
     promote = judgement is None or judgement.promote
     if not promote:
         tags |= {"secl.rejected": "true", "secl.rejected_reason": judgement.reason}

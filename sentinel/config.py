@@ -198,6 +198,9 @@ class TrackingConfig(_Cfg):
     experiment: str = Field("secl", min_length=1, description="MLflow experiment holding every run.")
     model_name: str = Field("secl-policy", min_length=1, description="Registered model name.")
     alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round finishes.")
+    base_model: str | None = Field(None, description="A lineage with no version yet starts from the round-0 version "
+                                   "(W_base) of this registered model: the arms of an ablation share one W_base and its "
+                                   "round-0 matrix, and never touch that model's alias.")
     http_retries: int = Field(5, ge=0, le=10, description="Retries of a transient MLflow HTTP failure (408, 429, "
                               "5xx, refused connection), with exponential backoff; validation errors are not retried.")
     http_backoff_factor: int = Field(1, ge=0, description="Backoff factor of those retries (waits ~ factor * 2^k s).")
@@ -242,6 +245,8 @@ class LoopConfig(_Cfg):
     """One run of the SECL loop (flow `secl`, deployment `loop`)."""
 
     profile: str = Field("default", description="Name of the profile this config came from.")
+    variant: str = Field("main", min_length=1, description="Name of this lineage's arm (tag `secl.variant` on every "
+                         "run and version): one registered model per variant, so arms compare side by side.")
     grid: str = Field("default", description="Settings grid (name or YAML path).")
     rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
@@ -285,6 +290,18 @@ def _smoke_loop() -> LoopConfig:
     )
 
 
+def _paper_loop() -> LoopConfig:
+    """The paper's SECL (section 4.1) as its own lineage from the default W_base: every success in a
+    boundary setting, adapters on every layer, one row per env step, alpha 0.9, beta 0.5."""
+    return LoopConfig(
+        profile="paper", variant="paper",
+        secl=SECLConfig(tau_low=0.2, tau_high=0.8, alpha=0.9, beta=0.5),
+        collect=CollectConfig(strategy="successes", starts=96, attempts=1, budget=64),
+        lora=LoraConfig(scope="all"),
+        tracking=TrackingConfig(model_name="secl-policy-paper", base_model="secl-policy"),
+    )
+
+
 def _smoke_pretrain() -> PretrainConfig:
     return PretrainConfig(
         profile="smoke", grid="smoke", data_settings=["pick_distractor"], episodes_per_setting=4, eval_episodes=6,
@@ -304,6 +321,7 @@ def _default_pretrain() -> PretrainConfig:
 PROFILES: dict[str, dict[str, object]] = {
     "smoke": {"loop": _smoke_loop, "pretrain": _smoke_pretrain},
     "default": {"loop": LoopConfig, "pretrain": _default_pretrain},
+    "paper": {"loop": _paper_loop, "pretrain": _default_pretrain},
 }
 
 

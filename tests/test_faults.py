@@ -278,3 +278,24 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
     assert a1 == a0 + 1
     digests = [r.inputs.dataset_inputs[0].dataset.digest for r in rounds]
     assert digests[0] != digests[1]                     # the retry collected on new seeds
+
+
+def test_an_arm_forks_its_own_lineage_from_w_base_and_never_moves_the_main_alias(store):
+    from flows.secl import secl
+    from sentinel.config import GateConfig
+
+    main_was = deployed(store)
+    arm = store.model_copy(update={"model_name": "secl-faults-arm", "base_model": store.model_name})
+    out = secl(config=loop_cfg(arm, variant="arm", gate=GateConfig(enabled=False)))
+    assert out["rounds"][0]["status"] == "finished", out
+    assert deployed(store) == main_was
+    c = client(store)
+    v1, v2 = (c.get_model_version(arm.model_name, v) for v in ("1", "2"))
+    w_base = min((v for v in c.search_model_versions(f"name = '{store.model_name}'") if v.tags["round"] == "0"),
+                 key=lambda v: int(v.version))
+    assert v1.source == w_base.source and v1.tags["forked_from"] == f"{store.model_name}/v{w_base.version}"
+    assert v1.tags["matrix_run_id"] == w_base.tags["matrix_run_id"]          # round 0 of the arm = W_base's
+    assert v2.tags["secl.variant"] == "arm" and v2.tags["parent_version"] == "1"
+    assert str(c.get_model_version_by_alias(arm.model_name, "deployed").version) == "2"
+    parent = c.get_run(out["parent_run_id"])
+    assert parent.data.tags["secl.variant"] == "arm"
