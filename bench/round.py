@@ -4,8 +4,9 @@
 
 Each on a fresh local Dask cluster (same worker count, same cores; imports and the policy
 loaded in every worker first, env pools empty, as in a flow run):
-1. the round as plain function calls: measure -> select -> collect -> train -> fuse -> evaluate
-   (Dask `client.map` of the same worker functions, no Prefect, no MLflow);
+1. the round as plain function calls: measure -> select (sequential, own seeds) -> boundary
+   top-up -> collect -> train -> fuse -> evaluate (+ top-up) -> verdict (Dask `client.map` of
+   the same worker functions, no Prefect, no MLflow);
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
    caching disabled so every stage really runs), timed by stage inside the flow.
 orchestration_fraction = (flow round - bare round) / flow round.
@@ -22,29 +23,54 @@ from pathlib import Path
 
 
 def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, float]:
-    from sentinel import learn, workers
+    """The flow's round as plain calls: the same episodes, seeds, selection rule and training."""
+    from sentinel import learn, verdict, workers
     from sentinel.boundary import select_boundary
+    from sentinel.checkpoint import save_adapter_dir
+    from sentinel.sequential import SequentialRule, decide
 
     t: dict[str, float] = {}
+
+    def measure(ckpt, chosen, episodes, offset, rules=None):
+        return client.gather(client.map(workers.measure_setting, [ckpt] * len(chosen), chosen, episodes,
+                                        [offset] * len(chosen), [cfg.rollout] * len(chosen),
+                                        rules or [None] * len(chosen), pure=False))
+
+    def topped_up(ckpt, results, names):
+        extra = cfg.verdict.boundary_episodes
+        chosen = [s for s in settings if s.name in names and s.episodes < extra]
+        more = {r.setting: r for r in measure(ckpt, chosen, [extra - s.episodes for s in chosen],
+                                               chosen[0].episodes if chosen else 0)}
+        return [r.merged(more[r.setting]) if r.setting in more else r for r in results]
+
     t0 = time.perf_counter()
-    before = client.gather(client.map(workers.measure_setting, [checkpoint] * len(settings), settings,
-                                      [s.episodes for s in settings], pure=False))
+    before = measure(checkpoint, settings, [s.episodes for s in settings], 0)
     t["measure"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    boundary = select_boundary(before, cfg.secl.tau_low, cfg.secl.tau_high)
+    sel, k = cfg.selection, cfg.rollout.envs_per_worker
+    if sel.rule == "sequential":
+        rules = [SequentialRule(cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha, min(k, s.episodes),
+                                s.episodes) for s in settings]
+        basis = measure(checkpoint, settings, [s.episodes for s in settings], sel.seed_offset, rules)
+        boundary = [r.setting for r, s in zip(basis, settings)
+                    if decide(r.successes, r.episodes, cfg.secl.tau_low, cfg.secl.tau_high, delta=sel.delta,
+                              alpha=sel.alpha, max_episodes=s.episodes) == "inside"]
+    else:
+        boundary = select_boundary(before, cfg.secl.tau_low, cfg.secl.tau_high)
     t["select_boundary"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    before = topped_up(checkpoint, before, boundary)
+    t["measure_boundary"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     chosen = [s for s in settings if s.name in boundary]
     stats = client.gather(client.map(workers.collect_setting, [checkpoint] * len(chosen), chosen,
-                                     [cfg.collect] * len(chosen), pure=False))
+                                     [cfg.collect] * len(chosen), [cfg.rollout] * len(chosen), pure=False))
     rollouts = [r for st in stats for r in st.rollouts]
     path = workers.save_rollouts(rollouts, work / "bare" / "dataset.npz")
     t["collect"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     model, _ = learn.train_online_adapter(checkpoint, workers.load_rollouts(path), cfg.lora, cfg.train,
-                                          cfg.secl.beta, progress=None)
-    from sentinel.checkpoint import save_adapter_dir
-
+                                          cfg.secl.beta, progress=None, rows=cfg.collect.rows)
     online = save_adapter_dir(model, "online", work / "bare" / "online")
     t["train_adapter"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -53,9 +79,11 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
                                          work / "bare" / "candidate", 1)
     t["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    client.gather(client.map(workers.measure_setting, [str(cand)] * len(settings), settings,
-                             [s.episodes for s in settings], pure=False))
+    after = topped_up(str(cand), measure(str(cand), settings, [s.episodes for s in settings], 0), boundary)
     t["evaluate"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary}, cfg.verdict.bootstrap)
+    t["verdict"] = time.perf_counter() - t0
     return t
 
 
@@ -114,7 +142,8 @@ def main(argv: list[str] | None = None) -> dict:
     flow_stages = out["seconds"]
     round_s = out["round_seconds"]
     print(f"{'stage':16s} {'bare s':>8s} {'flow s':>8s}")
-    for k in ["deploy", "measure", "select_boundary", "collect", "train_adapter", "fuse", "evaluate", "register"]:
+    for k in ["deploy", "measure", "select_boundary", "measure_boundary", "collect", "train_adapter", "fuse",
+              "evaluate", "verdict", "register"]:
         print(f"{k:16s} {bare.get(k, 0.0):8.2f} {flow_stages.get(k, 0.0):8.2f}")
     print(f"{'total':16s} {bare_s:8.2f} {round_s:8.2f}   (flow round status: {out['status']})")
     result = {"round_s": round(round_s, 2), "bare_round_s": round(bare_s, 2),
