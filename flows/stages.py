@@ -168,12 +168,14 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent
     from prefect.runtime import flow_run
 
     k = deployed.round + 1
-    # candidates of this deployed version the gate already rejected: this attempt collects on new seeds
-    attempt = len(tracking.rejected_versions(client, cfg.tracking.model_name, deployed.version))
     exp = tracking.experiment_id(client, cfg.tracking.experiment)
+    # rounds from this deployed version whose candidate the gate rejected: this attempt collects on new seeds
+    attempt = len(client.search_runs([exp], f"tags.`secl.kind` = 'round' and tags.`secl.status` = 'rejected' and "
+                                            f"tags.`secl.model_name` = '{cfg.tracking.model_name}' and "
+                                            f"tags.`secl.deployed_version` = '{deployed.version}'"))
     run = client.create_run(exp, run_name=f"round-{k}" + (f"-attempt-{attempt + 1}" if attempt else ""), tags={
         "mlflow.parentRunId": parent_run_id, "secl.kind": "round", "secl.round": str(k),
-        "secl.attempt": str(attempt), "secl.variant": cfg.variant,
+        "secl.attempt": str(attempt), "secl.variant": cfg.variant, "secl.model_name": cfg.tracking.model_name,
         "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest,
         "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
