@@ -145,8 +145,10 @@ def test_pretrain_then_loop_through_the_worker(services):
     mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
     assert int(mv.version) == 2 and mv.tags["round"] == "1"
     assert mv.tags["matrix_run_id"] == rnd.info.run_id
-    art = sh(str(BIN / "prefect"), "artifact", "inspect", "secl-summary").stdout
+    arts = json.loads(sh(str(BIN / "prefect"), "artifact", "inspect", "secl-summary", "-o", "json").stdout)
+    art = arts[0]["data"]  # the newest version of the key (the table view cuts long markdown)
     assert "Round x setting success rate" in art and "Round 1: finished" in art
+    assert "Paired verdict, boundary (3 settings, 24 held-out episode pairs)" in art
 
 
 # ---------------------------------------------------------------- faults, through the real worker
