@@ -250,13 +250,19 @@ class LoopConfig(_Cfg):
     grid: str = Field("default", description="Settings grid (name or YAML path).")
     rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
-    secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
+    # The default learning step, by `python -m bench.strategies` (2026-12-15, one round from the committed
+    # W_base, 360 held-out boundary pairs; README "Did a round help?"): adapters on the action expert only,
+    # one row per policy call, alpha 0.5 gained 5.6 points [2.2, 9.2] on the boundary and lost nothing
+    # mastered; the paper's values are the `paper` profile.
+    secl: SECLConfig = Field(default_factory=lambda: SECLConfig(alpha=0.5),
+                             description="Boundary band, EMA and orthogonality.")
     selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
     verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")
     gate: GateConfig = Field(default_factory=GateConfig, description="Promotion gate.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
-    collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
-    lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
+    collect: CollectConfig = Field(default_factory=lambda: CollectConfig(rows="decisions"),
+                                   description="Boundary rollout collection.")
+    lora: LoraConfig = Field(default_factory=lambda: LoraConfig(scope="action"), description="Online adapter shape.")
     train: TrainConfig = Field(
         default_factory=lambda: TrainConfig(steps=1500, lr=5e-4), description="Online adapter training."
     )

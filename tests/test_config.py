@@ -7,9 +7,15 @@ from pydantic import ValidationError
 from sentinel.config import LoopConfig, PolicyConfig, SECLConfig, loop_profile, pretrain_profile
 
 
-def test_paper_defaults():
-    c = LoopConfig()
+def test_paper_profile_keeps_the_papers_values_and_its_own_lineage():
+    assert SECLConfig().alpha == 0.9
+    c = loop_profile("paper")
     assert (c.secl.tau_low, c.secl.tau_high, c.secl.alpha, c.secl.beta) == (0.2, 0.8, 0.9, 0.5)
+    assert (c.collect.strategy, c.collect.rows, c.lora.scope) == ("successes", "every_step", "all")
+    assert c.variant == "paper" and c.tracking.model_name != LoopConfig().tracking.model_name
+    assert c.tracking.base_model == LoopConfig().tracking.model_name
+    d = loop_profile("default")  # the measured learning step (bench.strategies)
+    assert (d.secl.alpha, d.lora.scope, d.collect.rows, d.selection.rule) == (0.5, "action", "decisions", "sequential")
 
 
 def test_profiles_exist_and_unknown_suggests():
