@@ -261,7 +261,8 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
 
     monkeypatch.setattr(stages, "judge", reject)
     was, n_versions = deployed(store), len(versions(store))
-    out = secl(config=loop_cfg(store, rounds=2))
+    # the grid test before this one recorded an extra setting in the lineage: keep recording
+    out = secl(config=loop_cfg(store, rounds=2, grid_change="record"))
     assert [r["status"] for r in out["rounds"]] == ["rejected", "rejected"], out
     assert deployed(store) == was                       # the alias never moved
     assert len(versions(store)) == n_versions + 2       # both candidates registered, tagged with the reason
