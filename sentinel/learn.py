@@ -43,7 +43,11 @@ def lora_spec(cfg: LoraConfig, policy: SentinelPolicy | None = None) -> adapters
     if cfg.scope == "action":
         if policy is None:
             raise ValueError("lora_spec: scope 'action' needs the policy to resolve layer names")
-        targets = [n for n, m in policy.named_modules() if isinstance(m, nn.Linear) and n.startswith("expert.")
+        # in a later round the layers are already LoRA-wrapped (the offline adapter): the Linear is
+        # `<name>.base_layer`, and the adapters' own lora_A / lora_B Linears are not targets
+        names = [n.removesuffix(".base_layer") for n, m in policy.named_modules()
+                 if isinstance(m, nn.Linear) and ".lora_" not in n]
+        targets = [n for n in dict.fromkeys(names) if n.startswith("expert.")
                    and any(n == t or n.endswith("." + t) for t in cfg.target_modules)]
         if not targets:
             raise ValueError(f"lora.target_modules: none of {cfg.target_modules} is a layer of the action expert "

@@ -382,3 +382,23 @@ def test_action_scope_adapts_only_the_action_expert_and_keeps_status_and_thought
         full = core._flow_loss(core.act_context(core.encode(data.state, core.prefix_tokens(
             data.instr, data.memories[data.mem_out]))[0], data.status), data.actions, data.action_mask)
         assert torch.allclose(fast, full, atol=1e-6)
+
+
+def test_action_scope_finds_the_action_layers_in_a_later_round(tmp_path):
+    """Round 2+: the deployed checkpoint has an offline adapter, so its layers are LoRA-wrapped."""
+    from sentinel.checkpoint import load_for_training
+    from sentinel.learn import fuse_into_checkpoint, train_online_adapter
+
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    save_base(policy, tmp_path / "ck")
+    lora, steps = LoraConfig(r=4, scope="action"), TrainConfig(steps=5, batch_size=8, log_every=5)
+    eps = [OwnEp(9, seed=i) for i in range(2)]
+    model, _ = train_online_adapter(tmp_path / "ck", eps, lora, steps, beta=0.5, progress=None)
+    r1, _ = fuse_into_checkpoint(tmp_path / "ck", model, 0.5, None, tmp_path / "r1", 1)
+    wrapped = load_for_training(r1)
+    expected = {n for n, m in policy.named_modules() if isinstance(m, torch.nn.Linear) and n.startswith("expert.")}
+    assert set(lora_spec(lora, wrapped.get_base_model()).target_modules) == expected
+    model2, _ = train_online_adapter(r1, eps, lora, steps, beta=0.5, progress=None)   # round 2 trains
+    assert {n.split("base_model.model.", 1)[1].split(".lora_A")[0] for n, p in model2.named_parameters()
+            if p.requires_grad and "lora_A" in n} == expected
