@@ -27,7 +27,7 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
     from sentinel import learn, verdict, workers
     from sentinel.boundary import select_boundary
     from sentinel.checkpoint import save_adapter_dir
-    from sentinel.sequential import SequentialRule, decide
+    from sentinel.sequential import SequentialRule, sequential_boundary
 
     t: dict[str, float] = {}
 
@@ -52,9 +52,8 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
         rules = [SequentialRule(cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha, min(k, s.episodes),
                                 s.episodes) for s in settings]
         basis = measure(checkpoint, settings, [s.episodes for s in settings], sel.seed_offset, rules)
-        boundary = [r.setting for r, s in zip(basis, settings)
-                    if decide(r.successes, r.episodes, cfg.secl.tau_low, cfg.secl.tau_high, delta=sel.delta,
-                              alpha=sel.alpha, max_episodes=s.episodes) == "inside"]
+        boundary = sequential_boundary(basis, cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha,
+                                       {s.name: s.episodes for s in settings})
     else:
         boundary = select_boundary(before, cfg.secl.tau_low, cfg.secl.tau_high)
     t["select_boundary"] = time.perf_counter() - t0

@@ -36,10 +36,10 @@ from pathlib import Path
 
 from envs.settings import Setting, load_grid
 from sentinel import learn, verdict
-from sentinel.boundary import SettingResult, select_boundary
+from sentinel.boundary import SettingResult
 from sentinel.checkpoint import save_adapter_dir
 from sentinel.config import LoopConfig, RolloutConfig
-from sentinel.sequential import SequentialRule
+from sentinel.sequential import SequentialRule, sequential_boundary
 
 STRATEGIES = {
     "paper": {"scope": "all", "rows": "every_step", "data": "own"},
@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> dict:
                 "alpha": cfg.selection.alpha}
         sel = measure_all(pool, args.checkpoint, settings, {s.name: 30 for s in settings},
                           cfg.selection.seed_offset, cfg.rollout, rule)
-        boundary = select_boundary(sel, cfg.secl.tau_low, cfg.secl.tau_high)
+        boundary = sequential_boundary(sel, cfg.secl.tau_low, cfg.secl.tau_high, cfg.selection.delta,
+                                       cfg.selection.alpha, {s.name: 30 for s in settings})
         print(f"selection ({sum(r.episodes for r in sel)} episodes): boundary {boundary}", flush=True)
         budget = {s.name: args.boundary_episodes if s.name in boundary else args.episodes for s in settings}
         base = measure_all(pool, args.checkpoint, settings, budget, 0, cfg.rollout)

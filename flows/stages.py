@@ -291,12 +291,10 @@ def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResul
     if selection is None:
         boundary = boundary_rule(results, cfg.tau_low, cfg.tau_high)
     else:
-        from sentinel.sequential import decide
+        from sentinel.sequential import sequential_boundary
 
-        budget = {s.name: s.episodes for s in settings or []}
-        boundary = [r.setting for r in results
-                    if decide(r.successes, r.episodes, cfg.tau_low, cfg.tau_high, delta=selection.delta,
-                              alpha=selection.alpha, max_episodes=budget.get(r.setting, r.episodes)) == "inside"]
+        boundary = sequential_boundary(results, cfg.tau_low, cfg.tau_high, selection.delta, selection.alpha,
+                                       {s.name: s.episodes for s in settings or []})
     client.set_tag(rnd.run_id, "secl.boundary", ",".join(boundary) or "(empty)")
     roundlog.log_step_metrics(client, rnd.run_id, {"boundary_size": len(boundary)}, rnd.round)
     rnd.info["boundary"] = boundary

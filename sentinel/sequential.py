@@ -183,3 +183,13 @@ class SequentialRule:
             probs, _ = self.operating_characteristic(p)
             worst = max(worst, 1 - probs[classify(i, grid, self.tau_low, self.tau_high)])
         return worst
+
+
+def sequential_boundary(results, tau_low: float, tau_high: float, delta: float, alpha: float,
+                        budgets: dict[str, int]) -> list[str]:
+    """Names of the settings whose sequential measurement (`SettingResult`s stopped by the rule, each
+    with its fixed budget in `budgets`) the SPRT classed "inside"; at the cap that is the point
+    estimate's class, as `select_boundary`."""
+    return [r.setting for r in results
+            if decide(r.successes, r.episodes, tau_low, tau_high, delta=delta, alpha=alpha,
+                      max_episodes=budgets.get(r.setting, r.episodes)) == "inside"]

@@ -238,14 +238,6 @@ def find_versions(client: MlflowClient, name: str, key: str) -> list[ModelVersio
     return sorted(found, key=lambda mv: int(mv.version))
 
 
-def rejected_versions(client: MlflowClient, name: str, parent_version: str) -> list[ModelVersion]:
-    """Candidates the promotion gate rejected that were built from `parent_version`."""
-    if registered_model(client, name) is None:
-        return []
-    return client.search_model_versions(
-        f"name = '{name}' and tag.parent_version = '{parent_version}' and tag.`secl.rejected` = 'true'")
-
-
 def find_version(client: MlflowClient, name: str, key: str) -> ModelVersion | None:
     found = find_versions(client, name, key)
     return found[0] if found else None

@@ -267,7 +267,8 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
     assert deployed(store) == was                       # the alias never moved
     assert len(versions(store)) == n_versions + 2       # both candidates registered, tagged with the reason
     c = client(store)
-    rejected = tracking.rejected_versions(c, store.model_name, was)
+    rejected = c.search_model_versions(f"name = '{store.model_name}' and tag.parent_version = '{was}' "
+                                       "and tag.`secl.rejected` = 'true'")
     assert len(rejected) >= 2
     assert all(v.tags["secl.rejected_reason"].startswith("test: mastered") for v in rejected)
     exp = c.get_experiment_by_name(store.experiment)
