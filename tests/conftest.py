@@ -20,6 +20,9 @@ os.environ["MLFLOW_DISABLE_TELEMETRY"] = "true"
 os.environ.setdefault("SECL_CACHE", str(_STATE / "cache"))
 os.environ.setdefault("SECL_WORK_DIR", str(_STATE / "work"))
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+# flows called without a server start Prefect's ephemeral one; on 2 busy cores its default 20 s
+# startup wait was measured too short (test_bad_input.test_alias_that_names_no_model timed out)
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE_CHECKPOINT = REPO / "tests" / "data" / "smoke_policy"
