@@ -75,7 +75,7 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
     t0 = time.perf_counter()
     model = learn.load_with_online(checkpoint, online)
     cand, _ = learn.fuse_into_checkpoint(checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
-                                         work / "bare" / "candidate", 1)
+                                         work / "bare" / "candidate", 1, cfg.secl.fusion)
     t["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     after = topped_up(str(cand), measure(str(cand), settings, [s.episodes for s in settings], 0), boundary)

@@ -368,7 +368,7 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
     """EMA-fuse the online adapter into the offline one; log both adapters and the candidate model."""
     model = learn.load_with_online(deployed.checkpoint, online_dir)
     ckpt, report = learn.fuse_into_checkpoint(deployed.checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
-                                              Path(online_dir).parent / "candidate", rnd.round)
+                                              Path(online_dir).parent / "candidate", rnd.round, cfg.secl.fusion)
     rep = report.as_dict() if hasattr(report, "as_dict") else dict(vars(report))
     scalars = {f"fuse.{k}": float(v) for k, v in rep.items() if isinstance(v, (int, float))}
     roundlog.log_step_metrics(client, rnd.run_id, scalars, rnd.round)
@@ -376,7 +376,7 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
     client.log_artifacts(rnd.run_id, online_dir, "adapters/online")
     client.log_artifacts(rnd.run_id, str(Path(ckpt) / "offline"), "adapters/offline")
     model_uri = tracking.log_policy(rnd.run_id, Path(ckpt))
-    print(f"fuse: alpha={cfg.secl.alpha}; " + ", ".join(f"{k}={v:.3g}" for k, v in scalars.items()))
+    print(f"fuse: {cfg.secl.fusion}, alpha={cfg.secl.alpha}; " + ", ".join(f"{k}={v:.3g}" for k, v in scalars.items()))
     return Candidate(str(ckpt), checkpoint_digest(ckpt), model_uri, rep)
 
 

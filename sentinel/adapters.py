@@ -71,9 +71,10 @@ class FuseReport:
 
     alpha: float
     rank_cap: int | None
+    rule: str  # "ema" (old offline weighted by alpha) or "residual" (old offline kept whole)
     rank_before: dict[str, tuple[int, int]]  # layer -> (offline rank, online rank); 0 = absent
     rank_after: dict[str, int]  # layer -> rank of the new offline factors (before zero padding)
-    max_abs_deviation: float  # max |realised dW - (alpha dW_off + (1-alpha) dW_on)| over all layers
+    max_abs_deviation: float  # max |realised dW - (keep dW_off + (1-alpha) dW_on)| over all layers
     truncation_error: dict[str, float]  # ||realised - formula||_F / ||formula||_F; 0 when exact
     overall_truncation_error: float  # the same over all layers stacked; 0 when exact
 
@@ -127,8 +128,13 @@ def dense_deltas(peft_model: PeftModel, adapter_name: str) -> dict[str, torch.Te
     return deltas
 
 
-def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None) -> FuseReport:
+def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None, rule: str = "ema") -> FuseReport:
     """EMA fusion dW_offline <- alpha * dW_offline + (1 - alpha) * dW_online, per layer.
+
+    `rule="residual"` keeps the whole old adapter instead: dW_offline <- dW_offline + (1 - alpha)
+    * dW_online. The online adapter is trained with the offline one active, so it learns a residual
+    on top of W_deploy; the EMA then also shrinks what earlier rounds learned by alpha each round
+    (with alpha 0.5, round 2 undoes half of round 1), while `residual` only adds the new step.
 
     Exact by default: the new offline factors are B = [B_off | B_on], A = [alpha s_off A_off ;
     (1 - alpha) s_on A_on], rank r_off + r_on. A missing offline adapter counts as dW_off = 0.
@@ -139,6 +145,9 @@ def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None) -> Fu
     """
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got alpha={alpha!r}")
+    if rule not in ("ema", "residual"):
+        raise ValueError(f"rule must be 'ema' or 'residual', got rule={rule!r}")
+    keep = alpha if rule == "ema" else 1.0
     if rank_cap is not None and rank_cap < 1:
         raise ValueError(f"rank_cap must be >= 1 or None, got rank_cap={rank_cap!r}")
     if ONLINE not in peft_model.peft_config:
@@ -146,7 +155,7 @@ def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None) -> Fu
     d_off, d_on = dense_deltas(peft_model, OFFLINE), dense_deltas(peft_model, ONLINE)
     factors, rank_before = {}, {}
     for name, layer in _lora_layers(peft_model):
-        parts = [(n, w) for n, w in ((OFFLINE, alpha), (ONLINE, 1.0 - alpha)) if n in layer.lora_A]
+        parts = [(n, w) for n, w in ((OFFLINE, keep), (ONLINE, 1.0 - alpha)) if n in layer.lora_A]
         if not parts:
             continue
         rank_before[name] = (layer.r.get(OFFLINE, 0), layer.r.get(ONLINE, 0))
@@ -159,14 +168,14 @@ def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None) -> Fu
     deviation, trunc, err2_all, norm2_all = 0.0, {}, 0.0, 0.0
     for name in factors:
         zero = torch.zeros_like(realised[name])
-        target = alpha * d_off.get(name, zero) + (1.0 - alpha) * d_on.get(name, zero)
+        target = keep * d_off.get(name, zero) + (1.0 - alpha) * d_on.get(name, zero)
         diff = realised[name] - target
         deviation = max(deviation, diff.abs().max().item())
         err2, norm2 = diff.square().sum().item(), target.square().sum().item()
         trunc[name] = _relative(err2, norm2) if rank_cap is not None else 0.0
         err2_all, norm2_all = err2_all + err2, norm2_all + norm2
     return FuseReport(
-        alpha=alpha, rank_cap=rank_cap, rank_before=rank_before,
+        alpha=alpha, rank_cap=rank_cap, rule=rule, rank_before=rank_before,
         rank_after={name: b.shape[1] for name, (b, _) in factors.items()},
         max_abs_deviation=deviation, truncation_error=trunc,
         overall_truncation_error=_relative(err2_all, norm2_all) if rank_cap is not None else 0.0,

@@ -94,7 +94,12 @@ class SECLConfig(_Cfg):
 
     tau_low: float = Field(0.2, ge=0, le=1, description="Lower edge of the boundary band (inclusive).")
     tau_high: float = Field(0.8, ge=0, le=1, description="Upper edge of the boundary band (inclusive).")
-    alpha: float = Field(0.9, ge=0, le=1, description="EMA weight of the old offline adapter in fusion.")
+    alpha: float = Field(0.9, ge=0, le=1, description="EMA weight of the old offline adapter in fusion; the "
+                         "online adapter enters with weight 1 - alpha.")
+    fusion: Literal["ema", "residual"] = Field(
+        "ema", description="'ema' (the paper): dW_offline <- alpha dW_offline + (1 - alpha) dW_online. 'residual': "
+        "dW_offline <- dW_offline + (1 - alpha) dW_online, so a round never shrinks what earlier rounds learned (the "
+        "online adapter is trained on top of the whole offline one).")
     beta: float = Field(0.5, ge=0, description="Weight of the orthogonality penalty L_ortho.")
     rank_cap: int | None = Field(None, gt=0, description="Cap the fused offline adapter's rank by SVD (None: exact).")
 
@@ -254,7 +259,7 @@ class LoopConfig(_Cfg):
     # W_base, 360 held-out boundary pairs; README "Did a round help?"): adapters on the action expert only,
     # one row per policy call, alpha 0.5 gained 5.6 points [2.2, 9.2] on the boundary and lost nothing
     # mastered; the paper's values are the `paper` profile.
-    secl: SECLConfig = Field(default_factory=lambda: SECLConfig(alpha=0.5),
+    secl: SECLConfig = Field(default_factory=lambda: SECLConfig(alpha=0.5, fusion="residual"),
                              description="Boundary band, EMA and orthogonality.")
     selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
     verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")

@@ -161,8 +161,10 @@ def test_ortho_loss_orthogonal_zero_overlap_positive_and_hand_computed(base) -> 
                                    rtol=0.0, atol=10 * 16 * 1.2e-7 * scale)
 
 
-def test_fuse_matches_ema_formula_over_three_rounds(base) -> None:
+@pytest.mark.parametrize("rule", ["ema", "residual"])
+def test_fuse_matches_its_formula_over_three_rounds(base, rule) -> None:
     alpha = 0.7
+    keep = alpha if rule == "ema" else 1.0  # residual: earlier rounds are never shrunk
     peft_model = adapters.attach(base, SPEC)
     d_off: dict[str, torch.Tensor] = {}
     for round_ in range(1, 4):
@@ -170,15 +172,15 @@ def test_fuse_matches_ema_formula_over_three_rounds(base) -> None:
             adapters.add_online(peft_model, SPEC)
         _pretend_trained(peft_model)
         d_on = adapters.dense_deltas(peft_model, adapters.ONLINE)
-        expected = {n: alpha * d_off.get(n, 0.0) + (1 - alpha) * d_on[n] for n in d_on}
+        expected = {n: keep * d_off.get(n, 0.0) + (1 - alpha) * d_on[n] for n in d_on}
 
-        report = adapters.fuse(peft_model, alpha=alpha)
+        report = adapters.fuse(peft_model, alpha=alpha, rule=rule)
 
         d_off = adapters.dense_deltas(peft_model, adapters.OFFLINE)
         assert d_off.keys() == {"enc", "mid"}
         for name in expected:
             assert torch.allclose(d_off[name], expected[name], atol=TOL, rtol=0)
-        assert report.max_abs_deviation < TOL
+        assert report.max_abs_deviation < TOL and report.rule == rule
         assert report.rank_before["enc"] == (SPEC.r * (round_ - 1), SPEC.r)
         assert report.rank_after == {"enc": SPEC.r * round_, "mid": SPEC.r * round_}
         assert report.overall_truncation_error == 0.0
@@ -191,6 +193,9 @@ def test_alpha_outside_unit_interval_raises_and_leaves_model_alone(base) -> None
     for alpha in (-0.1, 1.5):
         with pytest.raises(ValueError, match=rf"alpha={alpha}"):
             adapters.fuse(peft_model, alpha=alpha)
+    assert list(peft_model.peft_config) == [adapters.ONLINE]
+    with pytest.raises(ValueError, match="rule='mean'"):
+        adapters.fuse(peft_model, alpha=0.5, rule="mean")
     assert list(peft_model.peft_config) == [adapters.ONLINE]
 
 
