@@ -92,8 +92,8 @@ def main(argv: list[str] | None = None) -> dict:
     with mlflow.start_run(run_name="architecture-ablation", tags={"secl.kind": "ablation"}):
         mlflow.log_params({"grid": args.grid, "episodes": args.episodes, "full": args.full, "wo_sm": args.wo_sm,
                            "disturbance": json.dumps(DISTURBANCE.kwargs)})
-        mlflow.log_metrics({f"sr.{r['model']}.{r['condition']}.{r['setting']}": r["sr"] for r in rows}
-                           | {f"mean_sr.{k}": v for k, v in means.items()})
+        mlflow.log_metrics({f"sr/{r['model']}/{r['condition']}/{r['setting']}": r["sr"] for r in rows}
+                           | {f"mean_sr/{k}": v for k, v in means.items()})
         mlflow.log_table(table, "ablation/table.json")
         mlflow.log_text(md, "ablation/table.md")
     print(md)

@@ -23,7 +23,7 @@ from flows import lineage, recovery, stages
 from flows.runner import dask_address, task_runner
 from flows.tasks import bounded, ecgen_shard
 from reports import forgetting
-from sentinel import codeversion, learn, roundlog, tracking
+from sentinel import codeversion, learn, lineagelog, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import PretrainConfig, pretrain_profile
 
@@ -65,10 +65,10 @@ def generate_data(client, run_id: str, cfg: PretrainConfig, sources: list[Settin
     total = sum(counts.values())
     kinds = Counter((ep.error or {}).get("type", "clean") for ep in episodes)
     roundlog.log_step_metrics(client, run_id, {
-        "ecgen.episodes": len(episodes), "ecgen.transitions": total,
-        "ecgen.attempts": sum(st.attempts for st in stats), "ecgen.failed": sum(st.failed for st in stats),
-        **{f"ecgen.status_fraction.{STATUSES[k]}": v / total for k, v in counts.items()},
-        **{f"ecgen.episodes.{k}": v for k, v in kinds.items()}}, 0)
+        "ecgen/episodes": len(episodes), "ecgen/transitions": total,
+        "ecgen/attempts": sum(st.attempts for st in stats), "ecgen/failed": sum(st.failed for st in stats),
+        **{f"ecgen/status_fraction/{STATUSES[k]}": v / total for k, v in counts.items()},
+        **{f"ecgen/episodes/{k}": v for k, v in kinds.items()}}, 0)
     client.log_artifacts(run_id, str(out), "ecgen")
     import numpy as np
 
@@ -98,7 +98,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
     model_uri = tracking.log_policy(run_id, ckpt)
 
     results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri, cfg.timeouts.task_s, cfg.rollout)
-    roundlog.log_results(client, [run_id], results, step=0)
+    roundlog.log_results(client, [run_id], results, step=0, model_id=roundlog.model_id(model_uri))
     roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})
     roundlog.log_round_metrics(client, [run_id], matrix, 0)
@@ -113,6 +113,9 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
                 f"over it (rerun with force=true to replace '{name}@{cfg.tracking.alias}')")
         mv = tracking.register(client, name, model_uri, f"{name}:pretrain:{digest_ckpt}", tags, run_id)
         tracking.move_alias(client, name, cfg.tracking.alias, mv.version)
+        lineagelog.record(client, tracking.experiment_id(client, cfg.tracking.experiment), name, "main", matrix, {},
+                          0, str(mv.version))
+    tracking.describe_model(client, model_uri, cfg, {"round": "0", "variant": "main"})
     return {"version": str(mv.version), "results": [r.model_dump() for r in results]}
 
 

@@ -82,9 +82,10 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
                                    cfg.timeouts.task_s, cfg.rollout)
             after = stages.extend(candidate.checkpoint, candidate.digest, candidate.artifact_uri, after, settings,
                                   boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
-            matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online)
+            matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online,
+                                           candidate.artifact_uri)
         with clock("verdict"):
-            judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary)
+            judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary, candidate.artifact_uri)
         with clock("register"):
             version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix, judgement)
         if not judgement.promote:
@@ -109,6 +110,7 @@ def secl(profile: Literal["smoke", "default", "paper"] = "default", config: Loop
     recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
     stages.fork_lineage(client, cfg)                                          # an arm's first run: W_base of base_model
     change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
+    stages.open_lineage(client, cfg)                                          # the lineage's run: rounds as lines
     parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
     outcomes: list[dict] = []
     try:

@@ -18,7 +18,7 @@ from mlflow.tracking import MlflowClient
 from envs.settings import Setting, SettingsGrid
 from flows import lineage, tasks
 from reports import forgetting
-from sentinel import codeversion, learn, roundlog, tracking, verdict, workers
+from sentinel import codeversion, learn, lineagelog, roundlog, tracking, verdict, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import LoopConfig, RolloutConfig, SECLConfig, SelectionConfig
@@ -72,7 +72,7 @@ class Candidate:
 
 
 class Clock:
-    """Wall time per stage: kept in the round's outcome and logged as `stage_seconds.<stage>`."""
+    """Wall time per stage: kept in the round's outcome and logged as `stage_seconds/<stage>`."""
 
     now = staticmethod(time.perf_counter)
 
@@ -83,7 +83,7 @@ class Clock:
 
     def record(self, stage: str, seconds: float) -> None:
         self.rnd.info["seconds"][stage] = seconds
-        roundlog.log_step_metrics(self.client, self.rnd.run_id, {f"stage_seconds.{stage}": seconds}, self.rnd.round)
+        roundlog.log_step_metrics(self.client, self.rnd.run_id, {f"stage_seconds/{stage}": seconds}, self.rnd.round)
 
     @contextmanager
     def __call__(self, stage: str):
@@ -125,6 +125,9 @@ def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
         mv = tracking.register(client, t.model_name, src.source, f"{t.model_name}:fork:{t.base_model}:v{src.version}",
                                tags, src.run_id)
         tracking.move_alias(client, t.model_name, t.alias, mv.version)
+        matrix, history = tracking.load_matrix(client, src.tags["matrix_run_id"])
+        lineagelog.ensure(client, tracking.experiment_id(client, t.experiment), t.model_name, cfg.variant, matrix,
+                          history, {0: str(mv.version)})
     print(f"lineage '{t.model_name}' (variant '{cfg.variant}') starts from {t.base_model} v{src.version}: v{mv.version}")
     return str(mv.version)
 
@@ -148,6 +151,21 @@ def record_grid_change(client: MlflowClient, rnd: "Round", change: dict[str, lis
     if change:
         client.set_tag(rnd.run_id, "secl.grid_change", json.dumps(change))
         print(f"round {rnd.round}: grid change recorded: added {change['added']}, dropped {change['removed']}")
+
+
+def open_lineage(client: MlflowClient, cfg: LoopConfig) -> str:
+    """The lineage's long-lived run (`sentinel/lineagelog.py`), backfilled from the deployed matrix
+    the first time (a store from before lineage runs existed gets one too)."""
+    exp = tracking.experiment_id(client, cfg.tracking.experiment)
+    found = lineagelog.find(client, exp, cfg.tracking.model_name)
+    if found is not None:
+        return found
+    with lineage.writer(cfg.tracking.model_name, cfg.timeouts.lock_s):
+        mv = tracking.resolve_alias(client, cfg.tracking)
+        matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+        rid, _ = lineagelog.ensure(client, exp, cfg.tracking.model_name, cfg.variant, matrix, history,
+                                   {int(mv.tags.get("round", "0")): str(mv.version)})
+    return rid
 
 
 def open_parent(client: MlflowClient, cfg: LoopConfig, run_name: str) -> str:
@@ -263,23 +281,23 @@ def extend(checkpoint: str, digest: str, artifact_uri: str | None, results: list
 
 
 def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
-    roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure.sr")
+    roundlog.log_results(client, [rnd.run_id], before, step=rnd.round, prefix="measure/sr")
     roundlog.log_thoughts(client, rnd.run_id, before, rnd.round, "measure")
 
 
 def measure_for_selection(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
                           cfg: LoopConfig) -> list[SettingResult]:
     """`selection.rule = sequential`: each setting on the selection seed block, stopped by the
-    SPRT once its class is decided; logs `select.sr.*`, `select.episodes.*` and the fraction of
+    SPRT once its class is decided; logs `select/sr/*`, `select/episodes/*` and the fraction of
     the fixed budget used."""
     rule = {"tau_low": cfg.secl.tau_low, "tau_high": cfg.secl.tau_high, "delta": cfg.selection.delta,
             "alpha": cfg.selection.alpha}
     results = measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri, cfg.timeouts.task_s,
                       cfg.rollout, rule, cfg.selection.seed_offset)
     used, budget = sum(r.episodes for r in results), sum(s.episodes for s in settings)
-    roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="select.sr")
-    roundlog.log_step_metrics(client, rnd.run_id, {f"select.episodes.{r.setting}": r.episodes for r in results}
-                              | {"select.episode_fraction": used / budget}, rnd.round)
+    roundlog.log_results(client, [rnd.run_id], results, step=rnd.round, prefix="select/sr")
+    roundlog.log_step_metrics(client, rnd.run_id, {f"select/episodes/{r.setting}": r.episodes for r in results}
+                              | {"select/episode_fraction": used / budget}, rnd.round)
     print(f"sequential selection: {used} of {budget} episodes ({used / budget:.0%} of the fixed budget)")
     return results
 
@@ -319,16 +337,16 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     rollouts = [r for st in stats for r in st.rollouts]
     per_setting: dict[str, float] = {}
     for st in stats:
-        per_setting |= {f"collect.kept.{st.setting}": st.kept, f"collect.successes.{st.setting}": st.successes,
-                        f"collect.starts.{st.setting}": st.starts,
-                        f"collect.always_success_starts.{st.setting}": st.always_success_starts,
-                        f"collect.never_success_starts.{st.setting}": st.never_success_starts}
+        per_setting |= {f"collect/kept/{st.setting}": st.kept, f"collect/successes/{st.setting}": st.successes,
+                        f"collect/starts/{st.setting}": st.starts,
+                        f"collect/always_success_starts/{st.setting}": st.always_success_starts,
+                        f"collect/never_success_starts/{st.setting}": st.never_success_starts}
         if st.varying_start_fraction is not None:
-            per_setting[f"collect.varying_start_fraction.{st.setting}"] = st.varying_start_fraction
+            per_setting[f"collect/varying_start_fraction/{st.setting}"] = st.varying_start_fraction
         vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
         print(f"  collect {st.setting}: kept {st.kept} of {st.successes} successes from {st.starts} starts; "
               f"outcome varies across attempts on {vary} of starts")
-    roundlog.log_step_metrics(client, rnd.run_id, per_setting | {"collect.kept": len(rollouts)}, rnd.round)
+    roundlog.log_step_metrics(client, rnd.run_id, per_setting | {"collect/kept": len(rollouts)}, rnd.round)
     rnd.info["collect"] = {st.setting: {"kept": st.kept, "varying": st.varying_start_fraction} for st in stats}
     path = workers.save_rollouts(rollouts, work_dir(cfg, f"from-v{deployed.version}") / "boundary_successes.npz")
     if not rollouts:
@@ -354,7 +372,7 @@ def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset:
     out = tasks.train_adapter(*args)
     if not Path(out["online_dir"]).exists():  # a cached result whose files are gone (another machine, a clean-up)
         out = tasks.train_adapter.with_options(refresh_cache=True)(*args)
-    if not any(k.startswith("train.") for k in client.get_run(rnd.run_id).data.metrics):
+    if not any(k.startswith("train/") for k in client.get_run(rnd.run_id).data.metrics):
         # a cached adapter (a rerun, or the same data and code in another run): log its curves here too
         log = roundlog.train_logger(client, rnd.run_id, "train")
         for step, metrics in out["history"]:
@@ -370,7 +388,7 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
     ckpt, report = learn.fuse_into_checkpoint(deployed.checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
                                               Path(online_dir).parent / "candidate", rnd.round, cfg.secl.fusion)
     rep = report.as_dict() if hasattr(report, "as_dict") else dict(vars(report))
-    scalars = {f"fuse.{k}": float(v) for k, v in rep.items() if isinstance(v, (int, float))}
+    scalars = {f"fuse/{k}": float(v) for k, v in rep.items() if isinstance(v, (int, float))}
     roundlog.log_step_metrics(client, rnd.run_id, scalars, rnd.round)
     client.log_dict(rnd.run_id, json.loads(json.dumps(rep, default=str)), "adapters/fuse_report.json")
     client.log_artifacts(rnd.run_id, online_dir, "adapters/online")
@@ -383,7 +401,7 @@ def fuse(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str, 
 def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online_dir: str,
                     settings: list[Setting], timeout_s: float,
                     rollout: RolloutConfig | None = None) -> list[SettingResult]:
-    """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr.*`. The
+    """SR of W_deploy + Delta W_online (no fusion) on the boundary settings: `online_sr/*`. The
     merged checkpoint is logged to the round run, so workers on other machines fetch it."""
     ckpt = learn.save_with_online_merged(deployed.checkpoint, online_dir, Path(online_dir).parent / "online_merged",
                                          rnd.round)
@@ -398,13 +416,14 @@ def evaluate_online(client: MlflowClient, rnd: Round, deployed: Deployed, online
 
 def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before: list[SettingResult],
                    after: list[SettingResult], boundary: list[str],
-                   online_results: list[SettingResult] | None = None) -> pd.DataFrame:
-    """Log the candidate's SR, append its row to the deployed matrix, log forgetting and the
-    before / after (/ unfused online) table; returns the new matrix."""
-    roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round)
+                   online_results: list[SettingResult] | None = None, model_uri: str | None = None) -> pd.DataFrame:
+    """Log the candidate's SR (also on its LoggedModel, `model_uri`), append its row to the deployed
+    matrix, log forgetting and the before / after (/ unfused online) table; returns the new matrix."""
+    mid = roundlog.model_id(model_uri)
+    roundlog.log_results(client, [rnd.run_id, rnd.parent_run_id], after, step=rnd.round, model_id=mid)
     roundlog.log_thoughts(client, rnd.run_id, after, rnd.round, "evaluate")
     matrix = forgetting.with_row(deployed.matrix, rnd.round, {r.setting: r.sr for r in after})
-    roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round)
+    roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round, model_id=mid)
     online = {r.setting: r for r in online_results or []}
 
     def ci(r: SettingResult | None) -> str:
@@ -434,12 +453,12 @@ class Judgement:
 
 
 def judge(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deployed, before: list[SettingResult],
-          after: list[SettingResult], boundary: list[str]) -> Judgement:
+          after: list[SettingResult], boundary: list[str], model_uri: str | None = None) -> Judgement:
     """The paired verdict (candidate vs deployed, same held-out seeds) and the promotion gate.
 
     Logs the per-episode outcomes of both models (`evaluation/episodes.json`), the verdict table
     per setting and pooled over the boundary and the mastered settings (`evaluation/verdict.json`),
-    and `verdict.<group>.*` metrics. The gate promotes unless the pooled paired SR of the settings
+    and `verdict/<group>/*` metrics. The gate promotes unless the pooled paired SR of the settings
     the deployed model had mastered dropped by more than `gate.max_drop`."""
     pairs = verdict.pair(before, after)
     mastered = [r.setting for r in before if r.sr >= cfg.gate.mastered and r.setting not in boundary]
@@ -451,11 +470,11 @@ def judge(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deployed,
     metrics: dict[str, float] = {}
     for row in table.to_dict("records"):
         if row["pooled"]:
-            metrics |= {f"verdict.{row['scope']}.{k}": float(row[k])
+            metrics |= {f"verdict/{row['scope']}/{k}": float(row[k])
                         for k in ("diff", "ci_low", "ci_high", "p_value", "n", "discordance", "sr_before", "sr_after")}
         else:
-            metrics[f"verdict.diff.{row['scope']}"] = float(row["diff"])
-    roundlog.log_step_metrics(client, rnd.run_id, metrics, rnd.round)
+            metrics[f"verdict/diff/{row['scope']}"] = float(row["diff"])
+    roundlog.log_step_metrics(client, rnd.run_id, metrics, rnd.round, roundlog.model_id(model_uri))
     pooled = {row["scope"]: row for row in table[table.pooled].to_dict("records")}
     for scope in ("boundary", "mastered"):
         if scope in pooled:
@@ -501,6 +520,10 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
         mv = tracking.register(client, name, candidate.artifact_uri, key, tags, rnd.run_id)
         if promote:
             tracking.move_alias(client, name, alias, mv.version)
+            lineagelog.record(client, tracking.experiment_id(client, cfg.tracking.experiment), name, cfg.variant,
+                              matrix, history, rnd.round, str(mv.version))
+    tracking.describe_model(client, candidate.artifact_uri, cfg, {"round": str(rnd.round), "variant": cfg.variant,
+                            "parent_version": deployed.version, "dataset_digest": dataset.digest})
     client.set_tag(rnd.run_id, "secl.registered_version", mv.version)
     if not promote:
         client.set_tag(rnd.run_id, "secl.rejected_version", mv.version)

@@ -300,8 +300,8 @@ def load_matrix(client: MlflowClient, run_id: str) -> tuple[pd.DataFrame, dict[i
     return forgetting.matrix_from_rows(rows), {int(k): v for k, v in payload.get("boundary", {}).items()}
 
 
-def log_params_flat(client: MlflowClient, run_id: str, cfg, prefix: str = "") -> None:
-    """Every config value as a param (nested keys joined by '.')."""
+def flat_params(cfg, prefix: str = "") -> dict[str, str]:
+    """Every config value as a string (nested keys joined by '.')."""
     def flat(d: dict, pre: str) -> dict[str, str]:
         out: dict[str, str] = {}
         for k, v in d.items():
@@ -310,8 +310,27 @@ def log_params_flat(client: MlflowClient, run_id: str, cfg, prefix: str = "") ->
             else:
                 out[f"{pre}{k}"] = json.dumps(v) if isinstance(v, (list, type(None))) else str(v)
         return out
+    return {k: v[:6000] for k, v in flat(cfg.model_dump(), prefix).items()}
+
+
+def describe_model(client: MlflowClient, model_uri: str, cfg, extra: dict[str, str]) -> None:
+    """The config that produced a LoggedModel (`models:/m-...`) as its params, so MLflow's Models
+    view compares versions by what made them; its metrics are logged with its model_id."""
+    from sentinel.roundlog import model_id
+
+    mid = model_id(model_uri)
+    if mid is None:
+        return
+    params = flat_params(cfg) | extra
+    items = list(params.items())
+    for i in range(0, len(items), 100):
+        client.log_model_params(mid, dict(items[i:i + 100]))
+
+
+def log_params_flat(client: MlflowClient, run_id: str, cfg, prefix: str = "") -> None:
+    """Every config value as a param (nested keys joined by '.')."""
     from mlflow.entities import Param
-    items = [Param(k, v[:6000]) for k, v in flat(cfg.model_dump(), prefix).items()]
+    items = [Param(k, v) for k, v in flat_params(cfg, prefix).items()]
     for i in range(0, len(items), 100):
         client.log_batch(run_id, params=items[i:i + 100])
 

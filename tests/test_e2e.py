@@ -131,7 +131,7 @@ def test_pretrain_then_loop_through_the_worker(services):
     rounds = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
     assert [r.data.tags["secl.round"] for r in rounds] == ["1"] and rounds[0].info.status == "FINISHED"
     rnd = rounds[0]
-    assert any(k.startswith("sr.") for k in parent.data.metrics)
+    assert any(k.startswith("sr/") for k in parent.data.metrics)
     assert {"matrix/matrix_table.json", "matrix/heatmap.png", "matrix/matrix.json"} <= {
         a.path for a in client.list_artifacts(parent.info.run_id, "matrix")}
     table = client.load_table(exp.experiment_id, "matrix/matrix_table.json", run_ids=[parent.info.run_id])

@@ -72,17 +72,17 @@ def test_a_round_end_to_end(harness, store):
     assert parent.info.status == "FINISHED"
     (rnd,) = [r for r in runs(store, "round") if r.data.tags["mlflow.parentRunId"] == parent.info.run_id]
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.round"] == "1"
-    assert "train.l_ortho" in rnd.data.metrics and "train.flow_loss" in rnd.data.metrics
-    assert any(k.startswith("online_sr.") for k in rnd.data.metrics)  # the unfused online adapter, measured
-    assert "stage_seconds.collect" in rnd.data.metrics
+    assert "train/l_ortho" in rnd.data.metrics and "train/flow_loss" in rnd.data.metrics
+    assert any(k.startswith("online_sr/") for k in rnd.data.metrics)  # the unfused online adapter, measured
+    assert "stage_seconds/collect" in rnd.data.metrics
     # the paired verdict on held-out seeds: every boundary setting topped up to verdict.boundary_episodes
     cfg = loop_cfg(store)
-    assert rnd.data.metrics["verdict.boundary.n"] == 3 * cfg.verdict.boundary_episodes
-    assert rnd.data.metrics["verdict.boundary.ci_low"] <= rnd.data.metrics["verdict.boundary.diff"] \
-        <= rnd.data.metrics["verdict.boundary.ci_high"]
-    assert all(rnd.data.metrics[f"sr_episodes.{s}"] == cfg.verdict.boundary_episodes
+    assert rnd.data.metrics["verdict/boundary/n"] == 3 * cfg.verdict.boundary_episodes
+    assert rnd.data.metrics["verdict/boundary/ci_low"] <= rnd.data.metrics["verdict/boundary/diff"] \
+        <= rnd.data.metrics["verdict/boundary/ci_high"]
+    assert all(rnd.data.metrics[f"sr_episodes/{s}"] == cfg.verdict.boundary_episodes
                for s in ("pick_nominal", "pick_small_cube_disturbed", "push_nominal"))
-    assert any(k.startswith("select.episodes.") for k in rnd.data.metrics)  # sequential selection, own seeds
+    assert any(k.startswith("select/episodes/") for k in rnd.data.metrics)  # sequential selection, own seeds
     episodes = client.load_table(rnd.info.experiment_id, "evaluation/episodes.json", run_ids=[rnd.info.run_id])
     assert len(episodes) == 2 * 3 * cfg.verdict.boundary_episodes and set(episodes["model"]) == {"v1", "candidate"}
     seeds = episodes.groupby(["setting", "model"])["seed"].apply(sorted)
@@ -94,7 +94,7 @@ def test_a_round_end_to_end(harness, store):
     assert thoughts == {"thoughts/measure_round_1.md", "thoughts/evaluate_round_1.md"}
     text = client.download_artifacts(rnd.info.run_id, "thoughts/measure_round_1.md")
     assert "## pick_nominal" in open(text).read()
-    assert any(k.startswith("measure.reasoning_fraction.") for k in rnd.data.metrics)
+    assert any(k.startswith("measure/reasoning_fraction/") for k in rnd.data.metrics)
     parent_arts = {a.path for a in client.list_artifacts(parent.info.run_id, "matrix")}
     assert {"matrix/matrix_table.json", "matrix/heatmap.png"} <= parent_arts
     mv = client.get_model_version_by_alias(store.model_name, "deployed")
@@ -118,7 +118,7 @@ def test_failure_inside_a_round_marks_it_failed_and_keeps_the_alias(harness, sto
     failed = runs(store, "round")[-1]
     assert failed.info.status == "FAILED"
     assert "injected failure in fuse" in failed.data.tags["secl.error"]
-    assert any(k.startswith("measure.sr.") for k in failed.data.metrics), "what was logged is kept"
+    assert any(k.startswith("measure/sr/") for k in failed.data.metrics), "what was logged is kept"
     assert runs(store, "loop")[-1].info.status == "FAILED"
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
     assert str(mv.version) == "2"
@@ -179,8 +179,8 @@ def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, t
     assert out["status"] == "trained"
     (run,) = runs(store, "pretrain")
     metrics = run.data.metrics
-    assert metrics["ecgen.episodes"] >= 1 and metrics["pretrain.thought_loss"] > 0
-    assert metrics["pretrain.monitor_loss"] > 0
+    assert metrics["ecgen/episodes"] >= 1 and metrics["pretrain/thought_loss"] > 0
+    assert metrics["pretrain/monitor_loss"] > 0
     assert [d.dataset.name for d in run.inputs.dataset_inputs] == ["ec-gen"]
     assert [a.path for a in client.list_artifacts(run.info.run_id, "thoughts")] == ["thoughts/measure_round_0.md"]
     assert client.list_artifacts(run.info.run_id, "ecgen/pick_distractor")

@@ -39,9 +39,9 @@ def test_a_drop_on_mastered_settings_beyond_max_drop_is_rejected(run):
     j = stages.judge(client, rnd, LoopConfig(), dep, BEFORE, after(m_lost=2), ["b1"])
     assert not j.promote and "lost 0.050 pooled" in j.reason and "gate.max_drop 0.02" in j.reason
     m = client.get_run(rnd.run_id).data.metrics
-    assert m["verdict.boundary.diff"] == pytest.approx(0.25) and m["verdict.boundary.n"] == 20
-    assert m["verdict.mastered.diff"] == pytest.approx(-0.05) and m["verdict.mastered.n"] == 40  # m1 and m2
-    assert "verdict.low.diff" not in m and m["verdict.diff.low"] == 0       # below the band: neither group
+    assert m["verdict/boundary/diff"] == pytest.approx(0.25) and m["verdict/boundary/n"] == 20
+    assert m["verdict/mastered/diff"] == pytest.approx(-0.05) and m["verdict/mastered/n"] == 40  # m1 and m2
+    assert "verdict/low/diff" not in m and m["verdict/diff/low"] == 0       # below the band: neither group
     arts = {a.path for a in client.list_artifacts(rnd.run_id, "evaluation")}
     assert {"evaluation/episodes.json", "evaluation/verdict.json"} <= arts
     assert rnd.info["verdict"]["mastered"]["n"] == 40

@@ -123,8 +123,8 @@ def test_a_round_on_an_existing_dask_cluster_fetches_every_checkpoint(cluster, s
 
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
     rnd = client.get_run(out["rounds"][0]["run_id"])
-    assert any(k.startswith("online_sr.") for k in rnd.data.metrics)  # the unfused adapter, measured remotely
-    assert any(k.startswith("sr.") for k in rnd.data.metrics)
+    assert any(k.startswith("online_sr/") for k in rnd.data.metrics)  # the unfused adapter, measured remotely
+    assert any(k.startswith("sr/") for k in rnd.data.metrics)
     ckdir = cluster["workdir"] / "cache" / "checkpoints"
     fetched = sorted(p.relative_to(ckdir).parts[0] for p in ckdir.rglob("policy.json"))
     # deployed v1, the online-merged checkpoint and the candidate, each by content digest
