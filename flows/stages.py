@@ -17,7 +17,7 @@ from mlflow.tracking import MlflowClient
 
 from envs.settings import Setting, SettingsGrid
 from flows import lineage, tasks
-from reports import forgetting
+from reports import forgetting, summary
 from sentinel import codeversion, learn, lineagelog, roundlog, tracking, verdict, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
@@ -424,17 +424,7 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     roundlog.log_thoughts(client, rnd.run_id, after, rnd.round, "evaluate")
     matrix = forgetting.with_row(deployed.matrix, rnd.round, {r.setting: r.sr for r in after})
     roundlog.log_round_metrics(client, [rnd.run_id, rnd.parent_run_id], matrix, rnd.round, model_id=mid)
-    online = {r.setting: r for r in online_results or []}
-
-    def ci(r: SettingResult | None) -> str:
-        return "" if r is None else f"[{r.ci[0]:.2f}, {r.ci[1]:.2f}]"
-
-    table = pd.DataFrame([{
-        "setting": b.setting, "boundary": b.setting in boundary,
-        "sr_before": b.sr, "ci_before": ci(b), "sr_after": a.sr, "ci_after": ci(a), "episodes": a.episodes,
-        "delta": a.sr - b.sr,
-        "sr_online_unfused": online[b.setting].sr if b.setting in online else None,
-        "ci_online_unfused": ci(online.get(b.setting))} for b, a in zip(before, after)])
+    table = summary.before_after_table(before, after, boundary, online_results)
     client.log_table(rnd.run_id, data=table, artifact_file="evaluation/before_after.json")
     rnd.info["before_after"] = table.to_dict(orient="records")
     for rec in table.itertuples():
@@ -535,28 +525,44 @@ def close_parent(client: MlflowClient, cfg: LoopConfig, parent_run_id: str, outc
     matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
     tracking.log_matrix(client, parent_run_id, matrix, history)
     client.log_dict(parent_run_id, {"rounds": outcomes}, "rounds.json")
+    publish_report(client, cfg, parent_run_id, matrix)
     client.set_terminated(parent_run_id, "FINISHED")
-    return summary_markdown(cfg, outcomes, matrix, history, mv.version)
+    return summary.summary_markdown(cfg, outcomes, matrix, history, mv.version)
 
 
-def summary_markdown(cfg: LoopConfig, outcomes: list[dict], matrix: pd.DataFrame,
-                     history: dict[int, list[str]], version: str) -> str:
-    lines = [f"# SECL: {len(outcomes)} round(s), profile `{cfg.profile}`",
-             f"Deployed: `{cfg.tracking.model_name}` v{version} (alias `{cfg.tracking.alias}`)", ""]
-    for o in outcomes:
-        lines.append(f"## Round {o['round']}: {o['status']}")
-        lines.append(o["reason"])
-        for scope, v in (o.get("verdict") or {}).items():
-            lines += ["", f"Paired verdict, {scope} ({v['settings']} settings, {v['n']} held-out episode pairs): "
-                      f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], McNemar p = {v['p_value']:.3g}"]
-        rows = [r for r in o.get("before_after", []) if r["boundary"]]
-        if rows:
-            lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | online adapter, unfused |",
-                      "|---|---|---|---|---|---|"]
-            lines += [f"| {r['setting']} | {r['sr_before']:.2f} | {r['ci_before']} | {r['sr_after']:.2f} | "
-                      f"{r['ci_after']} | " + ("" if r["sr_online_unfused"] is None else
-                                              f"{r['sr_online_unfused']:.2f} {r['ci_online_unfused']}") + " |"
-                      for r in rows]
-        lines.append("")
-    lines += ["## Round x setting success rate", "", forgetting.markdown_summary(matrix, history)]
-    return "\n".join(lines)
+def report_url(client: MlflowClient, run_id: str, path: str) -> str:
+    """Where a person opens a run's artifact: the MLflow UI's artifact view on a tracking server, the
+    file itself on a local store."""
+    uri = client.tracking_uri
+    run = client.get_run(run_id)
+    if uri.startswith(("http://", "https://")):
+        return f"{uri.rstrip('/')}/#/experiments/{run.info.experiment_id}/runs/{run_id}/artifacts/{path}"
+    return f"{run.info.artifact_uri.rstrip('/')}/{path}"
+
+
+def publish_report(client: MlflowClient, cfg: LoopConfig, parent_run_id: str, matrix: pd.DataFrame) -> str | None:
+    """The experiment's HTML report (reports/), logged to the parent run as `report/secl_report.html`,
+    with a Prefect link artifact to it and a table artifact of the matrix. Everything the rounds
+    produced is logged before this; a report that cannot be built is a warning, tagged
+    `secl.report_error` on the parent run, not a failed flow."""
+    from prefect.artifacts import create_link_artifact, create_table_artifact
+
+    from reports import report
+
+    try:
+        path = report.write(client, cfg.tracking.experiment, work_dir(cfg, "reports", parent_run_id),
+                            cfg.tracking.alias)
+        client.log_artifact(parent_run_id, str(path), "report")
+    except Exception as e:  # noqa: BLE001
+        client.set_tag(parent_run_id, "secl.report_error", f"{type(e).__name__}: {e}"[:4000])
+        print(f"WARNING: the report was not written ({type(e).__name__}: {e}); the rounds are logged as usual")
+        return None
+    url = report_url(client, parent_run_id, f"report/{report.FILENAME}")
+    create_link_artifact(link=url, link_text="SECL report", key="secl-report",
+                         description=f"HTML report of experiment '{cfg.tracking.experiment}' (every lineage)")
+    table = [{"setting": s, **{f"round {r}": None if pd.isna(matrix.at[r, s]) else round(float(matrix.at[r, s]), 3)
+                               for r in matrix.index}} for s in matrix.columns]
+    create_table_artifact(table=table, key="secl-matrix",
+                          description=f"Held-out SR per setting and round of lineage '{cfg.tracking.model_name}'")
+    print(f"report: {url}")
+    return url

@@ -109,3 +109,41 @@ def markdown_summary(matrix: pd.DataFrame, boundary: dict[int, list[str]] | None
     if boundary:
         lines += ["", "`*` = boundary setting selected in that round (SR measured before its training)."]
     return "\n".join(lines)
+
+
+def first_trained(history: dict[int, list[str]]) -> dict[str, int]:
+    """The round in which each setting was first a boundary (trained) setting."""
+    out: dict[str, int] = {}
+    for k in sorted(history):
+        for s in history[k]:
+            out.setdefault(s, int(k))
+    return out
+
+
+def transfer(matrix: pd.DataFrame, history: dict[int, list[str]]) -> pd.DataFrame:
+    """Per setting trained at some round, with K the last round and k_h its first training round:
+
+    - fwt:    SR_{k_h}(h) - SR_0(h)         LIBERO's FWT (success right after learning h), against round 0
+    - pre:    SR_{k_h - 1}(h) - SR_0(h)     Avalanche's forward transfer: what training on other
+                                           settings did to h before h itself was trained
+    - nbt:    mean_{j > k_h} (SR_{k_h}(h) - SR_j(h))            LIBERO's negative backward transfer
+    - auc:    mean_{j >= k_h} SR_j(h)                            LIBERO's area under the success curve
+    - bwt:    SR_K(h) - SR_{k_h}(h)         Lopez-Paz's backward transfer of h (negative = forgotten)
+    nbt is empty when h was trained in the last round.
+    """
+    rows = []
+    for s, k in sorted(first_trained(history).items(), key=lambda kv: (kv[1], kv[0])):
+        if s not in matrix.columns or k not in matrix.index:
+            continue
+        col = matrix[s]
+        base, at = col.get(0), col.get(k)
+        prev = col.get(k - 1) if (k - 1) in col.index else None
+        later = col[col.index > k].dropna()
+        rows.append({"setting": s, "first_round": k, "sr_round0": base, "sr_after": at,
+                     "fwt": at - base if pd.notna(at) and pd.notna(base) else None,
+                     "pre": prev - base if prev is not None and pd.notna(prev) and pd.notna(base) else None,
+                     "nbt": float((at - later).mean()) if len(later) and pd.notna(at) else None,
+                     "auc": float(col[col.index >= k].dropna().mean()),
+                     "bwt": float(col.dropna().iloc[-1] - at) if pd.notna(at) else None})
+    return pd.DataFrame(rows, columns=["setting", "first_round", "sr_round0", "sr_after", "fwt", "pre", "nbt",
+                                       "auc", "bwt"])

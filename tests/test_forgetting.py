@@ -56,3 +56,17 @@ def test_a_row_with_new_settings_adds_columns_and_drops_nothing():
 def test_grid_change_names_added_and_removed_settings():
     assert forgetting.grid_change(matrix(), ["a", "c"]) == {"added": ["c"], "removed": ["b"]}
     assert forgetting.grid_change(matrix(), ["b", "a"]) == {"added": [], "removed": []}
+
+
+def test_transfer_follows_the_written_definitions() -> None:
+    m = forgetting.matrix_from_rows({0: {"a": 0.5, "b": 0.4, "c": 0.9}, 1: {"a": 0.7, "b": 0.5, "c": 0.9},
+                                     2: {"a": 0.6, "b": 0.8, "c": 0.8}})
+    t = forgetting.transfer(m, {1: ["a"], 2: ["b", "a"]}).set_index("setting")
+    assert list(t.index) == ["a", "b"]                                   # c never trained
+    assert t.loc["a", "first_round"] == 1 and t.loc["b", "first_round"] == 2
+    assert t.loc["a", "fwt"] == pytest.approx(0.2) and t.loc["a", "pre"] == pytest.approx(0.0)
+    assert t.loc["a", "nbt"] == pytest.approx(0.1) and t.loc["a", "auc"] == pytest.approx(0.65)
+    assert t.loc["a", "bwt"] == pytest.approx(-0.1)
+    assert t.loc["b", "pre"] == pytest.approx(0.1) and t.loc["b", "fwt"] == pytest.approx(0.4)
+    assert pd.isna(t.loc["b", "nbt"]) and t.loc["b", "auc"] == pytest.approx(0.8)  # trained in the last round
+    assert forgetting.transfer(m, {}).empty

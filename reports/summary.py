@@ -1,0 +1,51 @@
+"""What a flow run shows in Prefect: the before/after table of a round and the markdown summary.
+
+The flow layer (flows/stages.py) only calls these; the HTML report (`python -m reports`) is
+reports/html.py.
+"""
+from __future__ import annotations
+
+import pandas as pd
+
+from reports import forgetting
+from sentinel.boundary import SettingResult
+
+
+def _ci(r: SettingResult | None) -> str:
+    return "" if r is None else f"[{r.ci[0]:.2f}, {r.ci[1]:.2f}]"
+
+
+def before_after_table(before: list[SettingResult], after: list[SettingResult], boundary: list[str],
+                       online_results: list[SettingResult] | None = None) -> pd.DataFrame:
+    """One row per setting: SR and Wilson 95% CI before and after the round (and of the unfused
+    online adapter where it was measured), as logged to `evaluation/before_after.json`."""
+    online = {r.setting: r for r in online_results or []}
+    return pd.DataFrame([{
+        "setting": b.setting, "boundary": b.setting in boundary,
+        "sr_before": b.sr, "ci_before": _ci(b), "sr_after": a.sr, "ci_after": _ci(a), "episodes": a.episodes,
+        "delta": a.sr - b.sr,
+        "sr_online_unfused": online[b.setting].sr if b.setting in online else None,
+        "ci_online_unfused": _ci(online.get(b.setting))} for b, a in zip(before, after)])
+
+
+def summary_markdown(cfg, outcomes: list[dict], matrix: pd.DataFrame,
+                     history: dict[int, list[str]], version: str) -> str:
+    lines = [f"# SECL: {len(outcomes)} round(s), profile `{cfg.profile}`",
+             f"Deployed: `{cfg.tracking.model_name}` v{version} (alias `{cfg.tracking.alias}`)", ""]
+    for o in outcomes:
+        lines.append(f"## Round {o['round']}: {o['status']}")
+        lines.append(o["reason"])
+        for scope, v in (o.get("verdict") or {}).items():
+            lines += ["", f"Paired verdict, {scope} ({v['settings']} settings, {v['n']} held-out episode pairs): "
+                      f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], McNemar p = {v['p_value']:.3g}"]
+        rows = [r for r in o.get("before_after", []) if r["boundary"]]
+        if rows:
+            lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | online adapter, unfused |",
+                      "|---|---|---|---|---|---|"]
+            lines += [f"| {r['setting']} | {r['sr_before']:.2f} | {r['ci_before']} | {r['sr_after']:.2f} | "
+                      f"{r['ci_after']} | " + ("" if r["sr_online_unfused"] is None else
+                                              f"{r['sr_online_unfused']:.2f} {r['ci_online_unfused']}") + " |"
+                      for r in rows]
+        lines.append("")
+    lines += ["## Round x setting success rate", "", forgetting.markdown_summary(matrix, history)]
+    return "\n".join(lines)
