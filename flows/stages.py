@@ -197,6 +197,7 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed: Deployed, parent
         "secl.deployed_version": deployed.version, "secl.deployed_digest": deployed.digest,
         "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
+    client.log_param(run.info.run_id, "round", str(k))  # a chart axis and a group-by key in the MLflow UI
     print(f"round {k}: MLflow run {run.info.run_id}" + (f" (attempt {attempt + 1}: the gate rejected "
                                                         f"{attempt} candidate(s) of v{deployed.version})" if attempt else ""))
     return Round(run.info.run_id, k, parent_run_id, {"attempt": attempt})
@@ -536,7 +537,7 @@ def report_url(client: MlflowClient, run_id: str, path: str) -> str:
     uri = client.tracking_uri
     run = client.get_run(run_id)
     if uri.startswith(("http://", "https://")):
-        return f"{uri.rstrip('/')}/#/experiments/{run.info.experiment_id}/runs/{run_id}/artifacts/{path}"
+        return tracking.ui_url(uri, run.info.experiment_id, run_id, f"artifacts/{path}")
     return f"{run.info.artifact_uri.rstrip('/')}/{path}"
 
 

@@ -11,6 +11,7 @@ import pandas as pd
 
 from reports import forgetting
 from reports.gather import Lineage, Report, RoundRun
+from sentinel import tracking
 
 SECTIONS = ("Variants", "Success rate over rounds", "Round x setting matrix", "Forgetting and transfer",  # headings
             "Boundary history", "Rounds", "Definitions")
@@ -247,7 +248,7 @@ def render(report: Report, generated: datetime | None = None) -> str:
     base = report.tracking_uri.rstrip("/") if report.tracking_uri.startswith("http") else ""
 
     def run_url(run_id: str) -> str:
-        return f"{base}/#/experiments/{report.experiment_id}/runs/{run_id}" if base else run_id
+        return tracking.ui_url(base, report.experiment_id, run_id) if base else run_id
 
     parts = [f"<h1>SECL report: experiment <code>{html.escape(report.experiment)}</code></h1>",
              f'<p class="muted">Generated {generated:%Y-%m-%d %H:%M} UTC from {html.escape(report.tracking_uri)} '

@@ -24,10 +24,19 @@ fi
 echo "[demo] running secl/loop (profile $PROFILE)"
 "$P" deployment run secl/loop -p profile="$PROFILE" --watch
 
+EXP=$("$VENV_BIN/python" -c "from sentinel.config import loop_profile as p; print(p('$PROFILE').tracking.experiment)")
+EXP_URL=$("$VENV_BIN/python" -c "
+from mlflow.tracking import MlflowClient
+from sentinel.tracking import ui_url
+e = MlflowClient('$MLFLOW_TRACKING_URI').get_experiment_by_name('$EXP')
+print(ui_url('$MLFLOW_TRACKING_URI', e.experiment_id) if e else '$MLFLOW_TRACKING_URI')")
 cat <<MSG
 
 [demo] done.
-  MLflow UI:  http://$SECL_CLIENT_HOST:$MLFLOW_PORT   (experiment 'secl': parent run, round runs, matrix, heatmap; model '$MODEL'; store: $BACKEND)
+  MLflow UI:  $EXP_URL
+              (experiment '$EXP': run 'lineage-$MODEL' draws sr/<setting> over rounds in its Model metrics tab;
+               parent and round runs, the matrix, the HTML report under the parent run's report/; model '$MODEL'; store: $BACKEND)
+  Report:     $VENV_BIN/python -m reports --experiment $EXP --out .secl/report
   Prefect UI: http://$SECL_CLIENT_HOST:$PREFECT_PORT  (deployment secl/loop with its nightly schedule)
   The servers and the worker keep running (the nightly schedule needs them); 'make stop' stops them.
 MSG

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh Debian 12/13 machine (root, no GPU):
 #   system Vulkan driver (Mesa >= 25 lavapipe, which SAPIEN accepts), Debian's PostgreSQL server
-#   (for BACKEND=postgres; the scripts run their own cluster, not the system one), a venv in .venv,
-#   torch==2.13.0 (CPU build) first, then the project and its pinned dependencies.
+#   (for BACKEND=postgres; the scripts run their own cluster, not the system one), Debian's chromium
+#   (the browser test), a venv in .venv, torch==2.13.0 (CPU build) first, then the project and its
+#   pinned dependencies.
 # Re-running is cheap: each step is skipped when its stamp is newer than its inputs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -55,6 +56,18 @@ install_postgres() { # Debian's postgresql (15 on Debian 12, 17 on 13): BACKEND=
   return 1
 }
 
+install_chromium() { # Debian's chromium: the browser test of the report and the MLflow UI (tests/browser.py)
+  if command -v chromium >/dev/null 2>&1; then return 0; fi
+  if ! command -v apt-get >/dev/null 2>&1; then
+    echo "[install] no chromium and no apt-get: the browser test (tests/test_e2e.py) will fail"
+    return 0
+  fi
+  local S; S=$(need_sudo)
+  echo "[install] Chromium (Debian's chromium package, headless)"
+  $S apt-get update -qq
+  $S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+}
+
 install_python() {
   local stamp="$VENV/.installed"
   if [ -f "$stamp" ] && [ "$stamp" -nt pyproject.toml ]; then return 0; fi
@@ -68,5 +81,6 @@ install_python() {
 
 install_vulkan
 install_postgres
+install_chromium
 install_python
 echo "[install] ready: $VENV"

@@ -139,6 +139,14 @@ def connect(cfg: TrackingConfig) -> Client:
     return client
 
 
+def ui_url(tracking_uri: str, experiment_id: str, run_id: str | None = None, tab: str = "") -> str:
+    """A link into the MLflow UI that opens in its "Model training" view. MLflow 3.18's UI picks the
+    view from the `workflowType` URL parameter (or the last toggle) and defaults to GenAI, whatever
+    the experiment's `mlflow.experimentKind` tag says."""
+    page = f"/runs/{run_id}" + (f"/{tab}" if tab else "") if run_id else ""
+    return f"{tracking_uri.rstrip('/')}/#/experiments/{experiment_id}{page}?workflowType=machine_learning"
+
+
 def experiment_id(client: MlflowClient, name: str) -> str:
     exp = client.get_experiment_by_name(name)
     if exp is None:

@@ -5,6 +5,8 @@ in fuse -> a round whose alias move crashes -> the rerun that continues without 
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -58,6 +60,9 @@ def test_pretrain_registers_round_zero(harness, store, smoke_checkpoint):
     assert mv.tags["round"] == "0" and mv.tags["matrix_run_id"]
     matrix, _ = tracking.load_matrix(MlflowClient(store.tracking_uri, store.tracking_uri), mv.tags["matrix_run_id"])
     assert list(matrix.index) == [0] and matrix.shape[1] == 3
+    (lineage,) = runs(store, "lineage")  # round 0 is the first step of the lineage run
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    assert [m.step for m in client.get_metric_history(lineage.info.run_id, "mean_sr")] == [0]
     assert pretrain(config=cfg)["status"] == "exists"  # a second call registers nothing
     assert len(versions(store)) == 1
 
@@ -72,6 +77,10 @@ def test_a_round_end_to_end(harness, store):
     assert parent.info.status == "FINISHED"
     (rnd,) = [r for r in runs(store, "round") if r.data.tags["mlflow.parentRunId"] == parent.info.run_id]
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.round"] == "1"
+    (lineage,) = runs(store, "lineage")
+    assert sorted(m.step for m in client.get_metric_history(lineage.info.run_id, "mean_sr")) == [0, 1]
+    assert {a.path for a in client.list_artifacts(parent.info.run_id, "report")} == {"report/secl_report.html"}
+    assert "secl.report_error" not in parent.data.tags
     assert "train/l_ortho" in rnd.data.metrics and "train/flow_loss" in rnd.data.metrics
     assert any(k.startswith("online_sr/") for k in rnd.data.metrics)  # the unfused online adapter, measured
     assert "stage_seconds/collect" in rnd.data.metrics
@@ -147,7 +156,7 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
     assert str(mv.version) == "3" and mv.tags["round"] == "2"
 
 
-def test_an_empty_boundary_ends_the_round_cleanly(harness, store):
+def test_an_empty_boundary_ends_the_round_cleanly(harness, store, tmp_path):
     from flows.secl import secl
     from sentinel.config import SECLConfig
 
@@ -159,6 +168,12 @@ def test_an_empty_boundary_ends_the_round_cleanly(harness, store):
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.status"] == "empty-boundary"
     assert rnd.data.tags["secl.boundary"] == "(empty)"
     assert len(versions(store)) == before
+    # the parent's report shows every round of the lineage: finished, failed (the injected fault) and empty
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    page = Path(client.download_artifacts(out["parent_run_id"], "report/secl_report.html", str(tmp_path))).read_text()
+    for status in ("finished", "failed", "empty-boundary"):
+        assert f'<span class="status' in page and f">{status}</span>" in page, status
+    assert "injected failure in fuse" in page
 
 
 def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path):
