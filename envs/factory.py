@@ -55,23 +55,28 @@ def resolve_backend(backend: Backend, num_envs: int) -> str:
 
 
 def make_env(
-    setting: Setting, backend: Backend = "auto", num_envs: int = 1, record_dir: str | None = None
+    setting: Setting, backend: Backend = "auto", num_envs: int = 1, record_dir: str | None = None,
+    render_size: int | None = None,
 ) -> gym.Env:
     """Build the env of `setting`.
 
     `reset(seed=...)` / `step(action)` return ManiSkill's batched torch tensors:
     obs (num_envs, 32) float32, info["success"] (num_envs,) bool. Actions are (num_envs, 4).
     With `record_dir`, trajectories go to `<record_dir>/<setting.name>.h5` (+ .json).
+    With `render_size`, `env.render()` returns the task's human-view camera at that many pixels square
+    (for videos; ManiSkill renders on the CPU Vulkan driver, about 60 ms a frame).
     """
     sim_backend = resolve_backend(backend, num_envs)
+    render = {} if render_size is None else {
+        "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
     env = gym.make(
         setting.env_id,
         num_envs=num_envs,
         obs_mode=OBS_MODE,
         control_mode=CONTROL_MODE,
         sim_backend=sim_backend,
-        render_mode=None,
         max_episode_steps=setting.max_episode_steps,
+        **({"render_mode": None} | render),
         **setting.env_kwargs,
     )
     env = SECLObservation(env, setting.family)

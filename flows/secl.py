@@ -84,6 +84,10 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
                                   boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online,
                                            candidate.artifact_uri)
+        if cfg.videos:
+            with clock("videos"):
+                stages.record_videos(client, rnd, deployed, candidate, [s for s in settings if s.name in boundary],
+                                     cfg)
         with clock("verdict"):
             judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary, candidate.artifact_uri)
         with clock("register"):

@@ -436,6 +436,36 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     return matrix
 
 
+def record_videos(client: MlflowClient, rnd: Round, deployed: Deployed, candidate: Candidate,
+                  settings: list[Setting], cfg: LoopConfig) -> int:
+    """The first held-out episode of each boundary setting, deployed model then candidate, as MP4s in
+    the round run's `videos/` (`<setting>__before-v<k>__<outcome>.mp4`, `<setting>__after__<outcome>.mp4`).
+    A video that cannot be made is a warning (tag `secl.video_error`), never a failed round."""
+    import tempfile
+
+    try:
+        code = codeversion.current()[0]
+        task_ = tasks.bounded(tasks.video, cfg.timeouts.task_s)
+        futures = [task_.submit([deployed.checkpoint, candidate.checkpoint], [deployed.digest, candidate.digest], s,
+                                s.seed, code, [deployed.artifact_uri, candidate.artifact_uri], cfg.rollout)
+                   for s in settings]
+        results = wait(futures, cfg.timeouts.task_s)
+    except Exception as e:  # noqa: BLE001
+        client.set_tag(rnd.run_id, "secl.video_error", f"{type(e).__name__}: {e}"[:4000])
+        print(f"WARNING: no videos this round ({type(e).__name__}: {e})")
+        return 0
+    n = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        for s, videos in zip(settings, results):
+            for label, v in zip((f"before-v{deployed.version}", "after"), videos):
+                path = Path(tmp) / f"{s.name}__{label}__{'success' if v.success else 'failure'}.mp4"
+                path.write_bytes(v.mp4)
+                n += 1
+        client.log_artifacts(rnd.run_id, tmp, "videos")
+    print(f"videos: {n} episodes of {len(settings)} boundary settings logged to videos/")
+    return n
+
+
 @dataclass
 class Judgement:
     promote: bool

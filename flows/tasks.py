@@ -57,6 +57,16 @@ def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig, 
                                    rollout=rollout)
 
 
+@task(name="video", task_run_name="video-{setting.name}", retries=1, **CACHED)
+def video(checkpoints: list[str], digests: list[str], setting: Setting, seed: int, code: str,
+          artifact_uris: list[str | None], rollout: RolloutConfig | None = None) -> list:
+    """MP4s of one held-out episode (env seed `seed`) of each model, in order (sentinel/video.py)."""
+    from sentinel import video as video_
+
+    paths = [workers.resolve_checkpoint(c, d, u) for c, d, u in zip(checkpoints, digests, artifact_uris)]
+    return video_.record(paths, setting, seed, rollout)
+
+
 @task(name="ecgen-shard", task_run_name="ecgen-{setting.name}-{shard}", retries=1, **CACHED)
 def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig, code: str) -> dict[str, bytes]:
     """One EC-Gen shard (ManiSkill trajectory h5 + json + done marker), returned as file

@@ -193,7 +193,8 @@ def _videos_html(rr: RoundRun) -> str:
     if not rr.videos:
         return ""
     figs = "".join(f'<figure><video controls muted src="data:video/mp4;base64,{base64.b64encode(b).decode()}">'
-                   f'</video><figcaption>{html.escape(p.split("/", 1)[-1])}</figcaption></figure>'
+                   f'</video><figcaption>{html.escape(p.split("/", 1)[-1].removesuffix(".mp4").replace("__", " · "))}'
+                   "</figcaption></figure>"
                    for p, b in sorted(rr.videos.items()))
     return f'<h4>First held-out episode, before and after</h4><div class="videos">{figs}</div>'
 

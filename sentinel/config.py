@@ -274,6 +274,8 @@ class LoopConfig(_Cfg):
     evaluate_online: bool = Field(
         True, description="Also measure W_deploy + Delta W_online (before EMA fusion) on the boundary settings, "
         "to tell what the round's training learned apart from what the fusion kept (logged as online_sr/*).")
+    videos: bool = Field(True, description="Record the first held-out episode of each boundary setting before "
+                         "and after the round as MP4s (`videos/` of the round run, shown in the report).")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of measure/collect.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")

@@ -27,6 +27,7 @@ def chromium_path() -> str:
 
 
 BROKEN_IMAGES = "() => Array.from(document.images).filter(i => !i.complete || i.naturalWidth === 0).length"
+VIDEOS = "() => Array.from(document.querySelectorAll('video')).map(v => v.videoWidth)"  # 0 = cannot play
 HEADINGS = "() => Array.from(document.querySelectorAll('h1,h2,h3,h4')).map(h => h.textContent.trim())"
 # MLflow draws run charts with Plotly: one `path.js-line` per trace, "M x,y L x,y ..." (one L per extra point)
 LINE_POINTS = ("() => Array.from(document.querySelectorAll('svg .scatterlayer path.js-line'))"
@@ -42,8 +43,9 @@ def open_report(path: Path, shot: str) -> dict:
         try:
             page = browser.new_page(viewport={"width": 1300, "height": 1000})
             page.goto(path.resolve().as_uri(), wait_until="load")
+            page.wait_for_timeout(1500)  # videos decode their metadata
             out = {"headings": page.evaluate(HEADINGS), "broken_images": page.evaluate(BROKEN_IMAGES),
-                   "images": page.evaluate("() => document.images.length")}
+                   "images": page.evaluate("() => document.images.length"), "videos": page.evaluate(VIDEOS)}
             page.screenshot(path=str(artifacts_dir() / shot), full_page=True)
             return out
         finally:

@@ -192,6 +192,7 @@ def test_a_second_loop_draws_lines_and_the_report_renders_in_a_browser(services,
         assert set(SECTIONS) <= set(page["headings"]), page["headings"]
         assert "Lineage secl-policy-smoke (variant main, deployed v3)" in page["headings"]
         assert "round-2 finished" in page["headings"]
+        assert len(page["videos"]) >= 2 and min(page["videos"]) > 0, page["videos"]  # before and after, playable
 
     chart = browser.mlflow_metric_chart(tracking.ui_url(uri, exp.experiment_id, lid, "model-metrics"),
                                         "sr/pick_nominal", "mlflow_lineage_sr.png")
