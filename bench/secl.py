@@ -64,6 +64,40 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
     return [] if tag == "(empty)" else tag.split(",")
 
 
+def log_ablation(client, experiment: str, arms: list[str], boundary: list[str], mastered: float, final: dict,
+                 args) -> "pd.DataFrame":
+    """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
+    reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per arm as
+    `ablation/final.json` and metrics `<arm>/boundary_gain`, `<arm>/mastered_drop`."""
+    import pandas as pd
+
+    from reports import gather, table4
+    from sentinel import codeversion
+
+    names = {f"bench-{a}" for a in arms}
+    lineages = [lin for lin in gather.gather(client, experiment, videos=False).lineages if lin.model_name in names]
+    t4 = table4.against_round0(lineages, boundary0=boundary, mastered=mastered)
+    exp = client.get_experiment_by_name(experiment).experiment_id
+    run = client.create_run(exp, run_name=f"ablation-{'-'.join(arms)}-{args.rounds}r", tags={
+        "secl.kind": "ablation", "mlflow.note.content": f"bench.secl: arms {arms}, {args.rounds} round(s) from "
+        f"{args.checkpoint}; Table 4 in ablation/table4.json", **codeversion.run_tags()})
+    rid = run.info.run_id
+    for k, v in {"arms": ",".join(arms), "rounds": args.rounds, "checkpoint": args.checkpoint,
+                 "boundary0": ",".join(boundary)}.items():
+        client.log_param(rid, k, str(v))
+    client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
+    final_rows = [{"arm": a, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
+                  for a, r in final.items()]
+    client.log_table(rid, data=pd.DataFrame(final_rows), artifact_file="ablation/final.json")
+    from sentinel import roundlog
+
+    roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in final.items()
+                                            for k in ("boundary_gain", "mastered_drop", "minutes")
+                                            if r.get(k) is not None}, args.rounds)
+    client.set_terminated(rid, "FINISHED")
+    return t4
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.secl", description=__doc__.split("\n\n")[0])
     ap.add_argument("--arms", default="default", help=f"comma-separated, of {', '.join(ARMS)}")
@@ -150,6 +184,10 @@ def main(argv: list[str] | None = None) -> dict:
         ci = r["boundary_ci"] or [float("nan")] * 2
         print(f"{arm:12s} {r['boundary_gain'] or 0:+14.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}] "
               f"{r['mastered_drop'] or 0:+14.3f} {r['minutes']:8.1f}")
+    table4 = log_ablation(client, base.experiment, arms, boundary, loop.gate.mastered, table, args)
+    print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
+    print(table4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
+          .round(3).to_string(index=False))
     main_arm = table[arms[0]]
     out = {"boundary_gain": main_arm["boundary_gain"],
            "boundary_gain_ci_low": main_arm["boundary_ci"] and main_arm["boundary_ci"][0],

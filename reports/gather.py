@@ -29,6 +29,7 @@ class RoundRun:
     boundary: list[str]
     verdict: pd.DataFrame | None   # evaluation/verdict.json
     before_after: pd.DataFrame | None  # evaluation/before_after.json
+    episodes: pd.DataFrame | None = None  # evaluation/episodes.json: model, setting, seed, success, ...
     videos: dict[str, bytes] = field(default_factory=dict)  # artifact path -> mp4 bytes
     seconds: dict[str, float] = field(default_factory=dict)
 
@@ -126,7 +127,8 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
                 [] if boundary == "(empty)" else boundary.split(","),
                 _table(client, run.info.run_id, "evaluation/verdict.json", tmp),
                 _table(client, run.info.run_id, "evaluation/before_after.json", tmp),
-                _videos(client, run.info.run_id, tmp) if videos else {}, seconds))
+                episodes=_table(client, run.info.run_id, "evaluation/episodes.json", tmp),
+                videos=_videos(client, run.info.run_id, tmp) if videos else {}, seconds=seconds))
     from sentinel import lineagelog
 
     return Lineage(model_name, variant, mv, matrix, history, ci, rounds,

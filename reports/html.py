@@ -9,11 +9,11 @@ from datetime import datetime, timezone
 import numpy as np
 import pandas as pd
 
-from reports import forgetting
+from reports import forgetting, table4
 from reports.gather import Lineage, Report, RoundRun
 from sentinel import tracking
 
-SECTIONS = ("Variants", "Success rate over rounds", "Round x setting matrix", "Forgetting and transfer",  # headings
+SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix", "Forgetting and transfer",  # headings
             "Boundary history", "Rounds", "Definitions")
 
 DEFINITIONS = """
@@ -244,6 +244,32 @@ def variants_table(report: Report) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def table4_html(report: Report) -> str:
+    """The paper's Table 4 for this grid (reports/table4.py): rounds x lineages, paired with W_base."""
+    t = table4.against_round0(report.lineages)
+    if t.empty:
+        return '<p class="muted">No round has per-episode outcomes yet (evaluation/episodes.json).</p>'
+    rows = []
+    for (lin, variant, k), g in t.groupby(["lineage", "variant", "round"], sort=False):
+        cells = [lin, variant, f"round {k}"]
+        for scope in ("boundary", "mastered"):
+            r = g[g["scope"] == scope]
+            if r.empty:
+                cells += ["", ""]
+                continue
+            r = r.iloc[0]
+            cells += [f"{r.sr:.3f} ({_signed(r['diff'])})",
+                      f"[{r.ci_low:+.3f}, {r.ci_high:+.3f}], p = {r.p_value:.3g}, n = {int(r.n)}" if k else ""]
+        rows.append(cells)
+    b = t[t["scope"] == "boundary"]["settings"].max()
+    m = t[t["scope"] == "mastered"]["settings"].max()
+    return (_table(["lineage", "variant", "deployed after", f"round-0 boundary SR ({b} settings)", "paired 95% CI",
+                    f"mastered at round 0 SR ({m} settings)", "paired 95% CI"], rows, left=3)
+            + '<p class="muted">Each deployed model against W<sub>base</sub> on the same held-out starts, from the '
+              "logged per-episode outcomes (no new simulation): the change, its stratified paired bootstrap 95% "
+              "interval, the exact McNemar p and the number of pairs.</p>")
+
+
 def render(report: Report, generated: datetime | None = None) -> str:
     generated = generated or datetime.now(timezone.utc)
     base = report.tracking_uri.rstrip("/") if report.tracking_uri.startswith("http") else ""
@@ -257,8 +283,8 @@ def render(report: Report, generated: datetime | None = None) -> str:
              '<h2 id="variants">Variants</h2>']
     header, rows = variants_table(report)
     parts.append(_table(header, rows, left=2))
-    parts.append('<p class="muted">Point values from each lineage\'s matrix; the paired intervals of each round '
-                 "are in its Rounds section.</p>")
+    parts.append('<p class="muted">Point values from each lineage\'s matrix; paired intervals below.</p>')
+    parts.append('<h2 id="table4">Paired against round 0</h2>' + table4_html(report))
     for lin in report.lineages:
         slug = html.escape(lin.model_name)
         parts.append(f'<h2 id="lineage-{slug}">Lineage <code>{slug}</code> (variant <code>'

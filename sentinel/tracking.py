@@ -323,14 +323,15 @@ def flat_params(cfg, prefix: str = "") -> dict[str, str]:
 
 def describe_model(client: MlflowClient, model_uri: str, cfg, extra: dict[str, str]) -> None:
     """The config that produced a LoggedModel (`models:/m-...`) as its params, so MLflow's Models
-    view compares versions by what made them; its metrics are logged with its model_id."""
+    view compares versions by what made them; its metrics are logged with its model_id. Idempotent."""
     from sentinel.roundlog import model_id
 
     mid = model_id(model_uri)
     if mid is None:
         return
     params = flat_params(cfg) | extra
-    items = list(params.items())
+    have = client.get_logged_model(mid).params  # params are write-once: a rerun logs only what is missing
+    items = [(k, v) for k, v in params.items() if k not in have]
     for i in range(0, len(items), 100):
         client.log_model_params(mid, dict(items[i:i + 100]))
 

@@ -1,0 +1,55 @@
+"""The report's pieces on synthetic lineages (no tracking server): Table 4 pairing and the HTML."""
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from reports import forgetting, html, table4
+from reports.gather import Lineage, Report, RoundRun
+
+
+def episodes(model: str, outcomes: dict[str, list[int]]) -> pd.DataFrame:
+    rows = [{"model": model, "setting": s, "seed": i, "success": bool(v), "steps": 10, "reasoning": 0.5}
+            for s, vals in outcomes.items() for i, v in enumerate(vals)]
+    return pd.DataFrame(rows)
+
+
+BASE = {"b": [0] * 10 + [1] * 10, "m": [1] * 20}
+
+
+def rnd(k: int, status: str, after: dict[str, list[int]] | None, before=BASE, attempt: int = 0) -> RoundRun:
+    eps = None if after is None else pd.concat([episodes(f"v{k}", before), episodes("candidate", after)])
+    return RoundRun(f"id{k}{attempt}", f"round-{k}", k, attempt, status, "why", ["b"] if after else [], None, None,
+                    episodes=eps)
+
+
+def lineage(rounds: list[RoundRun], name: str = "pol", variant: str = "main") -> Lineage:
+    m = forgetting.matrix_from_rows({0: {"b": 0.5, "m": 1.0}, 1: {"b": 0.75, "m": 0.95}})
+    return Lineage(name, variant, "2", m, {1: ["b"]}, {}, rounds)
+
+
+def test_table4_pairs_each_deployed_round_with_round_zero_and_skips_rejected_ones():
+    r1 = rnd(1, "finished", {"b": [1] * 5 + [0] * 5 + [1] * 10, "m": [1] * 19 + [0]})
+    rejected = rnd(2, "rejected", {"b": [1] * 20, "m": [0] * 20})
+    failed = rnd(2, "failed", None, attempt=1)
+    r2 = rnd(2, "finished", {"b": [1] * 20, "m": [1] * 20}, before=BASE, attempt=2)
+    t = table4.against_round0([lineage([r1, rejected, failed, r2])]).set_index(["round", "scope"])
+    assert list(t.index.get_level_values(0).unique()) == [0, 1, 2]
+    assert t.loc[(0, "boundary"), "diff"] == 0 and t.loc[(0, "boundary"), "n"] == 20
+    assert t.loc[(1, "boundary"), "diff"] == pytest.approx(0.25) and t.loc[(1, "boundary"), "gained"] == 5
+    assert t.loc[(1, "mastered"), "diff"] == pytest.approx(-0.05) and t.loc[(1, "mastered"), "lost"] == 1
+    assert t.loc[(2, "boundary"), "diff"] == pytest.approx(0.5)  # the promoted attempt, not the rejected one
+    assert t.loc[(1, "boundary"), "ci_low"] <= 0.25 <= t.loc[(1, "boundary"), "ci_high"]
+
+
+def test_report_renders_every_section_for_single_failed_and_empty_lineages():
+    lins = [lineage([rnd(1, "finished", {"b": [1] * 20, "m": [1] * 20})]),
+            lineage([rnd(1, "failed", None)], "arm-failed", "plain_lora"),
+            lineage([rnd(1, "empty-boundary", None)], "arm-empty", "none"),
+            Lineage("arm-new", "paper", None, pd.DataFrame(), {}, {}, [])]
+    page = html.render(Report("exp", "1", "http://127.0.0.1:5000", lins))
+    for heading in html.SECTIONS:
+        assert f">{heading}</h" in page, heading
+    assert page.count('<h2 id="lineage-') == 4 and ">failed</span>" in page and ">empty-boundary</span>" in page
+    assert "No deployed version yet." in page and "workflowType=machine_learning" in page
+    assert page.count("<img ") == 2 * 3  # SR-over-rounds and heatmap for the 3 lineages with a matrix
