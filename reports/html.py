@@ -192,10 +192,10 @@ def _before_after_html(t: pd.DataFrame | None) -> str:
 def _videos_html(rr: RoundRun) -> str:
     if not rr.videos:
         return ""
-    figs = "".join(f'<figure><video controls muted src="data:video/mp4;base64,{base64.b64encode(b).decode()}">'
+    figs = "".join(f'<figure><video controls muted preload="auto" src="data:video/mp4;base64,{base64.b64encode(b).decode()}">'
                    f'</video><figcaption>{html.escape(p.split("/", 1)[-1].removesuffix(".mp4").replace("__", " · "))}'
                    "</figcaption></figure>"
-                   for p, b in sorted(rr.videos.items()))
+                   for p, b in sorted(rr.videos.items(), key=lambda kv: (kv[0].split("__")[0], "__after" in kv[0])))
     return f'<h4>First held-out episode, before and after</h4><div class="videos">{figs}</div>'
 
 

@@ -173,7 +173,9 @@ def test_a_second_loop_draws_lines_and_the_report_renders_in_a_browser(services,
     rnd = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'round'", order_by=["start_time DESC"])[0]
     assert rnd.data.tags["mlflow.source.git.commit"] and rnd.data.params["round"] == "2"
     mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
-    model = client.get_logged_model(mv.model_id)
+    from sentinel.roundlog import model_id
+
+    model = client.get_logged_model(model_id(mv.source))  # the version's source is its LoggedModel
     assert model.params["secl.fusion"] == "ema" and model.params["round"] == "2"
     assert any(m.key.startswith("sr/") for m in model.metrics) and any(m.key == "verdict/boundary/diff"
                                                                        for m in model.metrics)
