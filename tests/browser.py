@@ -52,7 +52,7 @@ def open_report(path: Path, shot: str) -> dict:
             browser.close()
 
 
-def mlflow_metric_chart(url: str, search: str, shot: str, timeout_s: float = 90) -> dict:
+def mlflow_metric_chart(url: str, search: str, shot: str, timeout_s: float = 180) -> dict:
     """Open an MLflow run page's Model metrics tab, filter the charts by `search`, and return the
     page title and the point count of every drawn line (waits until one is drawn)."""
     from playwright.sync_api import sync_playwright
@@ -61,11 +61,17 @@ def mlflow_metric_chart(url: str, search: str, shot: str, timeout_s: float = 90)
         browser = p.chromium.launch(executable_path=chromium_path(), args=["--no-sandbox"])
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000})
-            page.goto(url, wait_until="networkidle", timeout=timeout_s * 1000)
-            box = page.get_by_placeholder("Search metric charts")
-            box.wait_for(timeout=timeout_s * 1000)
-            box.fill(search)
-            page.wait_for_selector("svg .scatterlayer path.js-line", timeout=timeout_s * 1000)
+            try:
+                # not "networkidle": the run page polls (auto-refresh), so the network may never go idle
+                page.goto(url, wait_until="load", timeout=timeout_s * 1000)
+                box = page.get_by_placeholder("Search metric charts")
+                box.wait_for(timeout=timeout_s * 1000)
+                box.fill(search)
+                page.wait_for_selector("svg .scatterlayer path.js-line", timeout=timeout_s * 1000)
+            except Exception as e:  # keep what the page showed, for whoever reads the failure
+                page.screenshot(path=str(artifacts_dir() / f"FAILED_{shot}"), full_page=True)
+                raise AssertionError(f"{url}: {type(e).__name__}: {e}\npage text: "
+                                     f"{page.inner_text('body')[-3000:]}") from e
             page.wait_for_timeout(1500)  # let every chart of the filtered section draw
             out = {"title": page.title(), "line_points": page.evaluate(LINE_POINTS),
                    "text": page.inner_text("body")[:20000]}
