@@ -72,7 +72,7 @@ def log_ablation(client, experiment: str, arms: list[str], boundary: list[str], 
     import pandas as pd
 
     from reports import gather, table4
-    from sentinel import codeversion
+    from sentinel import codeversion, roundlog
 
     names = {f"bench-{a}" for a in arms}
     lineages = [lin for lin in gather.gather(client, experiment, videos=False).lineages if lin.model_name in names]
@@ -89,8 +89,6 @@ def log_ablation(client, experiment: str, arms: list[str], boundary: list[str], 
     final_rows = [{"arm": a, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
                   for a, r in final.items()]
     client.log_table(rid, data=pd.DataFrame(final_rows), artifact_file="ablation/final.json")
-    from sentinel import roundlog
-
     roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in final.items()
                                             for k in ("boundary_gain", "mastered_drop", "minutes")
                                             if r.get(k) is not None}, args.rounds)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 from mlflow.tracking import MlflowClient
 
-from sentinel import tracking
+from sentinel import lineagelog, tracking
 
 
 @dataclass
@@ -95,7 +95,7 @@ def lineage_names(client: MlflowClient, experiment_id: str) -> list[tuple[str, s
 
 def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: str, alias: str,
             videos: bool = True) -> Lineage:
-    mv = tracking.alias_version(client, model_name, alias) if tracking.registered_model(client, model_name) else None
+    mv = tracking.alias_version(client, model_name, alias)
     matrix, history, ci = pd.DataFrame(), {}, {}
     if mv is not None:
         version = client.get_model_version(model_name, mv)
@@ -127,10 +127,13 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
                 [] if boundary == "(empty)" else boundary.split(","),
                 _table(client, run.info.run_id, "evaluation/verdict.json", tmp),
                 _table(client, run.info.run_id, "evaluation/before_after.json", tmp),
-                episodes=_table(client, run.info.run_id, "evaluation/episodes.json", tmp),
-                videos=_videos(client, run.info.run_id, tmp) if videos else {}, seconds=seconds))
-    from sentinel import lineagelog
-
+                episodes=_table(client, run.info.run_id, "evaluation/episodes.json", tmp), seconds=seconds))
+        # videos of the newest round that has them: the page stays small however many nights ran (older
+        # rounds' videos are in their runs' videos/, which the report links to)
+        for rr in reversed(rounds) if videos else []:
+            rr.videos = _videos(client, rr.run_id, tmp)
+            if rr.videos:
+                break
     return Lineage(model_name, variant, mv, matrix, history, ci, rounds,
                    lineagelog.find(client, experiment_id, model_name))
 

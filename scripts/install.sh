@@ -40,32 +40,31 @@ install_vulkan() {
   fi
 }
 
+apt_install() { # apt_install WHAT PACKAGE [apt-get options]: Debian's package, or a warning without apt-get
+  local what=$1 pkg=$2; shift 2
+  if ! command -v apt-get >/dev/null 2>&1; then
+    echo "[install] no $what and no apt-get to install $pkg"
+    return 1
+  fi
+  local S; S=$(need_sudo)
+  echo "[install] $what (Debian's $pkg package)"
+  $S apt-get update -qq
+  $S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" "$pkg" >/dev/null
+}
+
 install_postgres() { # Debian's postgresql (15 on Debian 12, 17 on 13): BACKEND=postgres runs a private cluster
   local f
   for f in /usr/lib/postgresql/*/bin/initdb; do [ -x "$f" ] && return 0; done
-  if ! command -v apt-get >/dev/null 2>&1; then
-    echo "[install] no PostgreSQL initdb under /usr/lib/postgresql/<version>/bin and no apt-get: BACKEND=postgres will not work (BACKEND=sqlite does)"
-    return 0
-  fi
-  local S; S=$(need_sudo)
-  echo "[install] PostgreSQL server (Debian's postgresql package)"
-  $S apt-get update -qq
-  $S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql >/dev/null
+  apt_install "PostgreSQL server" postgresql --no-install-recommends \
+    || { echo "[install] BACKEND=postgres will not work (BACKEND=sqlite does)"; return 0; }
   for f in /usr/lib/postgresql/*/bin/initdb; do [ -x "$f" ] && return 0; done
   echo "[install] apt-get installed postgresql, but no /usr/lib/postgresql/<version>/bin/initdb appeared" >&2
   return 1
 }
 
 install_chromium() { # Debian's chromium: the browser test of the report and the MLflow UI (tests/browser.py)
-  if command -v chromium >/dev/null 2>&1; then return 0; fi
-  if ! command -v apt-get >/dev/null 2>&1; then
-    echo "[install] no chromium and no apt-get: the browser test (tests/test_e2e.py) will fail"
-    return 0
-  fi
-  local S; S=$(need_sudo)
-  echo "[install] Chromium (Debian's chromium package, headless)"
-  $S apt-get update -qq
-  $S env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+  command -v chromium >/dev/null 2>&1 && return 0
+  apt_install "Chromium (headless)" chromium || echo "[install] the browser test (tests/test_e2e.py) will fail"
 }
 
 install_python() {
