@@ -306,17 +306,20 @@ def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
 def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
     sh, env = services
     first, second = start_loop(sh), start_loop(sh)
-    seen_waiting = []
+    seen_waiting, seen = [], set()
 
     def both_final():
         a, b = flow_run(env, first)["state"], flow_run(env, second)["state"]
-        if a["type"] == "RUNNING" and b["name"] == "AwaitingConcurrencySlot":
-            seen_waiting.append(True)
+        seen.add((a["name"], b["name"]))
+        # the worker may pick either run first (both are scheduled for now): whichever runs, the other waits
+        for running, other in ((a, b), (b, a)):
+            if running["type"] == "RUNNING" and other["name"] == "AwaitingConcurrencySlot":
+                seen_waiting.append(True)
         return a["type"] in FINAL and b["type"] in FINAL and (a, b)
 
     a, b = wait_for("both loop runs final", both_final, 900, every=1)
     assert a["type"] == b["type"] == "COMPLETED", (a, b)
-    assert seen_waiting, "the second run never waited for the first"
+    assert seen_waiting, f"neither run waited for the other; state names seen: {sorted(seen)}"
     _, rounds = mlflow_runs(env, f"tags.`secl.kind` = 'round'")
     parents = {p.info.run_id: p.data.tags["prefect.flow_run_id"]
                for p in mlflow_runs(env, "tags.`secl.kind` = 'loop'")[1]}
