@@ -1,11 +1,13 @@
 """The version of the code that produces a result: part of every cache key, recorded on every run.
 
-    git commit  +  hash of uncommitted changes under envs/ and sentinel/  +  simulator and torch versions
+    git trees of envs/ and sentinel/  +  hash of uncommitted changes there  +  simulator and torch versions
 
 A cached measurement or collection is reused only if all of it is unchanged: a change to the
 controller, the policy, a task variant or the simulator gives new keys, so round k+1's "before"
-is never round k's "after" from other code. Without git (an installed copy), the hash covers
-every source file under envs/ and sentinel/ instead.
+is never round k's "after" from other code. A commit that touches neither folder (a test, the
+README, a report) keeps every key. The commit itself is recorded on runs but is not part of the
+key. Without git (an installed copy), the hash covers every source file under envs/ and
+sentinel/ instead.
 """
 from __future__ import annotations
 
@@ -46,22 +48,27 @@ def _tree_hash(root: Path, files: list[Path]) -> str:
 
 
 def code_version(root: Path = ROOT) -> dict[str, str]:
-    """{'git_commit', 'dirty' (hash of uncommitted changes, or 'clean'), package versions}."""
+    """{'git_commit', 'code_tree' (git tree ids of envs/ and sentinel/ at HEAD), 'dirty' (hash of
+    uncommitted changes there, or 'clean'), package versions}."""
     commit = (_git(root, "rev-parse", "HEAD") or "").strip()
     if commit:
+        trees = _git(root, "rev-parse", *(f"HEAD:{d}" for d in CODE_DIRS)) or ""
+        code_tree = hashlib.sha256(trees.encode()).hexdigest()[:16] if trees.strip() else commit
         status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *CODE_DIRS) or ""
         changed = [root / line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
         changed = [p for p in changed if p.suffix in (".py", ".yaml", ".yml", ".json") or not p.exists()]
         dirty = _tree_hash(root, changed) if changed else "clean"
     else:
-        commit = "none"
+        commit = code_tree = "none"
         dirty = _tree_hash(root, [p for d in CODE_DIRS for p in (root / d).rglob("*")
                                   if p.suffix in (".py", ".yaml", ".yml") and "__pycache__" not in p.parts])
-    return {"git_commit": commit, "dirty": dirty, **{f"{p.replace('-', '_')}_version": _package(p) for p in PACKAGES}}
+    return {"git_commit": commit, "code_tree": code_tree, "dirty": dirty, **{f"{p.replace('-', '_')}_version": _package(p) for p in PACKAGES}}
 
 
 def key_of(version: dict[str, str]) -> str:
-    return hashlib.sha256(json.dumps(version, sort_keys=True).encode()).hexdigest()[:16]
+    """The cache key: everything but the commit (the trees stand for the code it holds)."""
+    keyed = {k: v for k, v in version.items() if k != "git_commit"}
+    return hashlib.sha256(json.dumps(keyed, sort_keys=True).encode()).hexdigest()[:16]
 
 
 @lru_cache(maxsize=None)

@@ -49,6 +49,12 @@ def test_code_version_follows_code_under_envs_and_sentinel(tmp_path):
     git(root, "commit", "-qm", "new task")
     committed = codeversion.code_version(root)
     assert committed["dirty"] == "clean" and committed["git_commit"] != clean["git_commit"]
+    assert codeversion.key_of(committed) != codeversion.key_of(clean)
+
+    (root / "docs" / "notes.md").write_text("a commit elsewhere\n")  # a new commit, the same code: the same key
+    git(root, "commit", "-qam", "docs")
+    docs = codeversion.code_version(root)
+    assert docs["git_commit"] != committed["git_commit"] and codeversion.key_of(docs) == codeversion.key_of(committed)
 
 
 def test_without_git_the_key_hashes_the_source(tmp_path):
