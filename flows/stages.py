@@ -21,7 +21,7 @@ from reports import forgetting, summary
 from sentinel import codeversion, learn, lineagelog, roundlog, tracking, verdict, workers
 from sentinel.boundary import SettingResult, select_boundary as boundary_rule
 from sentinel.checkpoint import checkpoint_digest
-from sentinel.config import LoopConfig, RolloutConfig, SECLConfig, SelectionConfig
+from sentinel.config import COLLECT_BLOCK, LoopConfig, RolloutConfig, SECLConfig, SelectionConfig, collect_block
 
 
 def grid_settings(grid: SettingsGrid, episodes: int | None) -> list[Setting]:
@@ -323,15 +323,14 @@ def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResul
 
 # ---------------------------------------------------------------- collect
 
-COLLECT_BLOCK = 10_000  # collection seeds of attempt a: collect.seed_offset + a * COLLECT_BLOCK + ...
-
 def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
             cfg: LoopConfig) -> Dataset:
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.collect, cfg.timeouts.task_s)
-    # a retry after a rejected candidate collects on the next block of starts
-    attempt = rnd.info.get("attempt", 0)
-    collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + attempt * COLLECT_BLOCK})
+    # every round (with collect.fresh_starts) and every retry after a rejected candidate collects on new starts
+    block = collect_block(rnd.round, rnd.info.get("attempt", 0), cfg.collect.fresh_starts)
+    collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
+    client.log_param(rnd.run_id, "collect.seed_block", str(block))
     futures = [task_.submit(deployed.checkpoint, deployed.digest, s, collect_cfg, code, deployed.artifact_uri,
                             cfg.rollout) for s in settings]
     stats = wait(futures, cfg.timeouts.task_s)

@@ -127,11 +127,35 @@ class CollectConfig(_Cfg):
     temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
     budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
     seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
+    fresh_starts: bool = Field(True, description="Each round collects on its own block of initial states "
+                               "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
+                               "round collects on the same starts (only a retry after a rejected candidate moves on).")
     rows: Literal["every_step", "decisions"] = Field(
         "every_step", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
         "'decisions': one row per policy call, at the step it was made, with the `execute` actions of that one "
         "sample (the rest of the chunk masked).")
+
+
+    @model_validator(mode="after")
+    def _block(self) -> "CollectConfig":
+        if self.starts * self.attempts > COLLECT_BLOCK:
+            raise ValueError(f"collect.starts x collect.attempts must be <= {COLLECT_BLOCK} (one block of collection "
+                             f"seeds), got starts={self.starts}, attempts={self.attempts}")
+        return self
+
+
+COLLECT_BLOCK = 10_000   # seeds of one collection block
+ATTEMPT_SLOTS = 100      # blocks a round reserves for retries after rejected candidates
+
+
+def collect_block(round_: int, attempt: int, fresh_starts: bool) -> int:
+    """Index of the block of collection seeds for attempt `attempt` (0: the first) of round `round_`:
+    seeds `collect.seed_offset + block * COLLECT_BLOCK + i`. Fresh starts give every round its own
+    blocks; otherwise only retries move on."""
+    if not 0 <= attempt < ATTEMPT_SLOTS:
+        raise ValueError(f"collection attempt must be in [0, {ATTEMPT_SLOTS}), got {attempt}")
+    return (max(round_, 1) - 1) * ATTEMPT_SLOTS + attempt if fresh_starts else attempt
 
 
 class RolloutConfig(_Cfg):

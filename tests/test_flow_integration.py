@@ -84,6 +84,7 @@ def test_a_round_end_to_end(harness, store):
     assert "train/l_ortho" in rnd.data.metrics and "train/flow_loss" in rnd.data.metrics
     assert any(k.startswith("online_sr/") for k in rnd.data.metrics)  # the unfused online adapter, measured
     assert "stage_seconds/collect" in rnd.data.metrics
+    assert rnd.data.params["collect.seed_block"] == "0" and rnd.data.params["collect.fresh_starts"] == "True"
     # the paired verdict on held-out seeds: every boundary setting topped up to verdict.boundary_episodes
     cfg = loop_cfg(store)
     assert rnd.data.metrics["verdict/boundary/n"] == 3 * cfg.verdict.boundary_episodes
