@@ -6,7 +6,8 @@
 Each arm is its own lineage (`variant`, `tracking.base_model`), forked from one W_base
 registered once (the pretrain flow with `--checkpoint`), in a Prefect test server and an MLflow
 SQLite store under `--work` (default: a new temporary directory; pass the same one to resume:
-an arm's finished rounds are not run again). Arms:
+an arm's finished rounds are not run again, and a model already judged by the final
+evaluation is not simulated again: `--work/final/`). Arms:
 
 - `default`: the profile as it is;
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
@@ -64,6 +65,31 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
     return [] if tag == "(empty)" else tag.split(",")
 
 
+def final_measure(pool, ckpt: str, settings, budget: dict[str, int], rollout, work: Path, repeat: int = 0) -> list:
+    """The final held-out evaluation of one checkpoint, cached in `work/final/` by checkpoint digest,
+    episode budget, rollout config and code version, so a resumed ablation (more arms, or the same
+    arms again) does not simulate a model it has already judged. `repeat` > 0 is another run of the
+    same model (the A/A arm), never served from the first one's cache."""
+    import hashlib
+    import pickle
+
+    from bench.strategies import measure_all
+    from sentinel import codeversion
+    from sentinel.checkpoint import checkpoint_digest
+
+    key = hashlib.sha256(json.dumps([checkpoint_digest(ckpt), sorted(budget.items()), rollout.model_dump(mode="json"),
+                                     codeversion.current()[0], repeat]).encode()).hexdigest()[:16]
+    path = work / "final" / f"{key}.pkl"
+    if path.exists():
+        print(f"final evaluation of {ckpt}: cached ({path.name})", flush=True)
+        return pickle.loads(path.read_bytes())
+    results = measure_all(pool, ckpt, settings, budget, 0, rollout)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_bytes(pickle.dumps(results))
+    path.with_suffix(".tmp").replace(path)
+    return results
+
+
 def log_ablation(client, experiment: str, arms: list[str], boundary: list[str], mastered: float, final: dict,
                  args) -> "pd.DataFrame":
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
@@ -118,7 +144,6 @@ def main(argv: list[str] | None = None) -> dict:
     from mlflow.tracking import MlflowClient
     from prefect.testing.utilities import prefect_test_harness
 
-    from bench.strategies import measure_all
     from envs.settings import load_grid
     from flows import stages
     from flows.pretrain import pretrain
@@ -162,9 +187,9 @@ def main(argv: list[str] | None = None) -> dict:
     results: dict[str, list] = {}
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         for name, ck in ckpts.items():
-            results[name] = measure_all(pool, ck, settings, budget, 0, loop.rollout)
+            results[name] = final_measure(pool, ck, settings, budget, loop.rollout, work)
         if "none" in arms:
-            results["none"] = measure_all(pool, ckpts["W_base"], settings, budget, 0, loop.rollout)
+            results["none"] = final_measure(pool, ckpts["W_base"], settings, budget, loop.rollout, work, repeat=1)
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
     table = {}
     for arm in arms:
