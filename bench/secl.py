@@ -13,6 +13,8 @@ evaluation is not simulated again: `--work/final/`). Arms:
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
+- `advantage`: the profile with `collect.strategy: advantage` (failures kept with per-start
+  advantages, FPO's clipped objective);
 - `none`: no SECL; the final evaluation of W_base against itself (the A/A floor).
 
 After the rounds, W_base and each arm's deployed version run the same held-out seeds: the round-0
@@ -32,7 +34,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-ARMS = ("default", "plain_lora", "paper", "control", "none")
+ARMS = ("default", "plain_lora", "paper", "control", "advantage", "none")
 
 
 def arm_config(arm: str, profile: str, tracking, rounds: int):
@@ -48,6 +50,8 @@ def arm_config(arm: str, profile: str, tracking, rounds: int):
         cfg.secl = cfg.secl.model_copy(update={"beta": 0.0})
     if arm == "control":
         cfg.collect = cfg.collect.model_copy(update={"strategy": "expert"})
+    if arm == "advantage":
+        cfg.collect = cfg.collect.model_copy(update={"strategy": "advantage"})
     return cfg
 
 

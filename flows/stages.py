@@ -338,14 +338,16 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     per_setting: dict[str, float] = {}
     for st in stats:
         per_setting |= {f"collect/kept/{st.setting}": st.kept, f"collect/successes/{st.setting}": st.successes,
+                        f"collect/kept_failures/{st.setting}": st.kept_failures,
                         f"collect/starts/{st.setting}": st.starts,
                         f"collect/always_success_starts/{st.setting}": st.always_success_starts,
                         f"collect/never_success_starts/{st.setting}": st.never_success_starts}
         if st.varying_start_fraction is not None:
             per_setting[f"collect/varying_start_fraction/{st.setting}"] = st.varying_start_fraction
         vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
-        print(f"  collect {st.setting}: kept {st.kept} of {st.successes} successes from {st.starts} starts; "
-              f"outcome varies across attempts on {vary} of starts")
+        fails = f" and {st.kept_failures} failures (with advantages)" if st.kept_failures else ""
+        print(f"  collect {st.setting}: kept {st.kept - st.kept_failures} of {st.successes} successes{fails} from "
+              f"{st.starts} starts; outcome varies across attempts on {vary} of starts")
     roundlog.log_step_metrics(client, rnd.run_id, per_setting | {"collect/kept": len(rollouts)}, rnd.round)
     rnd.info["collect"] = {st.setting: {"kept": st.kept, "varying": st.varying_start_fraction} for st in stats}
     path = workers.save_rollouts(rollouts, work_dir(cfg, f"from-v{deployed.version}") / "boundary_successes.npz")
@@ -354,6 +356,9 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     features = {"obs": np.concatenate([r.obs for r in rollouts]),
                 "actions": np.concatenate([r.actions for r in rollouts]),
                 "steps": np.array([r.steps for r in rollouts], np.int64)}
+    if any(r.advantage is not None for r in rollouts):  # 'advantage': failures are in it too
+        features |= {"success": np.array([r.success for r in rollouts], bool),
+                     "advantage": np.array([r.advantage for r in rollouts], np.float64)}
     digest = tracking.log_dataset(client, rnd.run_id, features, name=f"boundary-successes-round-{rnd.round}",
                                   source=str(Path(path).resolve()))
     client.log_artifact(rnd.run_id, str(path), "dataset")
@@ -364,11 +369,18 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
 
 # ---------------------------------------------------------------- train / fuse
 
+def training_objective(cfg: LoopConfig) -> dict | None:
+    """'advantage' collection keeps failures: its rows train on FPO's objective, never by imitation."""
+    if cfg.collect.strategy != "advantage":
+        return None
+    return {"objective": "fpo", "clip": cfg.collect.clip, "draws": cfg.collect.draws}
+
+
 def train_adapter(client: MlflowClient, rnd: Round, deployed: Deployed, dataset: Dataset, cfg: LoopConfig) -> str:
     out_dir = work_dir(cfg, f"from-v{deployed.version}", dataset.digest)
     args = (deployed.checkpoint, deployed.digest, dataset.path, dataset.digest, cfg.lora.model_dump(),
             cfg.train.model_dump(), cfg.secl.beta, codeversion.current()[0], str(out_dir), rnd.run_id,
-            client.tracking_uri, cfg.collect.rows)
+            client.tracking_uri, cfg.collect.rows, training_objective(cfg))
     out = tasks.train_adapter(*args)
     if not Path(out["online_dir"]).exists():  # a cached result whose files are gone (another machine, a clean-up)
         out = tasks.train_adapter.with_options(refresh_cache=True)(*args)

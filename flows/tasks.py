@@ -84,9 +84,10 @@ def ecgen_shard(setting: Setting, shard: int, n: int, cfg: ECGenConfig, code: st
       - "run_id" - "tracking_uri", persist_result=True)
 def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_digest: str, lora: dict, train: dict,
                   beta: float, code: str, out_dir: str, run_id: str, tracking_uri: str,
-                  rows: str = "every_step") -> dict:
+                  rows: str = "every_step", objective: dict | None = None) -> dict:
     """The round's online adapter (in the flow process: it uses every core), saved under `out_dir`.
-    Losses go to `run_id` live and come back as `history`, so a cached result can log them too."""
+    Losses go to `run_id` live and come back as `history`, so a cached result can log them too.
+    `objective`: learn.train_online_adapter's objective, clip and draws (None: L_flow)."""
     from pathlib import Path
 
     from sentinel import learn, roundlog
@@ -103,5 +104,5 @@ def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_diges
 
     episodes = workers.load_rollouts(dataset_path)
     model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
-                                          log_fn=log, rows=rows)
+                                          log_fn=log, rows=rows, **(objective or {}))
     return {"online_dir": str(save_adapter_dir(model, "online", Path(out_dir) / "online")), "history": history}

@@ -113,11 +113,14 @@ class SECLConfig(_Cfg):
 class CollectConfig(_Cfg):
     """How successful rollouts are gathered in boundary settings."""
 
-    strategy: Literal["successes", "multi_attempt", "expert"] = Field(
+    strategy: Literal["successes", "multi_attempt", "advantage", "expert"] = Field(
         "multi_attempt",
         description="'successes': the paper's rule, every success in a boundary setting. 'multi_attempt': "
         "several attempts per initial state with a sampling temperature; keep successes only from starts "
-        "whose outcome varies (the policy's own randomness decided them). 'expert': the positive control, not "
+        "whose outcome varies (the policy's own randomness decided them). 'advantage': the same attempts, but "
+        "failures are kept too, each rollout with its advantage (success minus its start's success rate), and the "
+        "adapter trains on FPO's clipped ratio objective (successes pulled in, failures pushed away; needs "
+        "lora.scope 'action'). 'expert': the positive control, not "
         "the policy's own experience: `starts` EC-Gen episodes (scripted expert with injected errors and "
         "recoveries) in each boundary setting, their labelled memories as the rows' memories, through the same "
         "adapter, fusion, verdict and registration path.",
@@ -127,6 +130,10 @@ class CollectConfig(_Cfg):
     temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
     budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
     seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
+    clip: float = Field(0.2, gt=0, lt=1, description="'advantage': PPO clip range of the ratio "
+                        "exp(L_old - L_new) of each row's flow-matching loss (FPO).")
+    draws: int = Field(4, gt=0, le=64, description="'advantage': (noise, time) draws per row, fixed for the whole "
+                       "training, that estimate a row's flow-matching loss under the old and the new model.")
     fresh_starts: bool = Field(True, description="Each round collects on its own block of initial states "
                                "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
                                "round collects on the same starts (only a retry after a rejected candidate moves on).")
@@ -309,6 +316,13 @@ class LoopConfig(_Cfg):
         "settings as matrix columns, leaves dropped ones empty for this round and tags the round 'secl.grid_change'.")
     work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where datasets, adapters and candidate checkpoints are kept "
                           "(relative to the working directory); cached task results point into it.")
+
+    @model_validator(mode="after")
+    def _advantage_scope(self) -> "LoopConfig":
+        if self.collect.strategy == "advantage" and self.lora.scope != "action":
+            raise ValueError(f"collect.strategy 'advantage' trains the action expert on frozen contexts and needs "
+                             f"lora.scope 'action', got lora.scope={self.lora.scope!r}")
+        return self
 
 
 # Small checkpoint committed for tests and `make demo PROFILE=smoke` (regenerate: `make checkpoint`).

@@ -41,6 +41,7 @@ class ChunkDataset:
     thought: torch.Tensor      # (N,) index into thoughts (0: none)
     memories: torch.Tensor     # (U, memory_len) token table
     thoughts: torch.Tensor     # (V, thought_len) token table, row 0 all <pad>
+    advantage: torch.Tensor | None = None  # (N,) the row's episode advantage ('advantage' collection)
 
     def __len__(self) -> int:
         return self.state.shape[0]
@@ -55,7 +56,8 @@ class ChunkDataset:
         """The rows `idx` (token tables shared)."""
         return ChunkDataset(self.state[idx], self.instr[idx], self.actions[idx], self.action_mask[idx].clone(),
                             self.status[idx], self.supervised[idx], self.mem_in[idx], self.mem_out[idx],
-                            self.thought[idx], self.memories, self.thoughts)
+                            self.thought[idx], self.memories, self.thoughts,
+                            None if self.advantage is None else self.advantage[idx])
 
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
         """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
@@ -110,7 +112,7 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig,
     if rows not in ("every_step", "decisions"):
         raise ValueError(f"build_dataset: rows must be 'every_step' or 'decisions', got {rows!r}")
     chunk = cfg.chunk
-    states, instrs, acts, masks, stats, sups, m_in, m_out, th_idx = ([] for _ in range(9))
+    states, instrs, acts, masks, stats, sups, m_in, m_out, th_idx, advs = ([] for _ in range(10))
     memory_ids: dict[str, int] = {}
     thought_ids: dict[str | None, int] = {None: 0}
     instr_cache: dict[str, torch.Tensor] = {}
@@ -132,6 +134,7 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig,
         instrs.append(instr_cache[ep.instruction].expand(T, -1))
         status, thoughts, before, after, supervised = step_labels(ep)
         stats.append(status)
+        advs.append(np.full(T, np.nan if getattr(ep, "advantage", None) is None else ep.advantage, np.float32))
         sups.append(np.full(T, float(supervised), np.float32))
         m_in.append([memory_ids.setdefault(m, len(memory_ids)) for m in before])
         m_out.append([memory_ids.setdefault(m, len(memory_ids)) for m in after])
@@ -147,6 +150,11 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig,
         mem_in=cat(m_in, np.int64), mem_out=cat(m_out, np.int64), thought=cat(th_idx, np.int64),
         memories=memories, thoughts=thought_table,
     )
+    adv = torch.from_numpy(np.concatenate(advs))
+    if not torch.isnan(adv).all():
+        if torch.isnan(adv).any():
+            raise ValueError("build_dataset: some episodes carry an advantage and some do not")
+        data.advantage = adv
     if rows == "decisions":
         t = torch.from_numpy(np.concatenate([np.arange(len(ep.actions)) for ep in episodes]))
         keep = (t % cfg.execute == 0).nonzero().flatten()

@@ -2,7 +2,9 @@
 
 pretrain_base:         EC-Gen episodes -> SentinelPolicy, L_DCoT (all weights train)
 train_online_adapter:  boundary successes -> online LoRA on W_base + Delta W_offline (frozen),
-                       loss = L_flow + beta * L_ortho (OC-Adapter); only the online adapter trains
+                       loss = L_flow + beta * L_ortho (OC-Adapter); only the online adapter trains;
+                       or, on rollouts with advantages (successes and failures), FPO's clipped
+                       ratio objective + beta * L_ortho
 fuse_into_checkpoint:  Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online,
                        saved as the next checkpoint
 save_with_online_merged: the unfused online model, for the evaluate_online diagnostic
@@ -57,7 +59,8 @@ def lora_spec(cfg: LoraConfig, policy: SentinelPolicy | None = None) -> adapters
 
 class ContextRows:
     """SECL rows with the frozen encoder's action context computed once (scope 'action': nothing
-    before the action expert trains, so the context of a row never changes during training)."""
+    before the action expert trains, so the context of a row never changes during training).
+    `extra` holds further per-row tensors that batches carry (FPO's advantages, draws, old losses)."""
 
     def __init__(self, core: SentinelPolicy, data, batch: int = 512):
         ctx = []
@@ -67,13 +70,61 @@ class ContextRows:
                 feats, _ = core.encode(b["state"], core.prefix_tokens(b["instr"], b["mem_out"]))
                 ctx.append(core.act_context(feats, b["status"]))
         self.ctx, self.actions, self.action_mask = torch.cat(ctx), data.actions, data.action_mask
+        self.extra: dict[str, torch.Tensor] = {}
 
     def __len__(self) -> int:
         return self.ctx.shape[0]
 
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict:
         idx = torch.randint(len(self), (batch_size,), generator=generator)
-        return {"ctx": self.ctx[idx], "actions": self.actions[idx], "action_mask": self.action_mask[idx]}
+        return {"ctx": self.ctx[idx], "actions": self.actions[idx], "action_mask": self.action_mask[idx],
+                **{k: v[idx] for k, v in self.extra.items()}}
+
+
+def row_flow_loss(expert: nn.Module, ctx: torch.Tensor, actions: torch.Tensor, mask: torch.Tensor,
+                  noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Each row's flow-matching loss (B,) over its fixed draws: noise (B, M, chunk, 4), t (B, M)."""
+    B, M = t.shape
+    a = actions[:, None].expand(B, M, *actions.shape[1:])
+    x_t = (1 - t)[..., None, None] * noise + t[..., None, None] * a
+    v = expert(ctx.repeat_interleave(M, 0), x_t.flatten(0, 1), t.flatten()).view_as(a)
+    err = (v - (a - noise)).pow(2).mean(-1)                          # (B, M, chunk)
+    m = mask[:, None].expand_as(err)
+    return (err * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
+
+
+class FPOLoss(nn.Module):
+    """Flow Policy Optimization's clipped objective on precomputed contexts: the ratio of a row is
+    exp(L_old - L_new) of its flow-matching loss on fixed (noise, time) draws, L_old from the
+    deployed model (the online adapter starts at zero, so the model at step 0 is the old one);
+    loss = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)). Successes (A > 0) are pulled in and
+    failures (A < 0) pushed away, each only until its ratio leaves the clip range."""
+
+    def __init__(self, model: nn.Module, rows: ContextRows, advantage: torch.Tensor, clip: float, draws: int,
+                 seed: int = 0, batch: int = 512):
+        super().__init__()
+        self.model, self.clip = model, clip
+        g = torch.Generator().manual_seed(seed)
+        n = len(rows)
+        rows.extra["advantage"] = advantage.to(rows.ctx.dtype)
+        rows.extra["noise"] = torch.randn((n, draws, *rows.actions.shape[1:]), generator=g, dtype=rows.ctx.dtype)
+        rows.extra["t"] = torch.rand((n, draws), generator=g, dtype=rows.ctx.dtype)
+        expert = core_policy(model).expert
+        with torch.no_grad():
+            rows.extra["l_old"] = torch.cat([
+                row_flow_loss(expert, rows.ctx[i:i + batch], rows.actions[i:i + batch], rows.action_mask[i:i + batch],
+                              rows.extra["noise"][i:i + batch], rows.extra["t"][i:i + batch])
+                for i in range(0, n, batch)])
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        l_new = row_flow_loss(core_policy(self.model).expert, batch["ctx"], batch["actions"], batch["action_mask"],
+                              batch["noise"], batch["t"])
+        ratio = torch.exp(batch["l_old"] - l_new)
+        adv = batch["advantage"]
+        obj = torch.minimum(ratio * adv, ratio.clamp(1 - self.clip, 1 + self.clip) * adv)
+        clipped = ((ratio - 1).abs() > self.clip).float().mean()
+        return -obj.mean(), {"flow_loss": float(l_new.detach().mean()), "fpo_objective": float(obj.detach().mean()),
+                             "ratio": float(ratio.detach().mean()), "clip_fraction": float(clipped)}
 
 
 class ActionLoss(nn.Module):
@@ -90,9 +141,23 @@ class ActionLoss(nn.Module):
 
 def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: LoraConfig,
                          train_cfg: TrainConfig, beta: float, log_fn: LogFn | None = None,
-                         progress=print, rows: str = "every_step") -> tuple[nn.Module, dict[str, float]]:
+                         progress=print, rows: str = "every_step", objective: str = "flow",
+                         clip: float = 0.2, draws: int = 4) -> tuple[nn.Module, dict[str, float]]:
     """Online adapter trained on `episodes` with the orthogonality penalty to the offline one
-    (`rows`: `CollectConfig.rows`)."""
+    (`rows`: `CollectConfig.rows`). `objective='flow'`: L_flow on every row (the episodes are
+    successes); 'fpo': FPO's clipped objective on episodes that carry advantages (the 'advantage'
+    collection; lora.scope 'action')."""
+    if objective not in ("flow", "fpo"):
+        raise ValueError(f"train_online_adapter: objective must be 'flow' or 'fpo', got {objective!r}")
+    carry = [getattr(ep, "advantage", None) is not None for ep in episodes]
+    if objective == "flow" and any(carry):
+        raise ValueError("train_online_adapter: these episodes carry advantages (failures among them); "
+                         "train them with objective 'fpo', not by imitation")
+    if objective == "fpo" and not all(carry):
+        raise ValueError("train_online_adapter: objective 'fpo' needs an advantage on every episode "
+                         "(collect.strategy 'advantage')")
+    if objective == "fpo" and lora_cfg.scope != "action":
+        raise ValueError(f"train_online_adapter: objective 'fpo' needs lora.scope 'action', got {lora_cfg.scope!r}")
     torch.manual_seed(train_cfg.seed)
     model = load_for_training(checkpoint)
     spec = lora_spec(lora_cfg, core_policy(model))
@@ -109,8 +174,10 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
 
     if lora_cfg.scope == "action":
         core.eval()
-        metrics = train(ActionLoss(model), ContextRows(core, data), train_cfg, extra_loss=ortho, log_fn=log_fn,
-                        progress=progress)
+        ctx_rows = ContextRows(core, data)
+        loss = (FPOLoss(model, ctx_rows, data.advantage, clip, draws, seed=train_cfg.seed) if objective == "fpo"
+                else ActionLoss(model))
+        metrics = train(loss, ctx_rows, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     else:
         metrics = train(model, data, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     return model, metrics

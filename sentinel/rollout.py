@@ -42,6 +42,7 @@ class Rollout:
     step_memory: tuple[str, ...] = field(default=(), repr=False)  # thought memory in effect per step
     thoughts: tuple[str, ...] = field(default=(), repr=False)  # readable thought log ("step k [status] text")
     action_mask: np.ndarray | None = field(default=None, repr=False)  # (steps,) 0: not imitated (None: all 1)
+    advantage: float | None = None  # 'advantage' collection: success minus its start's success rate
     self_labelled = True  # statuses and memories are the policy's own, not labels
 
 

@@ -6,6 +6,8 @@ the deployed policy it loaded, keyed by checkpoint directory, across tasks.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import threading
@@ -111,7 +113,8 @@ class CollectStats:
     always_success_starts: int
     never_success_starts: int
     seconds: float
-    rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept successes
+    rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept rollouts
+    kept_failures: int = 0  # 'advantage': failures among the kept rollouts
 
 
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
@@ -136,12 +139,16 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
         with env_batch(setting, rollout, len(seeds)) as envs:
             rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True)
-        per_start = [[r.success for r in rolls[i:i + cfg.attempts]] for i in range(0, len(rolls), cfg.attempts)]
-        kept = [r for i in range(0, len(rolls), cfg.attempts)
-                for r in rolls[i:i + cfg.attempts]
-                if r.success and not all(x.success for x in rolls[i:i + cfg.attempts])]
-    kept = kept[: cfg.budget]
-    varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy == "multi_attempt" else None
+        groups = [rolls[i:i + cfg.attempts] for i in range(0, len(rolls), cfg.attempts)]
+        per_start = [[r.success for r in g] for g in groups]
+        varying_groups = [g for g in groups if 0 < sum(r.success for r in g) < len(g)]
+        if cfg.strategy == "advantage":
+            kept = advantage_rollouts(varying_groups, cfg.budget)
+        else:
+            kept = [r for g in varying_groups for r in g if r.success]
+    if cfg.strategy != "advantage":
+        kept = kept[: cfg.budget]
+    varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
         attempts=cfg.attempts if cfg.strategy == "multi_attempt" else 1,
@@ -149,8 +156,23 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         varying_start_fraction=(sum(varying) / len(varying)) if varying else None,
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
-        seconds=time.perf_counter() - t0, rollouts=kept,
+        seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
     )
+
+
+def advantage_rollouts(groups: list[list[Rollout]], budget: int) -> list[Rollout]:
+    """Every attempt of the given starts (each a list of attempts whose outcome varies), with
+    advantage = success - the start's success rate, until `budget` successes are kept (a start is
+    kept whole, so each start's advantages sum to 0)."""
+    out: list[Rollout] = []
+    successes = 0
+    for g in groups:
+        if successes >= budget:
+            break
+        rate = sum(r.success for r in g) / len(g)
+        out += [dataclasses.replace(r, advantage=float(r.success) - rate) for r in g]
+        successes += sum(r.success for r in g)
+    return out
 
 
 def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None) -> CollectStats:
@@ -201,6 +223,8 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         action_mask=np.concatenate([np.ones(r.steps, np.float32) if r.action_mask is None else
                                     np.asarray(r.action_mask, np.float32) for r in rolls]) if rolls
         else np.zeros(0, np.float32),
+        success=np.array([r.success for r in rolls], bool),
+        advantage=np.array([np.nan if r.advantage is None else r.advantage for r in rolls], np.float64),
     )
     return path
 
@@ -210,11 +234,14 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
     out, o, a = [], 0, 0
     for i, T in enumerate(z["steps"]):
         T = int(T)
+        adv = float(z["advantage"][i]) if "advantage" in z.files else float("nan")
         out.append(Rollout(str(z["setting"][i]), str(z["instruction"][i]), int(z["env_seed"][i]),
-                           int(z["sampler_seed"][i]), True, T, z["obs"][o:o + T + 1], z["actions"][a:a + T],
+                           int(z["sampler_seed"][i]), bool(z["success"][i]) if "success" in z.files else True, T,
+                           z["obs"][o:o + T + 1], z["actions"][a:a + T],
                            z["status"][a:a + T], tuple(json.loads(str(z["step_memory"][i]))),
                            tuple(json.loads(str(z["thoughts"][i]))),
-                           z["action_mask"][a:a + T] if "action_mask" in z.files else None))
+                           z["action_mask"][a:a + T] if "action_mask" in z.files else None,
+                           None if np.isnan(adv) else adv))
         o, a = o + T + 1, a + T
     return out
 

@@ -36,6 +36,24 @@ def test_multi_attempt_keeps_only_successes_from_starts_that_vary(smoke_checkpoi
     assert len(by_start) == round(st.varying_start_fraction * st.starts)
 
 
+def test_advantage_keeps_every_attempt_of_varying_starts_with_centred_advantages(smoke_checkpoint, pick):
+    """The same attempts as multi_attempt (same seeds), plus the failures of the starts that vary."""
+    cfg = CollectConfig(strategy="multi_attempt", starts=6, attempts=3, temperature=1.5, budget=100)
+    ma = workers.collect_setting(smoke_checkpoint, pick, cfg)
+    st = workers.collect_setting(smoke_checkpoint, pick, cfg.model_copy(update={"strategy": "advantage"}))
+    assert st.successes == ma.successes and st.varying_start_fraction == ma.varying_start_fraction
+    assert [(r.env_seed, r.sampler_seed) for r in st.rollouts if r.success] == \
+        [(r.env_seed, r.sampler_seed) for r in ma.rollouts]
+    assert st.kept == 3 * len({r.env_seed for r in ma.rollouts}) and st.kept_failures == st.kept - ma.kept
+    by_start: dict[int, list] = {}
+    for r in st.rollouts:
+        by_start.setdefault(r.env_seed, []).append(r)
+    for rs in by_start.values():
+        rate = sum(r.success for r in rs) / len(rs)
+        assert len(rs) == 3 and 0 < rate < 1
+        assert all(r.advantage == pytest.approx(float(r.success) - rate) for r in rs)
+
+
 def test_paper_strategy_keeps_every_success_up_to_budget(smoke_checkpoint, pick, tmp_path):
     cfg = CollectConfig(strategy="successes", starts=3, attempts=2, budget=3)
     st = workers.collect_setting(smoke_checkpoint, pick, cfg)
