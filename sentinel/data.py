@@ -42,6 +42,7 @@ class ChunkDataset:
     memories: torch.Tensor     # (U, memory_len) token table
     thoughts: torch.Tensor     # (V, thought_len) token table, row 0 all <pad>
     advantage: torch.Tensor | None = None  # (N,) the row's episode advantage ('advantage' collection)
+    episode: torch.Tensor | None = None    # (N,) index of the episode the row came from
 
     def __len__(self) -> int:
         return self.state.shape[0]
@@ -57,7 +58,8 @@ class ChunkDataset:
         return ChunkDataset(self.state[idx], self.instr[idx], self.actions[idx], self.action_mask[idx].clone(),
                             self.status[idx], self.supervised[idx], self.mem_in[idx], self.mem_out[idx],
                             self.thought[idx], self.memories, self.thoughts,
-                            None if self.advantage is None else self.advantage[idx])
+                            None if self.advantage is None else self.advantage[idx],
+                            None if self.episode is None else self.episode[idx])
 
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
         """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
@@ -150,6 +152,7 @@ def build_dataset(episodes: Sequence, tokenizer: Tokenizer, cfg: PolicyConfig,
         mem_in=cat(m_in, np.int64), mem_out=cat(m_out, np.int64), thought=cat(th_idx, np.int64),
         memories=memories, thoughts=thought_table,
     )
+    data.episode = torch.cat([torch.full((len(ep.actions),), i, dtype=torch.long) for i, ep in enumerate(episodes)])
     adv = torch.from_numpy(np.concatenate(advs))
     if not torch.isnan(adv).all():
         if torch.isnan(adv).any():

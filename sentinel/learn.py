@@ -93,12 +93,22 @@ def row_flow_loss(expert: nn.Module, ctx: torch.Tensor, actions: torch.Tensor, m
     return (err * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1.0)
 
 
+def balanced_advantage(advantage: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
+    """Row weights whose sum over an episode's rows is its advantage (times the mean rows per
+    episode), so a long failure weighs no more than a short success: with whole starts kept,
+    they sum to 0 over every start and over the dataset. Raw per-row advantages would let
+    failures, which run to the step limit, outweigh the successes of the same start."""
+    counts = torch.bincount(episode).to(advantage.dtype)
+    return advantage * (len(advantage) / (len(counts) * counts[episode]))
+
+
 class FPOLoss(nn.Module):
     """Flow Policy Optimization's clipped objective on precomputed contexts: the ratio of a row is
     exp(L_old - L_new) of its flow-matching loss on fixed (noise, time) draws, L_old from the
     deployed model (the online adapter starts at zero, so the model at step 0 is the old one);
     loss = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)). Successes (A > 0) are pulled in and
-    failures (A < 0) pushed away, each only until its ratio leaves the clip range."""
+    failures (A < 0) pushed away, each only until its ratio leaves the clip range. `advantage`
+    is per row (`balanced_advantage`: each episode's rows share its advantage by their count)."""
 
     def __init__(self, model: nn.Module, rows: ContextRows, advantage: torch.Tensor, clip: float, draws: int,
                  seed: int = 0, batch: int = 512):
@@ -175,8 +185,8 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
     if lora_cfg.scope == "action":
         core.eval()
         ctx_rows = ContextRows(core, data)
-        loss = (FPOLoss(model, ctx_rows, data.advantage, clip, draws, seed=train_cfg.seed) if objective == "fpo"
-                else ActionLoss(model))
+        loss = (FPOLoss(model, ctx_rows, balanced_advantage(data.advantage, data.episode), clip, draws,
+                        seed=train_cfg.seed) if objective == "fpo" else ActionLoss(model))
         metrics = train(loss, ctx_rows, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     else:
         metrics = train(model, data, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)

@@ -59,6 +59,20 @@ def test_rows_carry_their_episodes_advantage_and_mixing_is_refused():
         build_dataset([a, roll(2, True)], TOK, CFG)
 
 
+def test_balanced_advantages_give_every_episode_its_advantage_whatever_its_length():
+    from sentinel.learn import balanced_advantage
+
+    start = [dataclasses.replace(roll(0, True, T=4), advantage=0.5), dataclasses.replace(roll(1, False, T=12), advantage=-0.5)]
+    data = build_dataset(start, TOK, CFG)
+    assert data.episode.tolist() == [0] * 4 + [1] * 12
+    w = balanced_advantage(data.advantage, data.episode)
+    assert float(w.sum()) == pytest.approx(0.0, abs=1e-6)          # the short success balances the long failure
+    assert float(w[:4].sum()) == pytest.approx(0.5 * 16 / 2) and float(w[4:].sum()) == pytest.approx(-0.5 * 16 / 2)
+    assert float(data.advantage.sum()) < 0                         # unbalanced, the failure would dominate
+    dec = build_dataset(start, TOK, CFG, rows="decisions")
+    assert float(balanced_advantage(dec.advantage, dec.episode).sum()) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_fpo_pulls_successes_in_pushes_failures_away_and_stops_at_the_clip(tmp_path):
     torch.manual_seed(0)
     policy = SentinelPolicy(CFG, TOK).eval()
