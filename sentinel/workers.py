@@ -7,7 +7,6 @@ the deployed policy it loaded, keyed by checkpoint directory, across tasks.
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 import threading
@@ -151,7 +150,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
-        attempts=cfg.attempts if cfg.strategy == "multi_attempt" else 1,
+        attempts=cfg.attempts if cfg.strategy in ("multi_attempt", "advantage") else 1,
         successes=sum(r.success for r in rolls), kept=len(kept),
         varying_start_fraction=(sum(varying) / len(varying)) if varying else None,
         always_success_starts=sum(all(s) for s in per_start),

@@ -42,6 +42,7 @@ def test_advantage_keeps_every_attempt_of_varying_starts_with_centred_advantages
     ma = workers.collect_setting(smoke_checkpoint, pick, cfg)
     st = workers.collect_setting(smoke_checkpoint, pick, cfg.model_copy(update={"strategy": "advantage"}))
     assert st.successes == ma.successes and st.varying_start_fraction == ma.varying_start_fraction
+    assert st.attempts == ma.attempts == 3
     assert [(r.env_seed, r.sampler_seed) for r in st.rollouts if r.success] == \
         [(r.env_seed, r.sampler_seed) for r in ma.rollouts]
     assert st.kept == 3 * len({r.env_seed for r in ma.rollouts}) and st.kept_failures == st.kept - ma.kept
