@@ -15,6 +15,8 @@ evaluation is not simulated again: `--work/final/`). Arms:
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
 - `advantage`: the profile with `collect.strategy: advantage` (failures kept with per-start
   advantages, FPO's clipped objective);
+- `hindsight`: the profile plus `collect.hindsight` (failures relabelled with the goal they
+  reached, up to 24 per boundary setting, beside the kept successes);
 - `none`: no SECL; the final evaluation of W_base against itself (the A/A floor).
 
 After the rounds, W_base and each arm's deployed version run the same held-out seeds: the round-0
@@ -34,7 +36,8 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-ARMS = ("default", "plain_lora", "paper", "control", "advantage", "none")
+ARMS = ("default", "plain_lora", "paper", "control", "advantage", "hindsight", "none")
+HINDSIGHT = 24  # relabelled failures per boundary setting in the `hindsight` arm
 
 
 def arm_config(arm: str, profile: str, tracking, rounds: int):
@@ -52,6 +55,8 @@ def arm_config(arm: str, profile: str, tracking, rounds: int):
         cfg.collect = cfg.collect.model_copy(update={"strategy": "expert"})
     if arm == "advantage":
         cfg.collect = cfg.collect.model_copy(update={"strategy": "advantage"})
+    if arm == "hindsight":
+        cfg.collect = cfg.collect.model_copy(update={"hindsight": HINDSIGHT})
     return cfg
 
 

@@ -339,6 +339,7 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
     for st in stats:
         per_setting |= {f"collect/kept/{st.setting}": st.kept, f"collect/successes/{st.setting}": st.successes,
                         f"collect/kept_failures/{st.setting}": st.kept_failures,
+                        f"collect/relabelled/{st.setting}": st.relabelled,
                         f"collect/starts/{st.setting}": st.starts,
                         f"collect/always_success_starts/{st.setting}": st.always_success_starts,
                         f"collect/never_success_starts/{st.setting}": st.never_success_starts}
@@ -346,7 +347,9 @@ def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list
             per_setting[f"collect/varying_start_fraction/{st.setting}"] = st.varying_start_fraction
         vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
         fails = f" and {st.kept_failures} failures (with advantages)" if st.kept_failures else ""
-        print(f"  collect {st.setting}: kept {st.kept - st.kept_failures} of {st.successes} successes{fails} from "
+        fails += f" and {st.relabelled} failures relabelled with the goal they reached" if st.relabelled else ""
+        print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled} of {st.successes} successes"
+              f"{fails} from "
               f"{st.starts} starts; outcome varies across attempts on {vary} of starts")
     roundlog.log_step_metrics(client, rnd.run_id, per_setting | {"collect/kept": len(rollouts)}, rnd.round)
     rnd.info["collect"] = {st.setting: {"kept": st.kept, "varying": st.varying_start_fraction} for st in stats}

@@ -137,6 +137,10 @@ class CollectConfig(_Cfg):
     fresh_starts: bool = Field(True, description="Each round collects on its own block of initial states "
                                "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
                                "round collects on the same starts (only a retry after a rejected candidate moves on).")
+    hindsight: int = Field(0, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
+                           "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the air "
+                           "or moved on the table; the goal in the state vector rewritten, the episode cut where it "
+                           "first got there), on top of the kept successes. 0: off. Not with 'advantage' or 'expert'.")
     rows: Literal["every_step", "decisions"] = Field(
         "every_step", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -146,6 +150,10 @@ class CollectConfig(_Cfg):
 
     @model_validator(mode="after")
     def _block(self) -> "CollectConfig":
+        if self.hindsight and self.strategy in ("advantage", "expert"):
+            raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
+                             f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
+                             f"hindsight={self.hindsight}")
         if self.starts * self.attempts > COLLECT_BLOCK:
             raise ValueError(f"collect.starts x collect.attempts must be <= {COLLECT_BLOCK} (one block of collection "
                              f"seeds), got starts={self.starts}, attempts={self.attempts}")

@@ -43,6 +43,7 @@ class Rollout:
     thoughts: tuple[str, ...] = field(default=(), repr=False)  # readable thought log ("step k [status] text")
     action_mask: np.ndarray | None = field(default=None, repr=False)  # (steps,) 0: not imitated (None: all 1)
     advantage: float | None = None  # 'advantage' collection: success minus its start's success rate
+    relabelled: bool = False  # a failure relabelled with the goal it reached (`sentinel.hindsight`)
     self_labelled = True  # statuses and memories are the policy's own, not labels
 
 

@@ -114,6 +114,7 @@ class CollectStats:
     seconds: float
     rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept rollouts
     kept_failures: int = 0  # 'advantage': failures among the kept rollouts
+    relabelled: int = 0  # `collect.hindsight`: failures kept as successes for the goal they reached
 
 
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
@@ -147,6 +148,8 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
             kept = [r for g in varying_groups for r in g if r.success]
     if cfg.strategy != "advantage":
         kept = kept[: cfg.budget]
+    relabelled = hindsight_rollouts(rolls, setting.family, cfg) if cfg.hindsight else []
+    kept += relabelled
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -156,7 +159,25 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
+        relabelled=len(relabelled),
     )
+
+
+def hindsight_rollouts(rolls: list[Rollout], family: str, cfg: CollectConfig) -> list[Rollout]:
+    """At most `cfg.hindsight` failures of `rolls` (start-major, `cfg.attempts` per start)
+    relabelled as successes for the goal they reached (`sentinel.hindsight`), taken attempt by
+    attempt across the starts, so they spread over as many starts as possible."""
+    from sentinel.hindsight import relabel
+
+    per = cfg.attempts if cfg.strategy != "successes" else 1
+    order = sorted(range(len(rolls)), key=lambda i: (i % per, i))
+    out: list[Rollout] = []
+    for i in order:
+        if len(out) >= cfg.hindsight:
+            break
+        if not rolls[i].success and (r := relabel(rolls[i], family)) is not None:
+            out.append(r)
+    return out
 
 
 def advantage_rollouts(groups: list[list[Rollout]], budget: int) -> list[Rollout]:
@@ -224,6 +245,7 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         else np.zeros(0, np.float32),
         success=np.array([r.success for r in rolls], bool),
         advantage=np.array([np.nan if r.advantage is None else r.advantage for r in rolls], np.float64),
+        relabelled=np.array([r.relabelled for r in rolls], bool),
     )
     return path
 
@@ -240,7 +262,8 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
                            z["status"][a:a + T], tuple(json.loads(str(z["step_memory"][i]))),
                            tuple(json.loads(str(z["thoughts"][i]))),
                            z["action_mask"][a:a + T] if "action_mask" in z.files else None,
-                           None if np.isnan(adv) else adv))
+                           None if np.isnan(adv) else adv,
+                           bool(z["relabelled"][i]) if "relabelled" in z.files else False))
         o, a = o + T + 1, a + T
     return out
 

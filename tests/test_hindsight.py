@@ -1,0 +1,80 @@
+"""Hindsight relabelling of failed rollouts (`collect.hindsight`; no simulator)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from envs.observation import LAYOUT
+from envs.thoughts import INITIAL, NORMAL
+from sentinel.config import CollectConfig
+from sentinel.hindsight import relabel
+from sentinel.rollout import Rollout
+from sentinel.workers import hindsight_rollouts, load_rollouts, save_rollouts
+
+
+def failed(path: np.ndarray, grasped: bool = True, half: float = 0.02, tol: float = 0.01, seed: int = 0) -> Rollout:
+    """A failed rollout whose cube follows `path` ((T + 1, 3)), the goal far from where it ends."""
+    T = len(path) - 1
+    obs = np.zeros((T + 1, 32), np.float32)
+    obs[:, LAYOUT["object_pos"]] = path
+    obs[:, LAYOUT["target_pos"]] = [0.3, 0.3, 0.3]
+    obs[:, LAYOUT["target_minus_object"]] = obs[:, LAYOUT["target_pos"]] - path
+    obs[-1, LAYOUT["is_grasped"]] = float(grasped)
+    obs[:, LAYOUT["cube_half_size"]] = half
+    obs[:, LAYOUT["goal_tolerance"]] = tol
+    status = np.array([INITIAL] + [NORMAL] * (T - 1), np.int8)
+    return Rollout("s", "pick up the red cube and move it to the goal", seed, seed, False, T, obs,
+                   np.arange(T * 4, dtype=np.float32).reshape(T, 4), status, tuple(f"m{t}" for t in range(T)), ())
+
+
+def lift_then_hold(T: int = 20, hold_from: int = 12) -> np.ndarray:
+    """The cube rises from the table to 0.15 m and stays there from step `hold_from`."""
+    z = np.minimum(np.arange(T + 1) / hold_from, 1.0) * 0.13 + 0.02
+    return np.stack([np.full(T + 1, 0.05), np.zeros(T + 1), z], 1)
+
+
+def test_a_lifted_failure_becomes_a_success_for_where_it_held_the_cube_cut_where_it_got_there():
+    r = relabel(failed(lift_then_hold()), "pick_cube")
+    assert r is not None and r.success and r.relabelled
+    assert r.steps == 12 and r.obs.shape == (13, 32) and r.actions.shape == (12, 4)   # cut at the first arrival
+    assert len(r.status) == 12 and r.step_memory == tuple(f"m{t}" for t in range(12))
+    goal = np.array([0.05, 0.0, 0.15], np.float32)
+    np.testing.assert_allclose(r.obs[:, LAYOUT["target_pos"]], np.broadcast_to(goal, (13, 3)), atol=1e-6)
+    np.testing.assert_allclose(r.obs[:, LAYOUT["target_minus_object"]], goal - r.obs[:, LAYOUT["object_pos"]],
+                               atol=1e-6)
+    np.testing.assert_array_equal(r.actions, np.arange(48, dtype=np.float32).reshape(12, 4))
+    other = [s for s in range(32) if s not in range(10, 16)]
+    np.testing.assert_array_equal(r.obs[:, other], failed(lift_then_hold()).obs[:13, other])
+
+
+def test_failures_that_did_not_move_the_cube_are_not_relabelled():
+    assert relabel(failed(lift_then_hold(), grasped=False), "pick_cube") is None          # dropped it
+    on_table = np.tile([0.05, 0.0, 0.02], (21, 1))
+    assert relabel(failed(on_table), "pick_cube") is None                                  # never lifted
+    assert relabel(failed(on_table), "push_cube") is None                                  # never pushed
+    assert relabel(failed(lift_then_hold()), "stack_cube") is None                          # no goal to move
+    pushed = np.stack([np.linspace(0.0, 0.12, 21), np.zeros(21), np.full(21, 0.02)], 1)
+    r = relabel(failed(pushed, tol=0.1), "push_cube")
+    assert r is not None and r.steps < 20                      # within half the 0.1 radius of the end early
+    with pytest.raises(ValueError, match="already succeeded"):
+        ok = failed(lift_then_hold())
+        ok.success = True
+        relabel(ok, "pick_cube")
+
+
+def test_hindsight_keeps_at_most_its_budget_spread_over_starts_and_is_saved(tmp_path):
+    rolls = [failed(lift_then_hold(), seed=s) for s in range(12)]          # 3 starts x 4 attempts, all failed
+    cfg = CollectConfig(starts=3, attempts=4, hindsight=3)
+    out = hindsight_rollouts(rolls, "pick_cube", cfg)
+    assert [r.env_seed for r in out] == [0, 4, 8]                           # attempt 0 of every start first
+    back = load_rollouts(save_rollouts(out, tmp_path / "d.npz"))
+    assert all(r.relabelled and r.success for r in back) and back[0].steps == 12
+    np.testing.assert_array_equal(back[0].obs, out[0].obs)
+
+
+def test_hindsight_needs_the_policys_own_successes_strategy():
+    with pytest.raises(ValidationError, match="collect.hindsight"):
+        CollectConfig(strategy="advantage", hindsight=4)
+    with pytest.raises(ValidationError, match="collect.hindsight"):
+        CollectConfig(strategy="expert", hindsight=4)
