@@ -90,14 +90,15 @@ def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
-                    seed_offset: int = 0, rollout: RolloutConfig | None = None, rule=None) -> SettingResult:
+                    seed_offset: int = 0, rollout: RolloutConfig | None = None, rule=None,
+                    temperature: float = 1.0) -> SettingResult:
     """SR of the deployed policy in one setting, over seeded episodes (stopped early by a
-    sequential `rule` once it decides)."""
+    sequential `rule` once it decides), sampling at `temperature` (the pipeline measures at 1)."""
     rollout = rollout or RolloutConfig()
     policy = deployed_policy(checkpoint)
     n = episodes or setting.episodes
     with env_batch(setting, rollout, n) as envs:
-        return evaluate(envs, controller(policy, setting, rollout), setting, n, seed_offset, rule=rule)
+        return evaluate(envs, controller(policy, setting, rollout, temperature), setting, n, seed_offset, rule=rule)
 
 
 @dataclass

@@ -134,3 +134,15 @@ def test_the_expert_control_keeps_labelled_successes_with_their_masks(tmp_path):
     policy = load_deployed("tests/data/smoke_policy")
     data = build_dataset(back, policy.tokenizer, policy.cfg)
     assert len(data) == sum(r.steps for r in back) and float(data.supervised.sum()) == 0  # action loss only
+
+
+def test_bench_temperature_pairs_every_model_and_temperature_against_the_reference():
+    from bench import temperature
+
+    out = temperature.main(["--grid", "smoke", "--settings", "pick_nominal", "--episodes", "2",
+                            "--temperatures", "0.5", "--workers", "1"])
+    rows = {(r["model"], r["temperature"]): r for r in out["rows"]}
+    assert set(rows) == {(temperature.SMOKE_CHECKPOINT, 1.0), (temperature.SMOKE_CHECKPOINT, 0.5)}
+    ref = rows[(temperature.SMOKE_CHECKPOINT, 1.0)]
+    assert ref["diff"] == 0 and ref["gained"] == ref["lost"] == 0     # the reference against itself
+    assert all(0 <= r["sr"] <= 1 and r["ci_low"] <= r["diff"] <= r["ci_high"] for r in rows.values())
