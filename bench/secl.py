@@ -9,14 +9,15 @@ SQLite store under `--work` (default: a new temporary directory; pass the same o
 an arm's finished rounds are not run again, and a model already judged by the final
 evaluation is not simulated again: `--work/final/`). Arms:
 
-- `default`: the profile as it is;
+- `default`: the profile as it is (own successes plus failures relabelled with the goal they
+  reached, `collect.hindsight`);
+- `successes_only`: the same without relabelled failures (the default profile before
+  2026-12-15's hindsight run);
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
 - `advantage`: the profile with `collect.strategy: advantage` (failures kept with per-start
   advantages, FPO's clipped objective);
-- `hindsight`: the profile plus `collect.hindsight` (failures relabelled with the goal they
-  reached, up to 24 per boundary setting, beside the kept successes);
 - `none`: no SECL; the final evaluation of W_base against itself (the A/A floor).
 
 After the rounds, W_base and each arm's deployed version run the same held-out seeds: the round-0
@@ -36,8 +37,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-ARMS = ("default", "plain_lora", "paper", "control", "advantage", "hindsight", "none")
-HINDSIGHT = 24  # relabelled failures per boundary setting in the `hindsight` arm
+ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
 
 
 def arm_config(arm: str, profile: str, tracking, rounds: int):
@@ -51,12 +51,12 @@ def arm_config(arm: str, profile: str, tracking, rounds: int):
     cfg = cfg.model_copy(update={"variant": arm, "tracking": t, "rounds": rounds})
     if arm == "plain_lora":
         cfg.secl = cfg.secl.model_copy(update={"beta": 0.0})
+    if arm in ("successes_only", "control", "advantage"):  # these learn from no relabelled failure
+        cfg.collect = cfg.collect.model_copy(update={"hindsight": 0})
     if arm == "control":
         cfg.collect = cfg.collect.model_copy(update={"strategy": "expert"})
     if arm == "advantage":
         cfg.collect = cfg.collect.model_copy(update={"strategy": "advantage"})
-    if arm == "hindsight":
-        cfg.collect = cfg.collect.model_copy(update={"hindsight": HINDSIGHT})
     return cfg
 
 

@@ -153,7 +153,7 @@ class CollectConfig(_Cfg):
         if self.hindsight and self.strategy in ("advantage", "expert"):
             raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
                              f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
-                             f"hindsight={self.hindsight}")
+                             f"hindsight={self.hindsight} (set collect.hindsight to 0 for {self.strategy!r})")
         if self.starts * self.attempts > COLLECT_BLOCK:
             raise ValueError(f"collect.starts x collect.attempts must be <= {COLLECT_BLOCK} (one block of collection "
                              f"seeds), got starts={self.starts}, attempts={self.attempts}")
@@ -304,7 +304,10 @@ class LoopConfig(_Cfg):
     verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")
     gate: GateConfig = Field(default_factory=GateConfig, description="Promotion gate.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
-    collect: CollectConfig = Field(default_factory=lambda: CollectConfig(rows="decisions"),
+    # Hindsight relabelling by `python -m bench.secl --arms hindsight --rounds 3` (2026-12-15, README "Failures
+    # relabelled with the goal they reached"): +13 points on the round-0 boundary after 3 rounds, against +3 for
+    # the successes alone.
+    collect: CollectConfig = Field(default_factory=lambda: CollectConfig(rows="decisions", hindsight=24),
                                    description="Boundary rollout collection.")
     lora: LoraConfig = Field(default_factory=lambda: LoraConfig(scope="action"), description="Online adapter shape.")
     train: TrainConfig = Field(

@@ -16,6 +16,7 @@ def test_paper_profile_keeps_the_papers_values_and_its_own_lineage():
     assert c.tracking.base_model == LoopConfig().tracking.model_name
     d = loop_profile("default")  # the measured learning step (bench.strategies)
     assert (d.secl.alpha, d.lora.scope, d.collect.rows, d.selection.rule) == (0.5, "action", "decisions", "sequential")
+    assert (d.collect.hindsight, c.collect.hindsight) == (24, 0)  # relabelled failures: the default, not the paper's
 
 
 def test_profiles_exist_and_unknown_suggests():
