@@ -115,7 +115,11 @@ class CollectStats:
     seconds: float
     rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept rollouts
     kept_failures: int = 0  # 'advantage': failures among the kept rollouts
-    relabelled: int = 0  # `collect.hindsight`: failures kept as successes for the goal they reached
+
+    @property
+    def relabelled(self) -> int:
+        """`collect.hindsight`: kept failures relabelled as successes for the goal they reached."""
+        return sum(r.relabelled for r in self.rollouts)
 
 
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
@@ -149,8 +153,8 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
             kept = [r for g in varying_groups for r in g if r.success]
     if cfg.strategy != "advantage":
         kept = kept[: cfg.budget]
-    relabelled = hindsight_rollouts(rolls, setting.family, cfg) if cfg.hindsight else []
-    kept += relabelled
+    if cfg.hindsight:
+        kept += hindsight_rollouts(rolls, setting.family, cfg)
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -160,7 +164,6 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
-        relabelled=len(relabelled),
     )
 
 
