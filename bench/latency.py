@@ -10,9 +10,13 @@ flow sampling), not the simulator's. Modes:
 * sentinel (`on_demand`): Algorithm 1: monitor at every policy call, think only when not Normal;
 * base (`never`): no monitor, no thoughts (the flow-matching policy alone, like PI0);
 * always: the policy is called and thinks at every env step (ECoT-style reasoning per action);
+* sentinel_nodraft: `on_demand` with every thought decoded token by token (no drafts: the
+  decoding before 2026-12-15); its thoughts and actions must equal the Sentinel's;
 * sentinel_reuse: `on_demand` with `thought_reuse` (a row whose status repeats its last
   thought's, memory unchanged, re-applies that thought instead of generating it): not Algorithm 1.
 
+`draft_speedup` is sentinel_nodraft / sentinel per action, and `draft_mismatched_episodes` the
+episodes where the two differ in any thought, length or outcome (it must be 0).
 `thought_repeat_fraction` is the share of the Sentinel's generated thoughts that equal the same
 row's previous thought for the same status (what `thought_reuse` saves).
 
@@ -35,7 +39,8 @@ from sentinel.checkpoint import load_deployed
 from sentinel.config import SMOKE_CHECKPOINT
 from sentinel.controller import SentinelController
 
-MODES = {"sentinel": "on_demand", "base": "never", "always": "always", "sentinel_reuse": "on_demand"}
+MODES = {"sentinel": "on_demand", "base": "never", "always": "always", "sentinel_reuse": "on_demand",
+         "sentinel_nodraft": "on_demand"}
 
 
 def run_episode(env, ctl: SentinelController, setting, seed: int) -> dict:
@@ -71,19 +76,24 @@ def main(argv: list[str] | None = None) -> dict:
     totals = {m: {"policy_s": 0.0, "steps": 0, "success": 0, "calls": 0, "reasoning_calls": 0, "tokens": 0,
                   "thinking_rows": 0, "repeats": 0} for m in MODES}
     example: list[str] = []
+    mismatched = 0  # episodes whose thoughts, length or outcome differ with and without drafts
     for setting in settings:
         env = make_env(setting)
         try:
             ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r, precision=args.precision,
-                                          thought_reuse=m == "sentinel_reuse") for m, r in MODES.items()}
+                                          thought_reuse=m == "sentinel_reuse", drafts=m != "sentinel_nodraft")
+                    for m, r in MODES.items()}
             run_episode(env, ctls["sentinel"], setting, setting.seed)  # warm-up, not counted
             for i in range(args.episodes):
+                logs = {}
                 for m, ctl in ctls.items():
                     r = run_episode(env, ctl, setting, setting.seed + 10_000 + i)
+                    logs[m] = (r["log"], r["steps"], r["success"])
                     for k in totals[m]:
                         totals[m][k] += r[k]
                     if m == "sentinel" and not example:
                         example = [f"{setting.name}: " + line for line in r["log"]]
+                mismatched += logs["sentinel"] != logs["sentinel_nodraft"]
         finally:
             env.close()
         ms = {m: 1000 * t["policy_s"] / max(t["steps"], 1) for m, t in totals.items()}
@@ -98,6 +108,9 @@ def main(argv: list[str] | None = None) -> dict:
         "reasoning_step_fraction": round(s["reasoning_calls"] / max(s["steps"], 1), 3),
         "thought_tokens_per_episode": round(s["tokens"] / (args.episodes * len(settings)), 1),
         "thought_repeat_fraction": round(s["repeats"] / max(s["thinking_rows"], 1), 3),
+        "nodraft_ms": round(ms["sentinel_nodraft"], 3),
+        "draft_speedup": round(ms["sentinel_nodraft"] / ms["sentinel"], 2),
+        "draft_mismatched_episodes": mismatched,
         "reuse_ms": round(ms["sentinel_reuse"], 3),
         "reuse_overhead_ratio": round(ms["sentinel_reuse"] / ms["base"], 3),
         "reuse_thought_tokens_per_episode": round(totals["sentinel_reuse"]["tokens"] / (args.episodes * len(settings)), 1),

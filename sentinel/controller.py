@@ -24,6 +24,11 @@ batch size, and contact physics amplifies that into different episodes).
 its last thought, with its memory unchanged since that thought, re-applies that thought instead
 of generating it again (counted in `reused`). `repeats` counts generated thoughts equal to the
 row's previous thought for the same status, which is what the option saves.
+
+Thoughts are decoded with drafts (`drafts=True`, the default; Algorithm 1 unchanged): the
+row's last thought for the same status is checked in one teacher-forced pass, and only what it
+gets wrong is decoded token by token (`SentinelPolicy.generate_thought`). Greedy decoding is
+deterministic, so the thoughts are the ones decoding without drafts gives.
 """
 from __future__ import annotations
 
@@ -73,8 +78,10 @@ class SentinelController:
     seed and sampler seed -> same actions and thoughts, whatever else is in the batch."""
 
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
-                 reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False):
+                 reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
+                 drafts: bool = True):
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
+        self.use_drafts = drafts
         self.dtype = torch.float64 if precision == "float64" else torch.float32
         self.cfg, self.temperature, self.thought_reuse = cfg, temperature, thought_reuse
         self.reasoning = reasoning or cfg.reasoning
@@ -95,6 +102,7 @@ class SentinelController:
         self.t = torch.zeros(n, dtype=torch.long)          # env steps taken by each row
         self.status = torch.full((n,), NORMAL, dtype=torch.long)
         self.last_thought: list[tuple[int, str, str] | None] = [None] * n  # (status, thought, memory after)
+        self.drafts: list[dict[int, list[int]]] = [{} for _ in range(n)]  # row -> status -> last thought's ids
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
         self.thinking_rows = self.repeats = self.reused = 0
@@ -171,11 +179,14 @@ class SentinelController:
             sel = think.nonzero().flatten()
             # 'always' on a Normal step: re-reason from scratch (the plan), memory kept
             gen_status = torch.where(status[sel] == NORMAL, torch.full_like(status[sel], INITIAL), status[sel])
-            ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status)
+            drafts = [self.drafts[int(rows[i])].get(int(g)) for i, g in zip(sel.tolist(), gen_status.tolist())] \
+                if self.use_drafts else None
+            ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status, drafts)
             self.reasoning_calls += 1
             changed = False
-            for i, tok in zip(sel.tolist(), ids):
+            for i, tok, g in zip(sel.tolist(), ids, gen_status.tolist()):
                 r, s = int(rows[i]), int(status[i])
+                self.drafts[r][g] = tok
                 text = self.policy.tokenizer.decode(tok)
                 self.thought_tokens += len(tok) + 1
                 self.thinking_rows += 1

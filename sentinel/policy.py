@@ -299,14 +299,69 @@ class SentinelPolicy(nn.Module):
         return tok
 
     @torch.inference_mode()
-    def generate_thought(self, context: list[Context], status: torch.Tensor) -> list[list[int]]:
+    def generate_thought(self, context: list[Context], status: torch.Tensor,
+                         drafts: list[list[int] | None] | None = None) -> list[list[int]]:
         """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>.
 
-        The start tokens go through the encoder at once; then one token per step, each layer's
-        keys/values kept in a preallocated cache (prefix, states, thought so far)."""
-        tokens = self.thought_start(status)
-        h, own = self.encoder.thoughts(tokens, context)
-        b, max_new = tokens.shape[0], self.cfg.thought_len
+        `drafts` (one per row, or None): a guess of the row's thought, typically the one it generated
+        for the same status last time. All drafts are checked in one teacher-forced pass: the
+        greedy token at every position given the draft before it. A row keeps the draft's tokens up
+        to the first position where greedy decoding disagrees, plus the greedy token there, so the
+        result is the same as without drafts (greedy decoding is deterministic); a row whose whole
+        draft and <eos> are confirmed needs no decoding step at all. The other rows decode on from
+        the shortest confirmed prefix among them."""
+        b, max_new = status.shape[0], self.cfg.thought_len
+        out: list[list[int] | None] = [None] * b
+        known: list[list[int]] = [[] for _ in range(b)]
+        for i, conf in self._confirm_drafts(context, status, drafts or [None] * b).items():
+            if EOS in conf:
+                out[i] = conf[: conf.index(EOS)]
+            elif len(conf) >= max_new:
+                out[i] = conf
+            else:
+                known[i] = conf
+        rest = [i for i in range(b) if out[i] is None]
+        if rest:
+            sub = torch.tensor(rest)
+            n_known = min(len(known[i]) for i in rest)
+            forced = torch.tensor([known[i][:n_known] for i in rest], dtype=torch.long).view(len(rest), n_known)
+            ctx = context if len(rest) == b else [c.rows(sub) for c in context]
+            for i, ids in zip(rest, self._greedy(ctx, status[sub], forced)):
+                out[i] = ids
+        return out
+
+    def _confirm_drafts(self, context: list[Context], status: torch.Tensor,
+                        drafts: list[list[int] | None]) -> dict[int, list[int]]:
+        """Row -> the greedy tokens one teacher-forced pass over its draft confirms (the draft's
+        agreeing prefix, then the greedy token where it first disagrees or ends)."""
+        max_new = self.cfg.thought_len
+        drafts = [d[:max_new] if d else None for d in drafts]
+        idx = [i for i, d in enumerate(drafts) if d]
+        if not idx:
+            return {}
+        rows = torch.tensor(idx)
+        body = torch.full((len(idx), max(len(drafts[i]) for i in idx)), EOS, dtype=torch.long)
+        for j, i in enumerate(idx):
+            body[j, : len(drafts[i])] = torch.tensor(drafts[i], dtype=torch.long)
+        start = self.thought_start(status[rows])  # causal: what follows a short draft changes nothing before it
+        h, _ = self.encoder.thoughts(torch.cat([start, body], 1), [c.rows(rows) for c in context])
+        greedy = self.lm_head(h[:, start.shape[1] - 1:]).argmax(-1).tolist()  # [j][n]: token n given draft[:n]
+        confirmed = {}
+        for j, i in enumerate(idx):
+            d, g = drafts[i], greedy[j]
+            n = next((n for n in range(len(d)) if g[n] != d[n]), len(d))
+            confirmed[i] = (d[:n] + [g[n]])[:max_new]  # a thought stops at max_new tokens
+        return confirmed
+
+    def _greedy(self, context: list[Context], status: torch.Tensor, forced: torch.Tensor) -> list[list[int]]:
+        """Greedy decoding after the start tokens and `forced` (B, n) known first tokens.
+
+        Start and known tokens go through the encoder at once; then one token per step, each
+        layer's keys/values kept in a preallocated cache (prefix, states, thought so far)."""
+        start = self.thought_start(status)
+        pos, n_known = start.shape[1], forced.shape[1]  # the token of step i sits at position pos + i
+        h, own = self.encoder.thoughts(torch.cat([start, forced], 1), context)
+        b, max_new = start.shape[0], self.cfg.thought_len
         caches = []
         for c, (k, v) in zip(context, own):
             parts_k, parts_v = [c.prefix.k[c.inverse], c.k, k], [c.prefix.v[c.inverse], c.v, v]
@@ -323,9 +378,10 @@ class SentinelPolicy(nn.Module):
         bias = torch.zeros(pad.shape, dtype=h.dtype).masked_fill_(pad, float("-inf"))
         bias = bias.repeat_interleave(heads, 0)[:, None]  # (B * heads, 1, S), the layout of decode's bmm
         toks = torch.full((b, max_new), EOS, dtype=torch.long)
+        toks[:, :n_known] = forced
         done = torch.zeros(b, dtype=torch.bool)
-        pos, steps = tokens.shape[1], 0
-        for i in range(max_new):
+        steps = n_known
+        for i in range(n_known, max_new):
             nxt = self.lm_head(h[:, -1]).argmax(-1)
             toks[:, i] = nxt
             done |= nxt == EOS
@@ -334,7 +390,7 @@ class SentinelPolicy(nn.Module):
                 break
             x = self.encoder.tok(nxt[:, None]) + self.encoder.thought_pos[pos + i]
             for blk, (keys, vals) in zip(self.encoder.blocks, caches):
-                x = blk.decode(x, keys, vals, bias, n0 + i)
+                x = blk.decode(x, keys, vals, bias, n0 + i - n_known)
             h = self.encoder.ln(x)
         out = []
         for row in toks[:, :steps].tolist():  # a row's thought: its tokens before the first <eos>

@@ -292,6 +292,50 @@ def test_generated_thought_is_what_teacher_forcing_predicts(monitor):
         assert len(ids[r]) > 3 and pred.tolist() == ids[r]
 
 
+@pytest.mark.parametrize("monitor", ["expert", "token"])
+def test_drafts_change_no_thought_and_a_confirmed_draft_decodes_nothing(monitor, monkeypatch):
+    """Drafts (a guess per row, checked in one teacher-forced pass) give exactly the thoughts of
+    decoding without them, whether the draft is right, wrong from some token on, too long, too
+    short or absent; when every row's draft is right, no decode step runs."""
+    from sentinel.policy import Block
+
+    torch.manual_seed(0)
+    cfg = CFG.model_copy(update={"monitor": monitor})
+    policy = SentinelPolicy(cfg, TOK).eval()
+    with torch.no_grad():
+        policy.lm_head.bias[EOS] = -5.0  # long thoughts
+    b = 5
+    mem = torch.stack([TOK.fixed("now : grasp cube", cfg.memory_len)] + [torch.full((cfg.memory_len,), PAD)] * (b - 1))
+    _, context = policy.encode(torch.randn(b, STATE_DIM), policy.prefix_tokens(TOK.batch(["push the cube"] * b), mem))
+    status = torch.tensor([INITIAL, ERROR, INITIAL, ERROR, INITIAL])
+    plain = policy.generate_thought(context, status)
+    assert all(len(t) > 4 for t in plain)
+    wrong = [t[:3] + [(t[3] + 1) % len(TOK.vocab)] + t[4:] for t in plain]
+    drafts = [plain[0], wrong[1], plain[2] + plain[2][:2], plain[3][:2], None]  # right, wrong, long, short, none
+    assert policy.generate_thought(context, status, drafts) == plain
+    calls = []
+    real = Block.decode
+    monkeypatch.setattr(Block, "decode", lambda self, *a: calls.append(1) or real(self, *a))
+    assert policy.generate_thought(context, status, plain) == plain
+    assert calls == []
+    assert policy.generate_thought(context, status, wrong) == plain
+    assert calls  # the wrong tokens are decoded again
+
+
+def test_controller_thoughts_and_actions_are_the_same_with_and_without_drafts():
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, ERROR)  # every call thinks, and reuses the row's last Error thought as a draft
+    states = torch.randn(16, 3, STATE_DIM, generator=torch.Generator().manual_seed(2))
+    runs = []
+    for drafts in (True, False):
+        ctl = SentinelController(policy, CFG, "push the cube", drafts=drafts)
+        ctl.reset([5, 6, 7])
+        runs.append((torch.stack([ctl.act(states[t]) for t in range(16)]), [(x.env, x.thought) for x in ctl.log]))
+    assert torch.equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1] and len(runs[0][1]) >= 9
+
+
 def test_controller_rows_are_independent_of_their_batch():
     """A row's actions and thoughts are the same alone or batched with rows that hold other
     memories, and rows may leave the batch (finished episodes)."""
