@@ -36,3 +36,23 @@ def test_final_evaluation_is_cached_per_model_budget_and_repeat(tmp_path):
     more = dict(budget, **{settings[0].name: 8})
     secl.final_measure(pool, CKPT, settings, more, RolloutConfig(), tmp_path)
     assert len(pool.calls) == 3 * len(settings)                  # another budget is another evaluation
+
+
+def test_frontier_refuses_bad_input_before_any_compute(tmp_path, capsys):
+    import pytest
+
+    from bench import frontier
+
+    (tmp_path / "online").mkdir()
+    cases = [(["--online", str(tmp_path / "online"), "--boundary", "pick_nominal"], "adapter_config.json"),
+             (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "0.5,x"], "--alphas"),
+             (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "1.5"], "[1.5]"),
+             (["--online", CKPT, "--boundary", "pick_nominal,pick_nowhere"], "pick_nowhere")]
+    (tmp_path / "fake").mkdir()
+    (tmp_path / "fake" / "adapter_config.json").write_text("{}")
+    for argv, needle in cases:
+        argv = [a if a != CKPT else str(tmp_path / "fake") for a in argv]
+        with pytest.raises(SystemExit):
+            frontier.main(argv + ["--work", str(tmp_path / "w")])
+        assert needle in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()  # nothing measured, nothing written

@@ -1,0 +1,102 @@
+"""The alpha frontier: one trained online adapter fused at several alphas, each candidate paired
+with the model it was trained on, on held-out seeds.
+
+    python -m bench.frontier --online DIR --boundary s1,s2,... [--checkpoint tests/data/smoke_policy]
+                             [--alphas 0.9,0.5,0] [--fusion residual] [--round 1] [--work DIR] [--workers 2]
+
+`--online` is a round's online adapter (`<SECL_WORK_DIR>/<model>/from-v<k>/<hash>/online`) and
+`--checkpoint` the deployed model it was trained on. Fusing is cheap and needs no retraining, so
+this measures the gain / forgetting trade-off of `secl.alpha` on exactly one adapter. Every
+candidate and the checkpoint run the same held-out seeds (evaluation block): the `--boundary`
+settings with `verdict.boundary_episodes` episodes, the other settings with the grid's count,
+as in `bench.secl` (and cached in the same `--work/final/`, so a store `bench.secl` used serves
+the checkpoint's episodes). Mastered = the other settings at or above `gate.mastered` for the
+checkpoint. Prints a table; last line: JSON with one row per alpha (`boundary_gain` and its
+interval, `mastered_drop` (positive = worse) and its interval) and `minutes`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m bench.frontier", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--online", required=True, help="online adapter directory of one round")
+    ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="the model the adapter was trained on")
+    ap.add_argument("--boundary", required=True, help="comma-separated boundary settings of that round")
+    ap.add_argument("--alphas", default="0.9,0.5,0")
+    ap.add_argument("--fusion", choices=["ema", "residual"], default=None, help="default: the profile's")
+    ap.add_argument("--round", type=int, default=1, help="the round number the candidates carry")
+    ap.add_argument("--profile", default="default", choices=["default", "smoke", "paper"])
+    ap.add_argument("--work", default=None, help="cache directory (a bench.secl --work reuses its final/)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+
+    from envs.settings import load_grid
+    from flows import stages
+    from sentinel import learn, verdict
+    from sentinel.config import loop_profile
+
+    from bench.secl import final_measure
+
+    try:
+        alphas = [float(a) for a in args.alphas.split(",")]
+    except ValueError:
+        ap.error(f"--alphas: comma-separated numbers, got {args.alphas!r}")
+    if bad := [a for a in alphas if not 0 <= a <= 1]:
+        ap.error(f"--alphas: each in [0, 1], got {bad}")
+    if not (Path(args.online) / "adapter_config.json").exists():
+        ap.error(f"--online: no adapter_config.json in {args.online!r}")
+    loop = loop_profile(args.profile)
+    fusion = args.fusion or loop.secl.fusion
+    settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
+    names = {s.name for s in settings}
+    boundary = args.boundary.split(",")
+    if unknown := [b for b in boundary if b not in names]:
+        ap.error(f"--boundary: not in grid {loop.grid!r}: {unknown}")
+    work = Path(args.work or tempfile.mkdtemp(prefix="secl-bench-frontier-")).resolve()
+    out = work / "frontier" / Path(args.online).resolve().parent.name
+    budget = {s.name: max(loop.verdict.boundary_episodes, s.episodes) if s.name in boundary else s.episodes
+              for s in settings}
+    t0 = time.perf_counter()
+    rows = []
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        base = final_measure(pool, args.checkpoint, settings, budget, loop.rollout, work)
+        mastered = [r.setting for r in base if r.sr >= loop.gate.mastered and r.setting not in boundary]
+        for alpha in alphas:
+            model = learn.load_with_online(args.checkpoint, args.online)
+            ckpt, _ = learn.fuse_into_checkpoint(args.checkpoint, model, alpha, loop.secl.rank_cap,
+                                                 out / f"alpha-{alpha:g}", args.round, fusion)
+            after = final_measure(pool, str(ckpt), settings, budget, loop.rollout, work)
+            table = verdict.verdict_table(verdict.pair(base, after), {"boundary": boundary, "mastered": mastered})
+            pooled = {r["scope"]: r for r in table[table.pooled].to_dict("records")}
+            b, m = pooled["boundary"], pooled.get("mastered")
+            row = {"alpha": alpha, "boundary_gain": round(b["diff"], 4),
+                   "boundary_ci": [round(b["ci_low"], 4), round(b["ci_high"], 4)], "boundary_p": b["p_value"],
+                   "boundary_pairs": b["n"], "mastered_drop": m and round(-m["diff"], 4),
+                   "mastered_diff_ci": m and [round(m["ci_low"], 4), round(m["ci_high"], 4)],
+                   "mastered_pairs": m and m["n"],
+                   "per_setting": {r["scope"]: round(r["diff"], 3) for r in table[~table.pooled].to_dict("records")
+                                   if r["scope"] in boundary}}
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    print(f"fusion {fusion!r} of {args.online} into {args.checkpoint}; boundary {boundary}; mastered {mastered}")
+    print(f"{'alpha':>6s} {'boundary change':>16s} {'95% CI':>18s} {'mastered change':>16s} {'95% CI':>18s}")
+    for r in rows:
+        mc = r["mastered_diff_ci"] or [float("nan")] * 2
+        print(f"{r['alpha']:6g} {r['boundary_gain']:+16.3f} [{r['boundary_ci'][0]:+.3f}, {r['boundary_ci'][1]:+.3f}] "
+              f"{-(r['mastered_drop'] or 0):+16.3f} [{mc[0]:+.3f}, {mc[1]:+.3f}]")
+    result = {"frontier": rows, "fusion": fusion, "boundary": boundary, "mastered": mastered,
+              "minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
