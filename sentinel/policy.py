@@ -313,7 +313,8 @@ class SentinelPolicy(nn.Module):
         b, max_new = status.shape[0], self.cfg.thought_len
         out: list[list[int] | None] = [None] * b
         known: list[list[int]] = [[] for _ in range(b)]
-        for i, conf in self._confirm_drafts(context, status, drafts or [None] * b).items():
+        confirmed, checked = self._confirm_drafts(context, status, drafts or [None] * b)
+        for i, conf in confirmed.items():
             if EOS in conf:
                 out[i] = conf[: conf.index(EOS)]
             elif len(conf) >= max_new:
@@ -324,43 +325,54 @@ class SentinelPolicy(nn.Module):
         if rest:
             sub = torch.tensor(rest)
             n_known = min(len(known[i]) for i in rest)
-            forced = torch.tensor([known[i][:n_known] for i in rest], dtype=torch.long).view(len(rest), n_known)
             ctx = context if len(rest) == b else [c.rows(sub) for c in context]
-            for i, ids in zip(rest, self._greedy(ctx, status[sub], forced)):
+            pre = None
+            if n_known:  # every row left has a draft: the check pass already holds what decoding needs
+                n_known -= 1  # the last known token was predicted there, not fed
+                idx, h, own = checked
+                j = torch.tensor([idx.index(i) for i in rest])
+                s = self.thought_start(status[:1]).shape[1]
+                pre = (h[j, s - 1 + n_known: s + n_known], [(k[j, :, : s + n_known], v[j, :, : s + n_known])
+                                                            for k, v in own])
+            forced = torch.tensor([known[i][:n_known] for i in rest], dtype=torch.long).view(len(rest), n_known)
+            for i, ids in zip(rest, self._greedy(ctx, status[sub], forced, pre)):
                 out[i] = ids
         return out
 
-    def _confirm_drafts(self, context: list[Context], status: torch.Tensor,
-                        drafts: list[list[int] | None]) -> dict[int, list[int]]:
+    def _confirm_drafts(self, context: list[Context], status: torch.Tensor, drafts: list[list[int] | None]):
         """Row -> the greedy tokens one teacher-forced pass over its draft confirms (the draft's
-        agreeing prefix, then the greedy token where it first disagrees or ends)."""
+        agreeing prefix, then the greedy token where it first disagrees or ends); and the pass
+        itself (checked rows, hidden states, per-layer k/v) for decoding on from there."""
         max_new = self.cfg.thought_len
         drafts = [d[:max_new] if d else None for d in drafts]
         idx = [i for i, d in enumerate(drafts) if d]
         if not idx:
-            return {}
+            return {}, None
         rows = torch.tensor(idx)
         body = torch.full((len(idx), max(len(drafts[i]) for i in idx)), EOS, dtype=torch.long)
         for j, i in enumerate(idx):
             body[j, : len(drafts[i])] = torch.tensor(drafts[i], dtype=torch.long)
         start = self.thought_start(status[rows])  # causal: what follows a short draft changes nothing before it
-        h, _ = self.encoder.thoughts(torch.cat([start, body], 1), [c.rows(rows) for c in context])
+        h, own = self.encoder.thoughts(torch.cat([start, body], 1), [c.rows(rows) for c in context])
         greedy = self.lm_head(h[:, start.shape[1] - 1:]).argmax(-1).tolist()  # [j][n]: token n given draft[:n]
         confirmed = {}
         for j, i in enumerate(idx):
             d, g = drafts[i], greedy[j]
             n = next((n for n in range(len(d)) if g[n] != d[n]), len(d))
             confirmed[i] = (d[:n] + [g[n]])[:max_new]  # a thought stops at max_new tokens
-        return confirmed
+        return confirmed, (idx, h, own)
 
-    def _greedy(self, context: list[Context], status: torch.Tensor, forced: torch.Tensor) -> list[list[int]]:
+    def _greedy(self, context: list[Context], status: torch.Tensor, forced: torch.Tensor,
+                pre: tuple[torch.Tensor, list] | None = None) -> list[list[int]]:
         """Greedy decoding after the start tokens and `forced` (B, n) known first tokens.
 
-        Start and known tokens go through the encoder at once; then one token per step, each
-        layer's keys/values kept in a preallocated cache (prefix, states, thought so far)."""
+        Start and known tokens go through the encoder at once (or come as `pre`: the hidden state
+        at the last of them and their per-layer k/v); then one token per step, each
+        layer's keys/values kept in a preallocated cache (prefix, states, thought so far); a row
+        that has produced <eos> leaves the batch."""
         start = self.thought_start(status)
         pos, n_known = start.shape[1], forced.shape[1]  # the token of step i sits at position pos + i
-        h, own = self.encoder.thoughts(torch.cat([start, forced], 1), context)
+        h, own = pre or self.encoder.thoughts(torch.cat([start, forced], 1), context)
         b, max_new = start.shape[0], self.cfg.thought_len
         caches = []
         for c, (k, v) in zip(context, own):
@@ -379,15 +391,20 @@ class SentinelPolicy(nn.Module):
         bias = bias.repeat_interleave(heads, 0)[:, None]  # (B * heads, 1, S), the layout of decode's bmm
         toks = torch.full((b, max_new), EOS, dtype=torch.long)
         toks[:, :n_known] = forced
-        done = torch.zeros(b, dtype=torch.bool)
+        live = torch.arange(b)  # rows still decoding; a row leaves the batch at its <eos>
         steps = n_known
         for i in range(n_known, max_new):
             nxt = self.lm_head(h[:, -1]).argmax(-1)
-            toks[:, i] = nxt
-            done |= nxt == EOS
+            toks[live, i] = nxt
             steps = i + 1
-            if bool(done.all()) or pos + i >= self.encoder.thought_pos.shape[0]:
+            going = nxt != EOS
+            if not bool(going.any()) or pos + i >= self.encoder.thought_pos.shape[0]:
                 break
+            if not bool(going.all()):
+                keep = going.nonzero().flatten()
+                live, nxt = live[keep], nxt[keep]
+                caches = [(keys[keep], vals[keep]) for keys, vals in caches]
+                bias = bias.view(-1, heads, *bias.shape[1:])[keep].flatten(0, 1)
             x = self.encoder.tok(nxt[:, None]) + self.encoder.thought_pos[pos + i]
             for blk, (keys, vals) in zip(self.encoder.blocks, caches):
                 x = blk.decode(x, keys, vals, bias, n0 + i - n_known)
