@@ -39,3 +39,16 @@ deployments:
     concurrency_limit:
       limit: 1
       collision_strategy: ENQUEUE
+
+  - name: arms
+    description: An ablation (Table 4) - arms x rounds of SECL, each arm its own lineage forked from W_base, resumable; then every arm's deployed version paired with W_base on held-out seeds.
+    entrypoint: flows/ablation.py:ablation
+    parameters:
+      profile: default
+      arms: [default, plain_lora, control, none]
+      rounds: 3
+    work_pool:
+      name: secl-process
+    concurrency_limit:
+      limit: 1
+      collision_strategy: ENQUEUE

@@ -2,15 +2,15 @@
 with the model it was trained on, on held-out seeds.
 
     python -m bench.frontier --online DIR --boundary s1,s2,... [--checkpoint tests/data/smoke_policy]
-                             [--alphas 0.9,0.5,0] [--fusion residual] [--round 1] [--work DIR] [--workers 2]
+                             [--alphas 0.9,0.5,0] [--fusion residual] [--round 1] [--cache DIR] [--workers 2]
 
 `--online` is a round's online adapter (`<SECL_WORK_DIR>/<model>/from-v<k>/<hash>/online`) and
 `--checkpoint` the deployed model it was trained on. Fusing is cheap and needs no retraining, so
 this measures the gain / forgetting trade-off of `secl.alpha` on exactly one adapter. Every
 candidate and the checkpoint run the same held-out seeds (evaluation block): the `--boundary`
 settings with `verdict.boundary_episodes` episodes, the other settings with the grid's count,
-as in `bench.secl` (and cached in the same `--work/final/`, so a store `bench.secl` used serves
-the checkpoint's episodes). Mastered = the other settings at or above `gate.mastered` for the
+as in the `ablation` flow, and cached the same way (`--cache`: pass a bench.secl store's
+`<work>/work/ablation-final` and its W_base episodes are reused). Mastered = the other settings at or above `gate.mastered` for the
 checkpoint. Prints a table; last line: JSON with one row per alpha (`boundary_gain` and its
 interval, `mastered_drop` (positive = worse) and its interval) and `minutes`.
 """
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fusion", choices=["ema", "residual"], default=None, help="default: the profile's")
     ap.add_argument("--round", type=int, default=1, help="the round number the candidates carry")
     ap.add_argument("--profile", default="default", choices=["default", "smoke", "paper"])
-    ap.add_argument("--work", default=None, help="cache directory (a bench.secl --work reuses its final/)")
+    ap.add_argument("--cache", default=None, help="final-evaluation cache (default: a new temporary directory)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
 
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
     from sentinel import learn, verdict
     from sentinel.config import loop_profile
 
-    from bench.secl import final_measure
+    from flows.ablation import final_measure
 
     try:
         alphas = [float(a) for a in args.alphas.split(",")]
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     boundary = args.boundary.split(",")
     if unknown := [b for b in boundary if b not in names]:
         ap.error(f"--boundary: not in grid {loop.grid!r}: {unknown}")
-    work = Path(args.work or tempfile.mkdtemp(prefix="secl-bench-frontier-")).resolve()
+    work = Path(args.cache or tempfile.mkdtemp(prefix="secl-bench-frontier-")).resolve()
     out = work / "frontier" / Path(args.online).resolve().parent.name
     budget = {s.name: max(loop.verdict.boundary_episodes, s.episodes) if s.name in boundary else s.episodes
               for s in settings}

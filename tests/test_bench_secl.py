@@ -1,13 +1,14 @@
-"""bench.secl's final evaluation is cached per model, so resuming an ablation never re-simulates
-a model it has judged; the A/A arm's second run of W_base is never served from the first."""
+"""The ablation's final evaluation is cached per model, so resuming an ablation never
+re-simulates a model it has judged; the A/A arm's second run of W_base is never served from the
+first. Bad arms, rounds and frontier inputs are refused before any compute."""
 from __future__ import annotations
 
 from concurrent.futures import Future
 
-from bench import secl
+from flows import ablation
 from envs.settings import load_grid
 from flows import stages
-from sentinel.config import RolloutConfig
+from sentinel.config import RolloutConfig, loop_profile
 
 CKPT = "tests/data/smoke_policy"
 
@@ -16,7 +17,7 @@ class CountingPool:
     def __init__(self):
         self.calls = []
 
-    def submit(self, fn, ckpt, setting, episodes, *rest):
+    def submit(self, fn, ckpt, setting, episodes, *rest, **kw):
         self.calls.append((setting.name, episodes))
         f = Future()
         f.set_result(("measured", setting.name, episodes, len(self.calls)))
@@ -27,14 +28,14 @@ def test_final_evaluation_is_cached_per_model_budget_and_repeat(tmp_path):
     settings = stages.grid_settings(load_grid("smoke"), None)
     budget = {s.name: 4 for s in settings}
     pool = CountingPool()
-    first = secl.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path)
+    first = ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path)
     assert len(pool.calls) == len(settings)
-    assert secl.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path) == first
+    assert ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path) == first
     assert len(pool.calls) == len(settings)                      # served from work/final/
-    again = secl.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path, repeat=1)
+    again = ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path, repeat=1)
     assert len(pool.calls) == 2 * len(settings) and again != first  # the A/A run simulates again
     more = dict(budget, **{settings[0].name: 8})
-    secl.final_measure(pool, CKPT, settings, more, RolloutConfig(), tmp_path)
+    ablation.final_measure(pool, CKPT, settings, more, RolloutConfig(), tmp_path)
     assert len(pool.calls) == 3 * len(settings)                  # another budget is another evaluation
 
 
@@ -53,6 +54,18 @@ def test_frontier_refuses_bad_input_before_any_compute(tmp_path, capsys):
     for argv, needle in cases:
         argv = [a if a != CKPT else str(tmp_path / "fake") for a in argv]
         with pytest.raises(SystemExit):
-            frontier.main(argv + ["--work", str(tmp_path / "w")])
+            frontier.main(argv + ["--cache", str(tmp_path / "w")])
         assert needle in capsys.readouterr().err
     assert not (tmp_path / "w").exists()  # nothing measured, nothing written
+
+
+def test_ablation_refuses_bad_arms_and_rounds_before_any_compute():
+    import pytest
+
+    for arms, rounds, needle in [(["default", "lora"], 3, "unknown ['lora']"), ([], 3, "empty"),
+                                 (["default", "default"], 3, "twice"), (["default"], 0, "rounds must be >= 1, got 0")]:
+        with pytest.raises(ValueError, match=needle.replace("[", r"\[").replace("]", r"\]")):
+            ablation.check_arms(arms, rounds)
+    ablation.check_arms(list(ablation.DEFAULT_ARMS), 3)
+    cfg = ablation.arm_config("plain_lora", "default", loop_profile("default").tracking, 3)
+    assert cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy" and cfg.tracking.model_name == "secl-policy-plain_lora"

@@ -332,3 +332,30 @@ def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
 
 
 FINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
+
+
+def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_the_main_alias(services):
+    """`prefect deployment run ablation/arms`: the plain-LoRA arm's round forks its own lineage from
+    W_base; the ablation run holds Table 4 and the final verdict; a second run resumes (no new
+    round) and the main lineage's alias never moves."""
+    sh, env = services
+    client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
+    main_before = client.get_model_version_by_alias("secl-policy-smoke", "deployed").version
+    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1})
+    for attempt in (1, 2):
+        r = sh(str(BIN / "prefect"), "deployment", "run", "ablation/arms", "--params", params, "--watch")
+        assert "Completed" in r.stdout + r.stderr, (attempt, r.stdout[-2000:], r.stderr[-2000:])
+    _, rounds = mlflow_runs(env, "tags.`secl.variant` = 'plain_lora' and tags.`secl.kind` = 'round'")
+    assert len(rounds) == 1 and rounds[0].data.tags["secl.model_name"] == "secl-policy-smoke-plain_lora"
+    v1 = client.get_model_version("secl-policy-smoke-plain_lora", "1")
+    assert v1.tags["forked_from"] == "secl-policy-smoke/v1"
+    assert client.get_model_version_by_alias("secl-policy-smoke", "deployed").version == main_before
+    _, runs = mlflow_runs(env, "tags.`secl.kind` = 'ablation'")
+    assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
+    exp = runs[-1].info.experiment_id
+    t4 = client.load_table(exp, "ablation/table4.json", run_ids=[runs[-1].info.run_id])
+    promoted = rounds[0].data.tags["secl.status"] == "finished"
+    assert set(t4["variant"]) == {"plain_lora"} and set(t4["round"]) == ({0, 1} if promoted else {0})
+    final = client.load_table(exp, "ablation/final.json", run_ids=[runs[-1].info.run_id])
+    assert list(final["arm"]) == ["plain_lora", "none"]
+    assert "plain_lora/boundary_gain" in runs[-1].data.metrics

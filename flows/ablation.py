@@ -1,0 +1,241 @@
+"""Flow `ablation` (deployment `arms`): arms x rounds of the SECL loop, then one paired verdict.
+
+    prefect deployment run ablation/arms -p 'arms=["default","plain_lora","control","none"]' -p rounds=3
+
+Each arm is its own lineage (`<prefix>-<arm>`, `variant` = the arm), forked from the round-0
+version (W_base) of `tracking.model_name`, run as `secl` subflows arm after arm. A resumed run
+skips an arm's finished rounds (finished or rejected round runs of that variant), so the same
+deployment run again after a crash, or with more arms, continues where it stopped. The main
+lineage's alias is never moved. Arms:
+
+- `default`: the profile as it is (own successes plus failures relabelled with the goal they
+  reached, `collect.hindsight`);
+- `successes_only`: the same without relabelled failures;
+- `plain_lora`: the same with beta = 0 (no orthogonality penalty);
+- `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
+- `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
+- `advantage`: `collect.strategy: advantage` (failures kept with per-start advantages, FPO);
+- `none`: no SECL; W_base evaluated a second time on the same seeds (the A/A floor).
+
+After the rounds, W_base and each arm's deployed version run the same held-out seeds (the
+evaluation block): the round-0 boundary settings (chosen by the first arm's round 1) with
+`verdict.boundary_episodes` episodes, the other settings with the grid's count. A model already
+judged by this evaluation (same weights, budget, rollout config and code) is served from
+`<work_dir>/ablation-final/`. The experiment gets an `ablation` run: Table 4 (every deployed
+round of every arm against W_base, paired) as the MLflow table `ablation/table4.json`, the final
+verdict per arm as `ablation/final.json`, and metrics `<arm>/boundary_gain`, `<arm>/mastered_drop`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Literal
+
+from prefect import flow
+
+from envs.settings import Setting, load_grid
+from flows import stages
+from sentinel import tracking
+from sentinel.config import LoopConfig, RolloutConfig, TrackingConfig, loop_profile
+
+ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
+DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]
+
+
+def check_arms(arms: list[str], rounds: int) -> None:
+    """Bad arms or rounds: an error naming the field and the value, before anything runs."""
+    if not arms:
+        raise ValueError("ablation.arms: empty; name at least one of " + ", ".join(ARMS))
+    if bad := [a for a in arms if a not in ARMS]:
+        raise ValueError(f"ablation.arms: unknown {bad} (known: {', '.join(ARMS)})")
+    if len(set(arms)) != len(arms):
+        raise ValueError(f"ablation.arms: an arm is named twice in {arms}")
+    if rounds < 1:
+        raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
+
+
+def arm_config(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None) -> LoopConfig:
+    """The loop config of one arm: its own lineage `<prefix>-<arm>` forked from `base.model_name`."""
+    cfg = loop_profile("paper" if arm == "paper" else profile)
+    if arm == "paper" and profile == "smoke":  # the paper's values on the smoke grid
+        cfg = loop_profile("smoke").model_copy(update={"secl": cfg.secl, "collect": cfg.collect.model_copy(
+            update={"starts": 8, "budget": 8}), "lora": cfg.lora})
+    t = base.model_copy(update={"model_name": f"{prefix or base.model_name}-{arm}", "base_model": base.model_name})
+    cfg = cfg.model_copy(update={"variant": arm, "tracking": t, "rounds": rounds})
+    if arm == "plain_lora":
+        cfg.secl = cfg.secl.model_copy(update={"beta": 0.0})
+    if arm in ("successes_only", "control", "advantage"):  # these learn from no relabelled failure
+        cfg.collect = cfg.collect.model_copy(update={"hindsight": 0})
+    if arm == "control":
+        cfg.collect = cfg.collect.model_copy(update={"strategy": "expert"})
+    if arm == "advantage":
+        cfg.collect = cfg.collect.model_copy(update={"strategy": "advantage"})
+    return cfg
+
+
+def rounds_done(client, experiment: str, variant: str) -> int:
+    """Rounds of the arm that ended (finished or rejected): what a resumed run does not repeat."""
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.variant` = '{variant}'")
+    return sum(r.data.tags.get("secl.status") in ("finished", "rejected") for r in runs)
+
+
+def first_boundary(client, experiment: str, variant: str) -> list[str]:
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.variant` = '{variant}'",
+                              order_by=["start_time ASC"], max_results=1)
+    tag = runs[0].data.tags.get("secl.boundary", "(empty)") if runs else "(empty)"
+    return [] if tag == "(empty)" else tag.split(",")
+
+
+def round0_version(client, model_name: str):
+    """W_base: the model's round-0 version (what every arm forks from), not whatever is deployed now."""
+    found = [v for v in client.search_model_versions(f"name = '{model_name}'") if v.tags.get("round") == "0"] \
+        if tracking.registered_model(client, model_name) is not None else []
+    if not found:
+        raise tracking.TrackingError(f"tracking.model_name: '{model_name}' has no round-0 version (run the pretrain "
+                                     f"flow first)")
+    return min(found, key=lambda v: int(v.version))
+
+
+def final_measure(pool, ckpt: str, settings: list[Setting], budget: dict[str, int], rollout: RolloutConfig,
+                  cache: Path, repeat: int = 0) -> list:
+    """The final held-out evaluation of one checkpoint (`workers.measure_setting` per setting in
+    `pool`, evaluation seed block), cached in `cache` by checkpoint digest, episode budget, rollout
+    config and code version. `repeat` > 0 is another run of the same model (the A/A arm), never
+    served from the first one's cache."""
+    from sentinel import codeversion, workers
+    from sentinel.checkpoint import checkpoint_digest
+
+    key = hashlib.sha256(json.dumps([checkpoint_digest(ckpt), sorted(budget.items()), rollout.model_dump(mode="json"),
+                                     codeversion.current()[0], repeat]).encode()).hexdigest()[:16]
+    path = Path(cache) / f"{key}.pkl"
+    if path.exists():
+        print(f"final evaluation of {ckpt}: cached ({path.name})", flush=True)
+        return pickle.loads(path.read_bytes())
+    order = sorted(settings, key=lambda s: -budget[s.name] * s.max_episode_steps)  # longest first
+    futs = {s.name: pool.submit(workers.measure_setting, ckpt, s, budget[s.name], seed_offset=0, rollout=rollout)
+            for s in order}
+    results = [futs[s.name].result() for s in settings]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.with_suffix(".tmp").write_bytes(pickle.dumps(results))
+    path.with_suffix(".tmp").replace(path)
+    return results
+
+
+def judge_arms(results: dict[str, list], arms: list[str], boundary: list[str], mastered: list[str],
+               minutes: dict[str, float]) -> dict[str, dict]:
+    """Each arm's final evaluation paired with W_base's: pooled change on the round-0 boundary and
+    on the settings W_base had mastered."""
+    from sentinel import verdict
+
+    table = {}
+    for arm in arms:
+        t = verdict.verdict_table(verdict.pair(results["W_base"], results[arm]),
+                                  {"boundary": boundary, "mastered": mastered})
+        pooled = {r["scope"]: r for r in t[t.pooled].to_dict("records")}
+        b, m = pooled.get("boundary"), pooled.get("mastered")
+        table[arm] = {"boundary_gain": b and b["diff"], "boundary_ci": b and [b["ci_low"], b["ci_high"]],
+                      "boundary_p": b and b["p_value"], "boundary_pairs": b and b["n"],
+                      "mastered_drop": m and -m["diff"], "mastered_diff_ci": m and [m["ci_low"], m["ci_high"]],
+                      "mastered_pairs": m and m["n"], "minutes": minutes.get(arm, 0.0)}
+    return table
+
+
+def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
+                 mastered: float, final: dict, rounds: int, source: str) -> "pd.DataFrame":
+    """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
+    reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per arm as
+    `ablation/final.json` and metrics `<arm>/boundary_gain`, `<arm>/mastered_drop`."""
+    import pandas as pd
+
+    from reports import gather, table4
+    from sentinel import codeversion, roundlog
+
+    lineages = [lin for lin in gather.gather(client, experiment, videos=False).lineages
+                if lin.model_name in set(names.values())]
+    t4 = table4.against_round0(lineages, boundary0=boundary, mastered=mastered)
+    exp = client.get_experiment_by_name(experiment).experiment_id
+    run = client.create_run(exp, run_name=f"ablation-{'-'.join(arms)}-{rounds}r", tags={
+        "secl.kind": "ablation", "mlflow.note.content": f"ablation: arms {arms}, {rounds} round(s) from {source}; "
+        f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
+    rid = run.info.run_id
+    for k, v in {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary)}.items():
+        client.log_param(rid, k, str(v))
+    client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
+    final_rows = [{"arm": a, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
+                  for a, r in final.items()]
+    client.log_table(rid, data=pd.DataFrame(final_rows), artifact_file="ablation/final.json")
+    roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in final.items()
+                                            for k in ("boundary_gain", "mastered_drop", "minutes")
+                                            if r.get(k) is not None}, rounds)
+    client.set_terminated(rid, "FINISHED")
+    return t4
+
+
+@flow(name="ablation", log_prints=True)
+def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
+             tracking_config: TrackingConfig | None = None, prefix: str | None = None, workers: int = 2) -> dict:
+    """Run `rounds` rounds of every arm (resuming), then the paired final evaluation and Table 4."""
+    from flows.secl import secl
+
+    check_arms(arms, rounds)
+    t0 = time.perf_counter()
+    loop = loop_profile(profile)
+    base = tracking_config or loop.tracking
+    configs = {a: arm_config(a, profile, base, rounds, prefix) for a in arms if a != "none"}  # bad config fails here
+    settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
+    client = tracking.connect(base)
+    w_base = round0_version(client, base.model_name)
+    minutes: dict[str, float] = {}
+    for arm, cfg in configs.items():
+        left = rounds - rounds_done(client, base.experiment, arm)
+        t_arm = time.perf_counter()
+        if left > 0:
+            secl(config=cfg.model_copy(update={"rounds": left}))
+        minutes[arm] = round((time.perf_counter() - t_arm) / 60, 1)
+        print(f"arm {arm}: {rounds} round(s) done ({minutes[arm]} min this run)", flush=True)
+
+    ref = next(iter(configs), None)
+    boundary = first_boundary(client, base.experiment, ref) if ref else []
+    ckpts = {"W_base": str(tracking.download_checkpoint(client, w_base))}
+    for arm, cfg in configs.items():
+        mv = client.get_model_version_by_alias(cfg.tracking.model_name, cfg.tracking.alias)
+        ckpts[arm] = str(tracking.download_checkpoint(client, mv))
+    budget = {s.name: max(loop.verdict.boundary_episodes, s.episodes) if s.name in boundary else s.episodes
+              for s in settings}
+    cache = Path(loop.work_dir) / "ablation-final"
+    results: dict[str, list] = {}
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        for name, ck in ckpts.items():
+            print(f"final evaluation: {name} ({sum(budget.values())} episodes)", flush=True)
+            results[name] = final_measure(pool, ck, settings, budget, loop.rollout, cache)
+        if "none" in arms:
+            results["none"] = final_measure(pool, ckpts["W_base"], settings, budget, loop.rollout, cache, repeat=1)
+    mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
+    table = judge_arms(results, arms, boundary, mastered, minutes)
+    print(f"round-0 boundary: {boundary}; mastered: {mastered}")
+    print(f"{'arm':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s}")
+    for arm, r in table.items():
+        ci = r["boundary_ci"] or [float("nan")] * 2
+        print(f"{arm:14s} {r['boundary_gain'] or 0:+14.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}] "
+              f"{r['mastered_drop'] or 0:+14.3f} {r['minutes']:8.1f}")
+    names = {a: c.tracking.model_name for a, c in configs.items()}
+    t4 = log_ablation(client, base.experiment, arms, names, boundary, loop.gate.mastered, table, rounds,
+                      f"{w_base.name} v{w_base.version}")
+    print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
+    if len(t4):
+        print(t4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
+              .round(3).to_string(index=False))
+    main_arm = table[arms[0]]
+    return {"boundary_gain": main_arm["boundary_gain"],
+            "boundary_gain_ci_low": main_arm["boundary_ci"] and main_arm["boundary_ci"][0],
+            "mastered_drop": main_arm["mastered_drop"],
+            "control_gain": table["control"]["boundary_gain"] if "control" in table else None,
+            "arms": table, "boundary": boundary, "mastered": mastered, "rounds": rounds,
+            "minutes": round((time.perf_counter() - t0) / 60, 1)}
