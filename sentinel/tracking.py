@@ -13,6 +13,7 @@ connections) are retried with exponential backoff by MLflow's own HTTP client, c
 from __future__ import annotations
 
 import functools
+import hashlib
 import inspect
 import json
 import os
@@ -191,8 +192,13 @@ def has_versions(client: MlflowClient, name: str) -> bool:
 
 
 def download_checkpoint(client: MlflowClient, mv: ModelVersion) -> Path:
-    """The version's policy checkpoint on local disk (cached per model version)."""
-    return fetch_checkpoint(f"models:/{mv.name}/{mv.version}", cache_dir() / "models" / mv.name / str(mv.version))
+    """The version's policy checkpoint on local disk, cached per model version and what it is
+    registered from: a model deleted and registered again under the same name (or another store
+    with the same model names, sharing the cache) gets the same version numbers with other
+    weights, and must not be served the old download."""
+    ident = hashlib.sha256(f"{mv.source}|{mv.run_id}|{mv.creation_timestamp}".encode()).hexdigest()[:12]
+    return fetch_checkpoint(f"models:/{mv.name}/{mv.version}",
+                            cache_dir() / "models" / mv.name / f"{mv.version}-{ident}")
 
 
 def fetch_checkpoint(uri: str, dst: Path) -> Path:

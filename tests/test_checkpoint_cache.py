@@ -1,0 +1,49 @@
+"""Downloaded checkpoints are cached per model version *and* what it was registered from: two
+stores (or a model deleted and registered again) hand out the same name and version number for
+different weights, and the shared cache must serve each its own."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import mlflow
+from mlflow.tracking import MlflowClient
+
+from sentinel import tracking
+from sentinel.checkpoint import checkpoint_digest
+
+CKPT = Path("tests/data/smoke_policy")
+
+
+def _register(root: Path, ckpt: Path):
+    uri = f"sqlite:///{root}/mlflow.db"
+    client = MlflowClient(uri, uri)
+    exp = client.create_experiment("cache", artifact_location=str(root / "artifacts"))
+    run = client.create_run(exp)
+    mlflow.set_tracking_uri(uri)  # log_model and the registry resolve the logged model through it
+    model_uri = tracking.log_policy(run.info.run_id, ckpt)
+    mv = tracking.register(client, "pol", model_uri, "pol:v1", {"round": "0"}, run.info.run_id)
+    return client, mv
+
+
+def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, monkeypatch):
+    monkeypatch.setenv("SECL_CACHE", str(tmp_path / "cache"))
+    other = tmp_path / "other_policy"
+    shutil.copytree(CKPT, other)
+    meta = json.loads((other / "policy.json").read_text())
+    (other / "policy.json").write_text(json.dumps(meta, indent=2) + "\n")  # same model, other bytes
+    assert checkpoint_digest(other) != checkpoint_digest(CKPT)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    previous = mlflow.get_tracking_uri()
+    try:
+        client_a, mv_a = _register(tmp_path / "a", CKPT)
+        got_a = tracking.download_checkpoint(client_a, mv_a)
+        client_b, mv_b = _register(tmp_path / "b", other)
+        got_b = tracking.download_checkpoint(client_b, mv_b)
+    finally:
+        mlflow.set_tracking_uri(previous)
+    assert (mv_a.name, str(mv_a.version)) == (mv_b.name, str(mv_b.version)) == ("pol", "1")
+    assert checkpoint_digest(got_a) == checkpoint_digest(CKPT)
+    assert checkpoint_digest(got_b) == checkpoint_digest(other)
