@@ -21,7 +21,8 @@ def _register(root: Path, ckpt: Path):
     client = MlflowClient(uri, uri)
     exp = client.create_experiment("cache", artifact_location=str(root / "artifacts"))
     run = client.create_run(exp)
-    mlflow.set_tracking_uri(uri)  # log_model and the registry resolve the logged model through it
+    mlflow.set_tracking_uri(uri)  # log_model and the registry resolve the logged model through them
+    mlflow.set_registry_uri(uri)
     model_uri = tracking.log_policy(run.info.run_id, ckpt)
     mv = tracking.register(client, "pol", model_uri, "pol:v1", {"round": "0"}, run.info.run_id)
     return client, mv
@@ -36,14 +37,15 @@ def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, mon
     assert checkpoint_digest(other) != checkpoint_digest(CKPT)
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    previous = mlflow.get_tracking_uri()
+    previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
     try:
         client_a, mv_a = _register(tmp_path / "a", CKPT)
         got_a = tracking.download_checkpoint(client_a, mv_a)
         client_b, mv_b = _register(tmp_path / "b", other)
         got_b = tracking.download_checkpoint(client_b, mv_b)
     finally:
-        mlflow.set_tracking_uri(previous)
+        mlflow.set_tracking_uri(previous[0])
+        mlflow.set_registry_uri(previous[1])
     assert (mv_a.name, str(mv_a.version)) == (mv_b.name, str(mv_b.version)) == ("pol", "1")
     assert checkpoint_digest(got_a) == checkpoint_digest(CKPT)
     assert checkpoint_digest(got_b) == checkpoint_digest(other)
