@@ -93,16 +93,6 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
     return [] if tag == "(empty)" else tag.split(",")
 
 
-def round0_version(client, model_name: str):
-    """W_base: the model's round-0 version (what every arm forks from), not whatever is deployed now."""
-    found = [v for v in client.search_model_versions(f"name = '{model_name}'") if v.tags.get("round") == "0"] \
-        if tracking.registered_model(client, model_name) is not None else []
-    if not found:
-        raise tracking.TrackingError(f"tracking.model_name: '{model_name}' has no round-0 version (run the pretrain "
-                                     f"flow first)")
-    return min(found, key=lambda v: int(v.version))
-
-
 def final_measure(pool, ckpt: str, settings: list[Setting], budget: dict[str, int], rollout: RolloutConfig,
                   cache: Path, repeat: int = 0) -> list:
     """The final held-out evaluation of one checkpoint (`workers.measure_setting` per setting in
@@ -191,7 +181,10 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     configs = {a: arm_config(a, profile, base, rounds, prefix) for a in arms if a != "none"}  # bad config fails here
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
     client = tracking.connect(base)
-    w_base = round0_version(client, base.model_name)
+    w_base = tracking.round0_version(client, base.model_name)  # not whatever is deployed now
+    if w_base is None:
+        raise tracking.TrackingError(f"tracking.model_name: '{base.model_name}' has no round-0 version (run the "
+                                     f"pretrain flow first)")
     minutes: dict[str, float] = {}
     for arm, cfg in configs.items():
         left = rounds - rounds_done(client, base.experiment, arm)

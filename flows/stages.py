@@ -113,12 +113,10 @@ def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
     t = cfg.tracking
     if t.base_model is None or tracking.has_alias(client, t):
         return None
-    found = [v for v in client.search_model_versions(f"name = '{t.base_model}'") if v.tags.get("round") == "0"] \
-        if tracking.registered_model(client, t.base_model) is not None else []
-    if not found:
+    src = tracking.round0_version(client, t.base_model)
+    if src is None:
         raise tracking.TrackingError(f"tracking.base_model: '{t.base_model}' has no round-0 version to start lineage "
                                      f"'{t.model_name}' from (run the pretrain flow first)")
-    src = min(found, key=lambda v: int(v.version))
     tags = {k: v for k, v in src.tags.items() if k != "secl.key"} | {
         "forked_from": f"{t.base_model}/v{src.version}", "secl.variant": cfg.variant}
     with lineage.writer(t.model_name, cfg.timeouts.lock_s):

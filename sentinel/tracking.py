@@ -181,6 +181,15 @@ def resolve_alias(client: MlflowClient, cfg: TrackingConfig) -> ModelVersion:
     return client.get_model_version(cfg.model_name, str(version))
 
 
+def round0_version(client: MlflowClient, name: str) -> ModelVersion | None:
+    """The model's first round-0 version (W_base: what pretraining registered and arms fork
+    from), or None when the model or such a version does not exist."""
+    if registered_model(client, name) is None:
+        return None
+    found = [v for v in client.search_model_versions(f"name = '{name}'") if v.tags.get("round") == "0"]
+    return min(found, key=lambda v: int(v.version)) if found else None
+
+
 def has_alias(client: MlflowClient, cfg: TrackingConfig) -> bool:
     return alias_version(client, cfg.model_name, cfg.alias) is not None
 
