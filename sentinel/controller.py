@@ -6,7 +6,8 @@ action chunk is used up), for all rows that need one, in one batched pass:
 1. K_t, V_t <- E_vlm(state, instruction, M_{t-1})          (prefix k/v cached per memory)
 2. S_t <- E_sm([MONITOR], K_t, V_t)                        ('token' monitor: the encoder's token)
 3. S_t = Initial / New-subtask / Error: generate a thought token by token, M_t = apply_thought,
-   re-encode with M_t;  S_t = Normal: M_t = M_{t-1}, no tokens generated
+   re-encode the rows whose memory text M_t changed (a row whose thought left its memory as it
+   was keeps its features: the same encoding);  S_t = Normal: M_t = M_{t-1}, no tokens generated
 4. A_t <- E_act(state, instruction, S_t, M_t): an action chunk, `execute` of it run
 
 `reasoning='never'` skips 2-3 (base policy, empty memory); `'always'` calls the policy at every
@@ -77,6 +78,8 @@ class SentinelController:
     """Steps a Sentinel policy in N env rows; seeded per row (`reset(seeds)`): same model, env
     seed and sampler seed -> same actions and thoughts, whatever else is in the batch."""
 
+    full_reencode = False  # True: re-encode every row after a thought (the reference the tests compare with)
+
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
                  drafts: bool = True):
@@ -105,7 +108,7 @@ class SentinelController:
         self.drafts: list[dict[int, list[int]]] = [{} for _ in range(n)]  # row -> status -> last thought's ids
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
-        self.thinking_rows = self.repeats = self.reused = 0
+        self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = 0
         self._rows = torch.arange(n)
 
     # per env step, what the executed action of each row served by the last `act` was conditioned on
@@ -183,7 +186,7 @@ class SentinelController:
                 if self.use_drafts else None
             ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status, drafts)
             self.reasoning_calls += 1
-            changed = False
+            changed, applied = [], False  # rows whose memory text the thought changed: only they are re-encoded
             for i, tok, g in zip(sel.tolist(), ids, gen_status.tolist()):
                 r, s = int(rows[i]), int(status[i])
                 self.drafts[r][g] = tok
@@ -193,12 +196,20 @@ class SentinelController:
                 last = self.last_thought[r]
                 self.repeats += last is not None and last[0] == s and last[1] == text
                 if s != NORMAL:
+                    before = self.memories[r].render()
                     self.memories[r] = apply_thought(self.memories[r], s, text)
                     self.last_thought[r] = (s, text, self.memories[r].render())
-                    changed = True
+                    applied = True
+                    if self.last_thought[r][2] != before:
+                        changed.append(i)
                 self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[s], text, self.memories[r].render()))
-            if changed:
-                feats, _ = self._encode(state, rows)
+            if self.full_reencode:  # the reference: every thinking call re-encodes all rows
+                changed = list(range(n)) if applied else []
+            if changed:  # a row whose memory is unchanged keeps its features (the same encoding)
+                moved = torch.tensor(changed)
+                feats = feats.clone()
+                feats[moved] = self._encode(state[moved], rows[moved])[0]
+                self.reencoded_rows += len(changed)
         self.status[rows] = status
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)

@@ -336,6 +336,27 @@ def test_controller_thoughts_and_actions_are_the_same_with_and_without_drafts():
     assert runs[0][1] == runs[1][1] and len(runs[0][1]) >= 9
 
 
+def test_only_rows_whose_memory_changed_are_re_encoded_with_the_same_actions():
+    """A thought that leaves its row's memory as it was (a repeated plan) skips that row's
+    re-encode; actions and thoughts equal re-encoding every row after every thought."""
+    torch.manual_seed(0)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    _force_status(policy, INITIAL)  # every call plans: the first plan replaces the memory, repeats keep it
+    states = torch.randn(16, 3, STATE_DIM, generator=torch.Generator().manual_seed(3))
+    runs = []
+    for full in (False, True):
+        ctl = SentinelController(policy, CFG, "push the cube")
+        ctl.full_reencode = full
+        ctl.reset([5, 6, 7])
+        ctl.memories = [Memory(("a", "b"), "a"), Memory(), Memory(now="b")]
+        runs.append((torch.stack([ctl.act(states[t]) for t in range(16)]), [(x.env, x.thought) for x in ctl.log],
+                     ctl.reencoded_rows, ctl.thinking_rows))
+    assert torch.equal(runs[0][0], runs[1][0])
+    assert runs[0][1] == runs[1][1]
+    assert runs[1][2] == runs[1][3]                 # the reference re-encodes every thinking row
+    assert 0 < runs[0][2] < runs[0][3]              # the first plan changes the memory, repeats do not
+
+
 def test_controller_rows_are_independent_of_their_batch():
     """A row's actions and thoughts are the same alone or batched with rows that hold other
     memories, and rows may leave the batch (finished episodes)."""
