@@ -1,12 +1,20 @@
 """Wall time of one smoke round, by stage, and the fraction spent in Prefect + MLflow.
 
-    python -m bench.round [--profile smoke] [--checkpoint DIR]
+    python -m bench.round [--profile smoke] [--checkpoint DIR] [--cold]
+
+By default the round is the loop's steady state: the deployed model's measure stage is served
+from its earlier evaluation (here W_base's round-0 row, which the pretrain flow measures and
+caches; in the loop, the previous round's evaluation), as in `make demo` and in every round
+after a lineage's first. Only that measure is reused; every other stage runs. W_base's measure
+is run once beforehand and timed (`measure_s`); `cold_round_s` adds it to the round. `--cold`
+reads no cache at all: every stage of the round runs, the measure included.
 
 Each on a fresh local Dask cluster (same worker count, same cores; imports and the policy
 loaded in every worker first, env pools empty, as in a flow run):
-1. the round as plain function calls: measure -> select (sequential, own seeds) -> boundary
-   top-up -> collect -> train -> fuse -> evaluate (+ top-up) -> verdict (Dask `client.map` of
-   the same worker functions, no Prefect, no MLflow);
+1. the round as plain function calls: measure -> select (sequential, own seeds) -> collect
+   (+ the boundary's "before" top-up beside it) -> train -> fuse -> evaluate (+ top-up) ->
+   verdict (Dask `client.submit` of the same worker functions, in the flow's order, no Prefect,
+   no MLflow);
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
    caching disabled so every stage really runs), timed by stage inside the flow.
 orchestration_fraction = (flow round - bare round) / flow round.
@@ -22,48 +30,56 @@ import time
 from pathlib import Path
 
 
-def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, float]:
-    """The flow's round as plain calls: the same episodes, seeds, selection rule and training."""
+def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
+    """`workers.measure_setting` per (setting, first seed offset) job on the Dask `client`, submitted
+    longest first as `stages.submit_measures` does; the futures, in job order."""
+    from sentinel import workers
+
+    order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
+    futures = {i: client.submit(workers.measure_setting, ckpt, jobs[i][0], jobs[i][0].episodes, jobs[i][1],
+                                cfg.rollout, rules[i] if rules else None, pure=False) for i in order}
+    return [futures[i] for i in range(len(jobs))]
+
+
+def measure_on(client, cfg, ckpt, settings) -> list:
+    return client.gather(submit_on(client, cfg, ckpt, [(s, 0) for s in settings]))
+
+
+def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) -> dict[str, float]:
+    """The flow's round as plain calls: the same episodes, seeds, selection rule and training,
+    submitted as the flow submits them. `before`: the deployed model's measure, already run (the
+    steady state); None: run it."""
+    from flows.stages import extension_jobs, merge_extensions
     from sentinel import learn, verdict, workers
     from sentinel.boundary import select_boundary
     from sentinel.checkpoint import save_adapter_dir
     from sentinel.sequential import SequentialRule, sequential_boundary
 
     t: dict[str, float] = {}
-
-    def measure(ckpt, chosen, episodes, offset, rules=None):
-        return client.gather(client.map(workers.measure_setting, [ckpt] * len(chosen), chosen, episodes,
-                                        [offset] * len(chosen), [cfg.rollout] * len(chosen),
-                                        rules or [None] * len(chosen), pure=False))
-
-    def topped_up(ckpt, results, names):
-        extra = cfg.verdict.boundary_episodes
-        chosen = [s for s in settings if s.name in names and s.episodes < extra]
-        more = {r.setting: r for r in measure(ckpt, chosen, [extra - s.episodes for s in chosen],
-                                               chosen[0].episodes if chosen else 0)}
-        return [r.merged(more[r.setting]) if r.setting in more else r for r in results]
-
+    extra = cfg.verdict.boundary_episodes
     t0 = time.perf_counter()
-    before = measure(checkpoint, settings, [s.episodes for s in settings], 0)
+    if before is None:
+        before = measure_on(client, cfg, checkpoint, settings)
     t["measure"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sel, k = cfg.selection, cfg.rollout.envs_per_worker
     if sel.rule == "sequential":
         rules = [SequentialRule(cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha, min(k, s.episodes),
                                 s.episodes) for s in settings]
-        basis = measure(checkpoint, settings, [s.episodes for s in settings], sel.seed_offset, rules)
+        basis = client.gather(submit_on(client, cfg, checkpoint, [(s, sel.seed_offset) for s in settings], rules))
         boundary = sequential_boundary(basis, cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha,
                                        {s.name: s.episodes for s in settings})
     else:
         boundary = select_boundary(before, cfg.secl.tau_low, cfg.secl.tau_high)
     t["select_boundary"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    before = topped_up(checkpoint, before, boundary)
-    t["measure_boundary"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # collect, and beside it the boundary's extra "before" episodes
     chosen = [s for s in settings if s.name in boundary]
-    stats = client.gather(client.map(workers.collect_setting, [checkpoint] * len(chosen), chosen,
-                                     [cfg.collect] * len(chosen), [cfg.rollout] * len(chosen), pure=False))
+    pending = client.map(workers.collect_setting, [checkpoint] * len(chosen), chosen, [cfg.collect] * len(chosen),
+                         [cfg.rollout] * len(chosen), pure=False)
+    topup = submit_on(client, cfg, checkpoint,
+                      extension_jobs({r.setting: r.episodes for r in before}, settings, boundary, extra))
+    stats = client.gather(pending)
+    before = merge_extensions(before, client.gather(topup))
     rollouts = [r for st in stats for r in st.rollouts]
     path = workers.save_rollouts(rollouts, work / "bare" / "dataset.npz")
     t["collect"] = time.perf_counter() - t0
@@ -78,7 +94,10 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path) -> dict[str, 
                                          work / "bare" / "candidate", 1, cfg.secl.fusion)
     t["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    after = topped_up(str(cand), measure(str(cand), settings, [s.episodes for s in settings], 0), boundary)
+    jobs = [(s, 0) for s in settings]
+    done = client.gather(submit_on(client, cfg, str(cand), jobs + extension_jobs(
+        {s.name: s.episodes for s in settings}, settings, boundary, extra)))
+    after = merge_extensions(done[: len(jobs)], done[len(jobs):])
     t["evaluate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary}, cfg.verdict.bootstrap)
@@ -90,12 +109,16 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.round")
     ap.add_argument("--profile", default="smoke")
     ap.add_argument("--checkpoint", default=None, help="W_base to start from (default: the committed smoke policy)")
+    ap.add_argument("--cold", action="store_true",
+                    help="read no cache: the round's measure runs too (default: served from W_base's round-0 row)")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
                       SECL_CACHE=str(tmp / "cache"), SECL_WORK_DIR=str(tmp / "work"),
                       PREFECT_SERVER_ANALYTICS_ENABLED="false", MLFLOW_DISABLE_TELEMETRY="true",
-                      PREFECT_TASKS_REFRESH_CACHE="true")  # no cache hits: every stage of the round really runs
+                      # cold: no cache hits, every stage really runs; steady: the store starts empty, so only
+                      # what this run itself cached (W_base's round-0 measure, by the pretrain flow) is reused
+                      PREFECT_TASKS_REFRESH_CACHE="true" if args.cold else "false")
     from distributed import Client, LocalCluster
     from mlflow.tracking import MlflowClient
     from prefect.testing.utilities import prefect_test_harness
@@ -127,7 +150,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     with cluster() as c, Client(c) as dask:
         warm(dask)
-        bare = bare_round(dask, loop, checkpoint, settings, tmp)
+        before, measure_s = None, None
+        if not args.cold:  # W_base's measure, which the steady-state round reuses (timed, not in the round)
+            t0 = time.perf_counter()
+            before = measure_on(dask, loop, checkpoint, settings)
+            measure_s = time.perf_counter() - t0
+        bare = bare_round(dask, loop, checkpoint, settings, tmp, before)
     bare_s = sum(bare.values())
     with prefect_test_harness(server_startup_timeout=120):
         with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
@@ -141,12 +169,19 @@ def main(argv: list[str] | None = None) -> dict:
     flow_stages = out["seconds"]
     round_s = out["round_seconds"]
     print(f"{'stage':16s} {'bare s':>8s} {'flow s':>8s}")
-    for k in ["deploy", "measure", "select_boundary", "measure_boundary", "collect", "train_adapter", "fuse",
+    for k in ["deploy", "measure", "select_boundary", "collect", "train_adapter", "fuse",
               "evaluate", "verdict", "register"]:
         print(f"{k:16s} {bare.get(k, 0.0):8.2f} {flow_stages.get(k, 0.0):8.2f}")
     print(f"{'total':16s} {bare_s:8.2f} {round_s:8.2f}   (flow round status: {out['status']})")
+    if measure_s is not None:
+        print(f"W_base's measure (run beforehand, reused by both rounds): {measure_s:.1f} s")
+        if flow_stages.get("measure", 0.0) > 0.25 * measure_s:
+            print("warning: the flow round's measure was not served from the cache (it ran again)")
+    cold_s = round_s + (measure_s or 0.0)
     result = {"round_s": round(round_s, 2), "bare_round_s": round(bare_s, 2),
               "orchestration_fraction": round((round_s - bare_s) / round_s, 3),
+              "mode": "cold" if args.cold else "steady",
+              "measure_s": None if measure_s is None else round(measure_s, 2), "cold_round_s": round(cold_s, 2),
               "stages_flow_s": {k: round(v, 2) for k, v in flow_stages.items()},
               "stages_bare_s": {k: round(v, 2) for k, v in bare.items()}, "profile": args.profile}
     print(json.dumps(result))

@@ -2,8 +2,8 @@
 
 Each round (a subflow, and a nested MLflow run under the flow run's parent run):
 
-    deploy -> measure -> select_boundary -> measure_boundary -> collect -> train_adapter -> fuse
-           -> evaluate -> verdict -> register (promote, or reject)
+    deploy -> measure -> select_boundary -> collect (+ the boundary's extra "before" episodes)
+           -> train_adapter -> fuse -> evaluate -> verdict -> register (promote, or reject)
 
 The deployed model is whatever the registry alias points at; round numbers and the
 round x setting matrix continue from it, so nightly runs pick up where the last one ended.
@@ -60,11 +60,13 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         if not boundary:
             return stages.end_round(client, rnd, "empty-boundary",
                                     f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
-        with clock("measure_boundary"):  # the verdict's episode budget: boundary settings get more
-            before = stages.extend(deployed.checkpoint, deployed.digest, deployed.artifact_uri, before, settings,
-                                   boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
-        with clock("collect"):
-            dataset = stages.collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
+        with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
+            pending = stages.submit_collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
+            topup = stages.submit_measures(deployed.checkpoint, deployed.digest, stages.extension_jobs(
+                {r.setting: r.episodes for r in before}, settings, boundary, cfg.verdict.boundary_episodes),
+                deployed.artifact_uri, cfg.timeouts.task_s, cfg.rollout)
+            dataset = stages.finish_collect(client, rnd, deployed, cfg, pending)
+            before = stages.merge_extensions(before, stages.wait(topup, cfg.timeouts.task_s))
         if dataset.episodes == 0:
             return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
         with clock("train_adapter"):
@@ -78,10 +80,8 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
         with clock("evaluate"):
-            after = stages.measure(candidate.checkpoint, candidate.digest, settings, candidate.artifact_uri,
-                                   cfg.timeouts.task_s, cfg.rollout)
-            after = stages.extend(candidate.checkpoint, candidate.digest, candidate.artifact_uri, after, settings,
-                                  boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
+            after = stages.evaluate(candidate.checkpoint, candidate.digest, candidate.artifact_uri, settings,
+                                    boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online,
                                            candidate.artifact_uri)
         if cfg.videos:

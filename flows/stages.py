@@ -240,43 +240,63 @@ def wait(futures: list, timeout_s: float) -> list:
     return [f.result(timeout=2 * timeout_s + 120) for f in futures]
 
 
+def submit_measures(checkpoint: str, digest: str, jobs: list[tuple[Setting, int]], artifact_uri: str | None,
+                    timeout_s: float, rollout: RolloutConfig | None = None, rule: dict | None = None) -> list:
+    """One cached `measure` task per (setting, first seed offset) job, submitted longest first
+    (Dask runs tasks in submission order, so a long setting does not start last); the futures,
+    in job order."""
+    code, _ = codeversion.current()
+    task_ = tasks.bounded(tasks.measure, timeout_s)
+    order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
+    futures = {i: task_.submit(checkpoint, digest, jobs[i][0], jobs[i][0].episodes, code, artifact_uri, rollout,
+                               rule, jobs[i][1]) for i in order}
+    return [futures[i] for i in range(len(jobs))]
+
+
+def _describe(results: list[SettingResult]) -> None:
+    for r in results:
+        print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
+        for line in r.thoughts[:6]:
+            print(f"      {line}")
+
+
 def measure(checkpoint: str, digest: str, settings: list[Setting], artifact_uri: str | None,
             timeout_s: float, rollout: RolloutConfig | None = None, rule: dict | None = None,
             seed_offset: int = 0) -> list[SettingResult]:
     """SR per setting, one task per setting on the Dask task runner (cached on the code version);
     with a sequential `rule`, each setting stops once its boundary class is decided."""
-    code, _ = codeversion.current()
-    task_ = tasks.bounded(tasks.measure, timeout_s)
-    # longest first (Dask runs tasks in submission order), so a long setting does not start last
-    order = sorted(range(len(settings)), key=lambda i: -settings[i].max_episode_steps * settings[i].episodes)
-    futures = {i: task_.submit(checkpoint, digest, settings[i], settings[i].episodes, code, artifact_uri, rollout,
-                               rule, seed_offset) for i in order}
-    results = wait([futures[i] for i in range(len(settings))], timeout_s)
-    for r in results:
-        print(f"  {r.describe()}; reasoned on {r.reasoning_fraction:.0%} of calls")
-        for line in r.thoughts[:6]:
-            print(f"      {line}")
+    results = wait(submit_measures(checkpoint, digest, [(s, seed_offset) for s in settings], artifact_uri,
+                                   timeout_s, rollout, rule), timeout_s)
+    _describe(results)
     return results
 
 
-def extend(checkpoint: str, digest: str, artifact_uri: str | None, results: list[SettingResult],
-           settings: list[Setting], names: list[str], episodes: int, timeout_s: float,
-           rollout: RolloutConfig | None = None) -> list[SettingResult]:
-    """`results` with each setting in `names` topped up to `episodes` evaluation episodes: the
-    seeds after those already run (one cached task per setting and count, so the same model's
-    extension is simulated once, and the next round's "before" reuses this round's "after")."""
-    have = {r.setting: r for r in results}
-    todo = [s.model_copy(update={"episodes": episodes - have[s.name].episodes}) for s in settings
-            if s.name in names and have[s.name].episodes < episodes]
-    if not todo:
-        return results
-    offsets = {have[s.name].episodes for s in todo}
-    more: dict[str, SettingResult] = {}
-    for off in sorted(offsets):  # settings whose grid counts differ start their extension elsewhere
-        group = [s for s in todo if have[s.name].episodes == off]
-        more |= {r.setting: r for r in measure(checkpoint, digest, group, artifact_uri, timeout_s, rollout,
-                                               seed_offset=off)}
-    return [r.merged(more[r.setting]) if r.setting in more else r for r in results]
+def extension_jobs(have: dict[str, int], settings: list[Setting], names: list[str],
+                   episodes: int) -> list[tuple[Setting, int]]:
+    """The top-up of each setting in `names` from the `have[name]` evaluation episodes it has to
+    `episodes`: the seeds right after those (a setting with enough already needs none)."""
+    return [(s.model_copy(update={"episodes": episodes - have[s.name]}), have[s.name]) for s in settings
+            if s.name in names and have[s.name] < episodes]
+
+
+def merge_extensions(results: list[SettingResult], more: list[SettingResult]) -> list[SettingResult]:
+    extra = {r.setting: r for r in more}
+    return [r.merged(extra[r.setting]) if r.setting in extra else r for r in results]
+
+
+def evaluate(checkpoint: str, digest: str, artifact_uri: str | None, settings: list[Setting], names: list[str],
+             episodes: int, timeout_s: float, rollout: RolloutConfig | None = None) -> list[SettingResult]:
+    """`measure` of every setting, and the settings in `names` topped up to `episodes` evaluation
+    episodes (the seeds right after the grid's), all submitted at once. One cached task per
+    setting and count, so the same model's extension is simulated once, and the next round's
+    "before" reuses this round's "after"."""
+    jobs = [(s, 0) for s in settings]
+    ext = extension_jobs({s.name: s.episodes for s in settings}, settings, names, episodes)
+    futures = submit_measures(checkpoint, digest, jobs + ext, artifact_uri, timeout_s, rollout)
+    done = wait(futures, timeout_s)
+    merged = merge_extensions(done[: len(jobs)], done[len(jobs):])
+    _describe(merged)
+    return merged
 
 
 def log_measure(client: MlflowClient, rnd: Round, before: list[SettingResult]) -> None:
@@ -323,14 +343,24 @@ def select_boundary(client: MlflowClient, rnd: Round, results: list[SettingResul
 
 def collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
             cfg: LoopConfig) -> Dataset:
+    return finish_collect(client, rnd, deployed, cfg, submit_collect(client, rnd, deployed, settings, cfg))
+
+
+def submit_collect(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
+                   cfg: LoopConfig) -> list:
+    """One cached `collect` task per boundary setting, on the round's block of collection seeds."""
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.collect, cfg.timeouts.task_s)
     # every round (with collect.fresh_starts) and every retry after a rejected candidate collects on new starts
     block = collect_block(rnd.round, rnd.info.get("attempt", 0), cfg.collect.fresh_starts)
     collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
     client.log_param(rnd.run_id, "collect.seed_block", str(block))
-    futures = [task_.submit(deployed.checkpoint, deployed.digest, s, collect_cfg, code, deployed.artifact_uri,
-                            cfg.rollout) for s in settings]
+    return [task_.submit(deployed.checkpoint, deployed.digest, s, collect_cfg, code, deployed.artifact_uri,
+                         cfg.rollout) for s in settings]
+
+
+def finish_collect(client: MlflowClient, rnd: Round, deployed: Deployed, cfg: LoopConfig, futures: list) -> Dataset:
+    """The collected rollouts of `submit_collect`'s tasks, logged and saved as the round's dataset."""
     stats = wait(futures, cfg.timeouts.task_s)
     rollouts = [r for st in stats for r in st.rollouts]
     per_setting: dict[str, float] = {}
