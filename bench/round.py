@@ -17,7 +17,9 @@ loaded in every worker first, env pools empty, as in a flow run):
    no MLflow);
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
    caching disabled so every stage really runs), timed by stage inside the flow.
-orchestration_fraction = (flow round - bare round) / flow round.
+orchestration_fraction = (flow round - bare round) / flow round. `steal_bare` / `steal_flow`: the
+share of CPU time the hypervisor gave to other guests during each (/proc/stat), the mark of a
+noisy host: compare rounds only where it is low.
 Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
 """
 from __future__ import annotations
@@ -28,6 +30,23 @@ import os
 import tempfile
 import time
 from pathlib import Path
+
+
+def cpu_times() -> list[int] | None:
+    """The machine's aggregate CPU jiffies (/proc/stat: user .. steal), None where it is absent."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(x) for x in f.readline().split()[1:9]]
+    except OSError:
+        return None
+
+
+def steal_fraction(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of CPU time the hypervisor gave to others between two `cpu_times` (a noisy host's mark)."""
+    if before is None or after is None:
+        return None
+    d = [b - a for a, b in zip(before, after)]
+    return round(d[7] / max(sum(d), 1), 3)
 
 
 def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
@@ -155,7 +174,9 @@ def main(argv: list[str] | None = None) -> dict:
             t0 = time.perf_counter()
             before = measure_on(dask, loop, checkpoint, settings)
             measure_s = time.perf_counter() - t0
+        cpu0 = cpu_times()
         bare = bare_round(dask, loop, checkpoint, settings, tmp, before)
+        bare_steal = steal_fraction(cpu0, cpu_times())
     bare_s = sum(bare.values())
     with prefect_test_harness(server_startup_timeout=120):
         with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
@@ -165,7 +186,9 @@ def main(argv: list[str] | None = None) -> dict:
         with cluster() as c, Client(c) as dask:
             warm(dask)
             loop.runner.address = c.scheduler_address
+            cpu0 = cpu_times()
             out = secl(config=loop)["rounds"][0]
+            flow_steal = steal_fraction(cpu0, cpu_times())
     flow_stages = out["seconds"]
     round_s = out["round_seconds"]
     print(f"{'stage':16s} {'bare s':>8s} {'flow s':>8s}")
@@ -182,6 +205,7 @@ def main(argv: list[str] | None = None) -> dict:
               "orchestration_fraction": round((round_s - bare_s) / round_s, 3),
               "mode": "cold" if args.cold else "steady",
               "measure_s": None if measure_s is None else round(measure_s, 2), "cold_round_s": round(cold_s, 2),
+              "steal_bare": bare_steal, "steal_flow": flow_steal,
               "stages_flow_s": {k: round(v, 2) for k, v in flow_stages.items()},
               "stages_bare_s": {k: round(v, 2) for k, v in bare.items()}, "profile": args.profile}
     print(json.dumps(result))

@@ -27,9 +27,11 @@ of generating it again (counted in `reused`). `repeats` counts generated thought
 row's previous thought for the same status, which is what the option saves.
 
 Thoughts are decoded with drafts (`drafts=True`, the default; Algorithm 1 unchanged): the
-row's last thought for the same status is checked in one teacher-forced pass, and only what it
-gets wrong is decoded token by token (`SentinelPolicy.generate_thought`). Greedy decoding is
-deterministic, so the thoughts are the ones decoding without drafts gives.
+row's last thought for the same status (or, for a row with none yet, the last one any row of
+this controller generated for that status, in this or an earlier episode) is checked in one
+teacher-forced pass, and only what it gets wrong is decoded token by token
+(`SentinelPolicy.generate_thought`). Greedy decoding is deterministic, so the thoughts are the
+ones decoding without drafts gives, whatever the draft.
 """
 from __future__ import annotations
 
@@ -106,6 +108,8 @@ class SentinelController:
         self.status = torch.full((n,), NORMAL, dtype=torch.long)
         self.last_thought: list[tuple[int, str, str] | None] = [None] * n  # (status, thought, memory after)
         self.drafts: list[dict[int, list[int]]] = [{} for _ in range(n)]  # row -> status -> last thought's ids
+        if not hasattr(self, "shared_drafts"):  # status -> the last thought of any row, kept across episodes
+            self.shared_drafts: dict[int, list[int]] = {}
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = 0
@@ -182,14 +186,14 @@ class SentinelController:
             sel = think.nonzero().flatten()
             # 'always' on a Normal step: re-reason from scratch (the plan), memory kept
             gen_status = torch.where(status[sel] == NORMAL, torch.full_like(status[sel], INITIAL), status[sel])
-            drafts = [self.drafts[int(rows[i])].get(int(g)) for i, g in zip(sel.tolist(), gen_status.tolist())] \
-                if self.use_drafts else None
+            drafts = [self.drafts[int(rows[i])].get(int(g), self.shared_drafts.get(int(g)))
+                      for i, g in zip(sel.tolist(), gen_status.tolist())] if self.use_drafts else None
             ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status, drafts)
             self.reasoning_calls += 1
             changed, applied = [], False  # rows whose memory text the thought changed: only they are re-encoded
             for i, tok, g in zip(sel.tolist(), ids, gen_status.tolist()):
                 r, s = int(rows[i]), int(status[i])
-                self.drafts[r][g] = tok
+                self.drafts[r][g] = self.shared_drafts[g] = tok
                 text = self.policy.tokenizer.decode(tok)
                 self.thought_tokens += len(tok) + 1
                 self.thinking_rows += 1

@@ -331,9 +331,14 @@ def test_controller_thoughts_and_actions_are_the_same_with_and_without_drafts():
     for drafts in (True, False):
         ctl = SentinelController(policy, CFG, "push the cube", drafts=drafts)
         ctl.reset([5, 6, 7])
-        runs.append((torch.stack([ctl.act(states[t]) for t in range(16)]), [(x.env, x.thought) for x in ctl.log]))
+        acts = [ctl.act(states[t]) for t in range(16)]
+        log = [(x.env, x.thought) for x in ctl.log]
+        ctl.reset([8, 9])  # the next episodes start from the drafts of the last ones (shared_drafts)
+        acts += [ctl.act(states[t, :2]) for t in range(8)]
+        runs.append((torch.cat(acts), log + [(x.env, x.thought) for x in ctl.log], dict(ctl.shared_drafts)))
     assert torch.equal(runs[0][0], runs[1][0])
     assert runs[0][1] == runs[1][1] and len(runs[0][1]) >= 9
+    assert runs[0][2]  # the second episodes started from the first ones' thoughts as drafts
 
 
 def test_only_rows_whose_memory_changed_are_re_encoded_with_the_same_actions():
