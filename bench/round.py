@@ -25,6 +25,7 @@ Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import tempfile
@@ -49,6 +50,9 @@ def steal_fraction(before: list[int] | None, after: list[int] | None) -> float |
     return round(d[7] / max(sum(d), 1), 3)
 
 
+_SUBMITTED = itertools.count()  # Dask priorities in submission order, as `stages.submit_in_order`
+
+
 def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
     """`workers.measure_setting` per (setting, first seed offset) job on the Dask `client`, submitted
     longest first as `stages.submit_measures` does; the futures, in job order."""
@@ -56,7 +60,8 @@ def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
 
     order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
     futures = {i: client.submit(workers.measure_setting, ckpt, jobs[i][0], jobs[i][0].episodes, jobs[i][1],
-                                cfg.rollout, rules[i] if rules else None, pure=False) for i in order}
+                                cfg.rollout, rules[i] if rules else None, pure=False, priority=-next(_SUBMITTED))
+               for i in order}
     return [futures[i] for i in range(len(jobs))]
 
 
@@ -93,8 +98,10 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     t["select_boundary"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # collect, and beside it the boundary's extra "before" episodes
     chosen = [s for s in settings if s.name in boundary]
-    pending = client.map(workers.collect_setting, [checkpoint] * len(chosen), chosen, [cfg.collect] * len(chosen),
-                         [cfg.rollout] * len(chosen), pure=False)
+    pending = {s.name: client.submit(workers.collect_setting, checkpoint, s, cfg.collect, cfg.rollout, pure=False,
+                                     priority=-next(_SUBMITTED))
+               for s in sorted(chosen, key=lambda s: -s.max_episode_steps)}  # longest first, as stages.submit_collect
+    pending = [pending[s.name] for s in chosen]
     topup = submit_on(client, cfg, checkpoint,
                       extension_jobs({r.setting: r.episodes for r in before}, settings, boundary, extra))
     stats = client.gather(pending)

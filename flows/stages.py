@@ -5,12 +5,14 @@ writes what it produced to the round's MLflow run. Nothing here simulates or tra
 """
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import dask
 import numpy as np
 import pandas as pd
 from mlflow.tracking import MlflowClient
@@ -240,16 +242,29 @@ def wait(futures: list, timeout_s: float) -> list:
     return [f.result(timeout=2 * timeout_s + 120) for f in futures]
 
 
+_SUBMITTED = itertools.count()
+
+
+def submit_in_order(submit):
+    """`submit()` (a task's `.submit(...)`) with a Dask priority below every earlier submission's,
+    so the scheduler starts tasks in the order the flow submits them. Without it Dask treats
+    submissions less than `fifo_timeout` (100 ms) apart as simultaneous and breaks the tie
+    arbitrarily: a round's longest collection task could start last and run alone at the end.
+    Other task runners ignore the annotation."""
+    with dask.annotate(priority=-next(_SUBMITTED)):
+        return submit()
+
+
 def submit_measures(checkpoint: str, digest: str, jobs: list[tuple[Setting, int]], artifact_uri: str | None,
                     timeout_s: float, rollout: RolloutConfig | None = None, rule: dict | None = None) -> list:
     """One cached `measure` task per (setting, first seed offset) job, submitted longest first
-    (Dask runs tasks in submission order, so a long setting does not start last); the futures,
-    in job order."""
+    and started in that order (`submit_in_order`), so a long setting does not start last; the
+    futures, in job order."""
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.measure, timeout_s)
     order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
-    futures = {i: task_.submit(checkpoint, digest, jobs[i][0], jobs[i][0].episodes, code, artifact_uri, rollout,
-                               rule, jobs[i][1]) for i in order}
+    futures = {i: submit_in_order(lambda i=i: task_.submit(checkpoint, digest, jobs[i][0], jobs[i][0].episodes, code,
+                                                          artifact_uri, rollout, rule, jobs[i][1])) for i in order}
     return [futures[i] for i in range(len(jobs))]
 
 
@@ -355,8 +370,12 @@ def submit_collect(client: MlflowClient, rnd: Round, deployed: Deployed, setting
     block = collect_block(rnd.round, rnd.info.get("attempt", 0), cfg.collect.fresh_starts)
     collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
     client.log_param(rnd.run_id, "collect.seed_block", str(block))
-    return [task_.submit(deployed.checkpoint, deployed.digest, s, collect_cfg, code, deployed.artifact_uri,
-                         cfg.rollout) for s in settings]
+    # longest first, as measure: a setting's episodes run to its step limit when they fail
+    order = sorted(range(len(settings)), key=lambda i: -settings[i].max_episode_steps)
+    futures = {i: submit_in_order(lambda i=i: task_.submit(deployed.checkpoint, deployed.digest, settings[i],
+                                                          collect_cfg, code, deployed.artifact_uri, cfg.rollout))
+               for i in order}
+    return [futures[i] for i in range(len(settings))]
 
 
 def finish_collect(client: MlflowClient, rnd: Round, deployed: Deployed, cfg: LoopConfig, futures: list) -> Dataset:
