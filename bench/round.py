@@ -56,9 +56,10 @@ _SUBMITTED = itertools.count()  # Dask priorities in submission order, as `stage
 def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
     """`workers.measure_setting` per (setting, first seed offset) job on the Dask `client`, submitted
     longest first as `stages.submit_measures` does; the futures, in job order."""
+    from flows.stages import longest_first
     from sentinel import workers
 
-    order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
+    order = longest_first([s for s, _ in jobs])
     futures = {i: client.submit(workers.measure_setting, ckpt, jobs[i][0], jobs[i][0].episodes, jobs[i][1],
                                 cfg.rollout, rules[i] if rules else None, pure=False, priority=-next(_SUBMITTED))
                for i in order}
@@ -73,7 +74,7 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     """The flow's round as plain calls: the same episodes, seeds, selection rule and training,
     submitted as the flow submits them. `before`: the deployed model's measure, already run (the
     steady state); None: run it."""
-    from flows.stages import extension_jobs, merge_extensions
+    from flows.stages import extension_jobs, longest_first, merge_extensions
     from sentinel import learn, verdict, workers
     from sentinel.boundary import select_boundary
     from sentinel.checkpoint import save_adapter_dir
@@ -98,10 +99,9 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     t["select_boundary"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # collect, and beside it the boundary's extra "before" episodes
     chosen = [s for s in settings if s.name in boundary]
-    pending = {s.name: client.submit(workers.collect_setting, checkpoint, s, cfg.collect, cfg.rollout, pure=False,
-                                     priority=-next(_SUBMITTED))
-               for s in sorted(chosen, key=lambda s: -s.max_episode_steps)}  # longest first, as stages.submit_collect
-    pending = [pending[s.name] for s in chosen]
+    pending = {i: client.submit(workers.collect_setting, checkpoint, chosen[i], cfg.collect, cfg.rollout, pure=False,
+                                priority=-next(_SUBMITTED)) for i in longest_first(chosen)}  # as stages.submit_collect
+    pending = [pending[i] for i in range(len(chosen))]
     topup = submit_on(client, cfg, checkpoint,
                       extension_jobs({r.setting: r.episodes for r in before}, settings, boundary, extra))
     stats = client.gather(pending)

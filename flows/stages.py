@@ -255,6 +255,11 @@ def submit_in_order(submit):
         return submit()
 
 
+def longest_first(settings: list[Setting]) -> list[int]:
+    """Indices of `settings`, the most env steps a task can take first (failures run to the limit)."""
+    return sorted(range(len(settings)), key=lambda i: -settings[i].max_episode_steps * settings[i].episodes)
+
+
 def submit_measures(checkpoint: str, digest: str, jobs: list[tuple[Setting, int]], artifact_uri: str | None,
                     timeout_s: float, rollout: RolloutConfig | None = None, rule: dict | None = None) -> list:
     """One cached `measure` task per (setting, first seed offset) job, submitted longest first
@@ -262,7 +267,7 @@ def submit_measures(checkpoint: str, digest: str, jobs: list[tuple[Setting, int]
     futures, in job order."""
     code, _ = codeversion.current()
     task_ = tasks.bounded(tasks.measure, timeout_s)
-    order = sorted(range(len(jobs)), key=lambda i: -jobs[i][0].max_episode_steps * jobs[i][0].episodes)
+    order = longest_first([s for s, _ in jobs])
     futures = {i: submit_in_order(lambda i=i: task_.submit(checkpoint, digest, jobs[i][0], jobs[i][0].episodes, code,
                                                           artifact_uri, rollout, rule, jobs[i][1])) for i in order}
     return [futures[i] for i in range(len(jobs))]
@@ -371,7 +376,7 @@ def submit_collect(client: MlflowClient, rnd: Round, deployed: Deployed, setting
     collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
     client.log_param(rnd.run_id, "collect.seed_block", str(block))
     # longest first, as measure: a setting's episodes run to its step limit when they fail
-    order = sorted(range(len(settings)), key=lambda i: -settings[i].max_episode_steps)
+    order = longest_first(settings)
     futures = {i: submit_in_order(lambda i=i: task_.submit(deployed.checkpoint, deployed.digest, settings[i],
                                                           collect_cfg, code, deployed.artifact_uri, cfg.rollout))
                for i in order}

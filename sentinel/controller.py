@@ -94,6 +94,7 @@ class SentinelController:
             raise ValueError(f"reasoning must be 'on_demand', 'never' or 'always', got {self.reasoning!r}")
         self.instr = self.policy.tokenizer.batch([instruction])
         self._prefix_cache: dict[str, list[Prefix]] = {}
+        self.shared_drafts: dict[int, list[int]] = {}  # status -> the last thought of any row, kept across episodes
         self.reset(0)
 
     def reset(self, seeds: int | Sequence[int]) -> None:
@@ -108,8 +109,6 @@ class SentinelController:
         self.status = torch.full((n,), NORMAL, dtype=torch.long)
         self.last_thought: list[tuple[int, str, str] | None] = [None] * n  # (status, thought, memory after)
         self.drafts: list[dict[int, list[int]]] = [{} for _ in range(n)]  # row -> status -> last thought's ids
-        if not hasattr(self, "shared_drafts"):  # status -> the last thought of any row, kept across episodes
-            self.shared_drafts: dict[int, list[int]] = {}
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = 0
