@@ -36,7 +36,7 @@ __all__ = ["GRIDS_DIR", "GridDefaults", "Setting", "SettingsError", "SettingsGri
 GRIDS_DIR = Path(__file__).parent / "grids"
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 RESERVED_ENV_KWARGS = frozenset(
-    {"obs_mode", "control_mode", "sim_backend", "num_envs", "render_mode", "max_episode_steps"}
+    {"obs_mode", "reward_mode", "control_mode", "sim_backend", "num_envs", "render_mode", "max_episode_steps"}
 )
 """gym.make arguments that `make_env` sets itself; a setting may not override them."""
 

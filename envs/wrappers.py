@@ -4,6 +4,7 @@
 * `ObservationNoise` adds Gaussian noise to that vector.
 * `ActionDisturbance` is Sentinel-VLA's execution disturbance: with probability `prob` per step
   and env, uniform noise in [-magnitude, magnitude] is added to every action dimension.
+* `InferenceMode` (outermost) runs reset, step and render under `torch.inference_mode()`.
 
 The two random wrappers draw from their own `torch.Generator`, seeded at construction with
 `seed` and re-seeded by every `reset(seed=...)`, so a seeded episode is reproducible.
@@ -21,7 +22,7 @@ from envs.families import Family
 from envs.observation import GRASP_INFO, STATE_DIM, observe
 
 __all__ = [
-    "ActionDisturbance", "ActionDisturbanceParams", "ObservationNoise", "ObservationNoiseParams",
+    "ActionDisturbance", "ActionDisturbanceParams", "InferenceMode", "ObservationNoise", "ObservationNoiseParams",
     "SECLObservation", "WRAPPER_PARAMS", "WRAPPERS",
 ]
 
@@ -88,6 +89,31 @@ class SECLObservation(gym.Wrapper):
         _, reward, terminated, truncated, info = self.env.step(action)
         grasped = info.get(GRASP_INFO.get(self.family, ""))
         return observe(self.env, self.family, is_grasped=grasped), reward, terminated, truncated, info
+
+
+class InferenceMode(gym.Wrapper):
+    """Run the wrapped env's reset, step and render under `torch.inference_mode()`.
+
+    On the CPU, ManiSkill steps one env with many tiny torch ops (the controller's pose and
+    quaternion algebra, the grasp test); without autograd's bookkeeping each op is cheaper, and a
+    raw step ran 10-20% faster (2026-12-17: `bench.rollout` and README "Rollout throughput"). The
+    numbers are the same kernels' numbers, so episodes are bit-identical.
+
+    What these calls return are inference tensors: read them, copy them, compute on them, but do
+    not modify one in place outside inference mode (torch refuses with a RuntimeError).
+    """
+
+    def reset(self, *, seed=None, options=None):
+        with torch.inference_mode():
+            return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        with torch.inference_mode():
+            return self.env.step(action)
+
+    def render(self):
+        with torch.inference_mode():
+            return self.env.render()
 
 
 class ObservationNoise(_SeededWrapper):
