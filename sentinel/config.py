@@ -179,7 +179,8 @@ class RolloutConfig(_Cfg):
     envs_per_worker: int = Field(4, gt=0, le=64, description="CPU envs a worker steps side by side, their states "
                                  "stacked into one policy call (K). Outcomes do not depend on it (same seeds, same "
                                  "episodes). Chosen by `python -m bench.rollout --sweep`: K = 4 ran as fast as 8 and "
-                                 "builds half the envs (about 0.36 s each, once per setting and worker).")
+                                 "builds half the envs (once per setting and worker; 0.36 s each then, 0.08 s since the env is built "
+                                 "without a renderer).")
     backend: Literal["auto", "cpu", "gpu"] = Field(
         "auto", description="'auto': with CUDA, all episodes of a setting run as one physx_cuda batch (one sampler "
         "seed per env); without it, K CPU envs. 'cpu' / 'gpu' force one.")
@@ -187,8 +188,8 @@ class RolloutConfig(_Cfg):
         "float64", description="Inference precision. float64 keeps a row's actions independent of the batch it is "
         "in (float32 products differ in the last bits with the batch size); the policy is small enough that it "
         "costs little on a CPU.")
-    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.3 s an "
-                              "episode): episodes become bit-identical whatever ran before in the env. Off, CPU "
+    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (0.09-0.12 s "
+                              "an episode on 2 CPU cores, 2026-12-17): episodes become bit-identical whatever ran before in the env. Off, CPU "
                               "PhysX keeps some solver state across resets (rare 1e-5 drifts at first contact).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")

@@ -12,7 +12,7 @@ are reproducible and comparable across rounds.
 CPU PhysX keeps some solver state across resets (measured: after other episodes, 1 of 12
 PickCube episodes drifted by 1e-5 at its first contact), so an episode can depend on what its
 env ran before. `fresh_scene=True` rebuilds the scene at every reset (ManiSkill's reconfigure,
-about 0.3 s an episode on a CPU) and makes every episode independent of its history; the
+about 0.1 s an episode on a CPU) and makes every episode independent of its history; the
 default reuses the scene.
 """
 from __future__ import annotations
