@@ -1,6 +1,6 @@
 """Wall time of one smoke round, by stage, and the fraction spent in Prefect + MLflow.
 
-    python -m bench.round [--profile smoke] [--checkpoint DIR] [--cold]
+    python -m bench.round [--profile smoke] [--checkpoint DIR] [--cold] [--flow-first]
 
 By default the round is the loop's steady state: the deployed model's measure stage is served
 from its earlier evaluation (here W_base's round-0 row, which the pretrain flow measures and
@@ -12,14 +12,17 @@ reads no cache at all: every stage of the round runs, the measure included.
 Each on a fresh local Dask cluster (same worker count, same cores; imports and the policy
 loaded in every worker first, env pools empty, as in a flow run):
 1. the round as plain function calls: measure -> select (sequential, own seeds) -> collect
-   (+ the boundary's "before" top-up beside it) -> train -> fuse -> evaluate (+ top-up) ->
-   verdict (Dask `client.submit` of the same worker functions, in the flow's order, no Prefect,
-   no MLflow);
+   (+ the boundary's "before" top-up beside it) -> train -> fuse -> evaluate (+ top-up, + the
+   videos' episodes and MP4s beside it, not logged) -> verdict (Dask `client.submit` of the
+   same worker functions, in the flow's order, no Prefect, no MLflow);
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
    caching disabled so every stage really runs), timed by stage inside the flow.
-orchestration_fraction = (flow round - bare round) / flow round. `steal_bare` / `steal_flow`: the
-share of CPU time the hypervisor gave to other guests during each (/proc/stat), the mark of a
-noisy host: compare rounds only where it is low.
+orchestration_fraction = (flow round - bare round) / flow round. The two rounds run one after
+the other, bare first (`--flow-first`: the flow first), so a host whose speed drifts between them
+biases the fraction; the JSON's `order` says which ran first, and a fraction is worth reporting
+only where both orders agree. `steal_bare` / `steal_flow`: the share of CPU time the hypervisor
+gave to other guests during each (/proc/stat), the mark of a noisy host: compare rounds only
+where it is low.
 Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
 """
 from __future__ import annotations
@@ -75,7 +78,7 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     submitted as the flow submits them. `before`: the deployed model's measure, already run (the
     steady state); None: run it."""
     from flows.stages import extension_jobs, longest_first, merge_extensions
-    from sentinel import learn, verdict, workers
+    from sentinel import learn, verdict, video, workers
     from sentinel.boundary import select_boundary
     from sentinel.checkpoint import save_adapter_dir
     from sentinel.sequential import SequentialRule, sequential_boundary
@@ -119,12 +122,18 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     cand, _ = learn.fuse_into_checkpoint(checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
                                          work / "bare" / "candidate", 1, cfg.secl.fusion)
     t["fuse"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0 = time.perf_counter()  # the videos' tasks first, beside the evaluation, as `stages.submit_videos`
+    videos = [client.submit(video.record, [checkpoint, str(cand)], chosen[i], chosen[i].seed, cfg.rollout,
+                            pure=False, priority=-next(_SUBMITTED)) for i in longest_first(chosen)] if cfg.videos else []
     jobs = [(s, 0) for s in settings]
     done = client.gather(submit_on(client, cfg, str(cand), jobs + extension_jobs(
         {s.name: s.episodes for s in settings}, settings, boundary, extra)))
     after = merge_extensions(done[: len(jobs)], done[len(jobs):])
     t["evaluate"] = time.perf_counter() - t0
+    if videos:
+        t0 = time.perf_counter()
+        client.gather(videos)
+        t["videos"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary}, cfg.verdict.bootstrap)
     t["verdict"] = time.perf_counter() - t0
@@ -137,6 +146,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--checkpoint", default=None, help="W_base to start from (default: the committed smoke policy)")
     ap.add_argument("--cold", action="store_true",
                     help="read no cache: the round's measure runs too (default: served from W_base's round-0 row)")
+    ap.add_argument("--flow-first", action="store_true",
+                    help="run the flow round before the bare one (default: bare first); on a host whose speed drifts, "
+                         "run both orders and compare `orchestration_fraction`")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
@@ -174,33 +186,44 @@ def main(argv: list[str] | None = None) -> dict:
         dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
                      for w in dask.scheduler_info()["workers"]])
 
-    with cluster() as c, Client(c) as dask:
-        warm(dask)
-        before, measure_s = None, None
-        if not args.cold:  # W_base's measure, which the steady-state round reuses (timed, not in the round)
-            t0 = time.perf_counter()
-            before = measure_on(dask, loop, checkpoint, settings)
-            measure_s = time.perf_counter() - t0
-        cpu0 = cpu_times()
-        bare = bare_round(dask, loop, checkpoint, settings, tmp, before)
-        bare_steal = steal_fraction(cpu0, cpu_times())
-    bare_s = sum(bare.values())
-    with prefect_test_harness(server_startup_timeout=120):
-        with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
-            pre = pretrain_profile(args.profile).model_copy(update={"tracking": tracking, "checkpoint": checkpoint})
-            pre.runner.address = c.scheduler_address
-            pretrain(config=pre)
+    def run_bare() -> tuple[dict[str, float], float | None, float | None]:
         with cluster() as c, Client(c) as dask:
             warm(dask)
-            loop.runner.address = c.scheduler_address
+            before, measure_s = None, None
+            if not args.cold:  # W_base's measure, which the steady-state round reuses (timed, not in the round)
+                t0 = time.perf_counter()
+                before = measure_on(dask, loop, checkpoint, settings)
+                measure_s = time.perf_counter() - t0
             cpu0 = cpu_times()
-            out = secl(config=loop)["rounds"][0]
-            flow_steal = steal_fraction(cpu0, cpu_times())
+            stages_s = bare_round(dask, loop, checkpoint, settings, tmp, before)
+            return stages_s, measure_s, steal_fraction(cpu0, cpu_times())
+
+    def run_flow() -> tuple[dict, float | None]:
+        with prefect_test_harness(server_startup_timeout=120):
+            with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
+                pre = pretrain_profile(args.profile).model_copy(update={"tracking": tracking,
+                                                                        "checkpoint": checkpoint})
+                pre.runner.address = c.scheduler_address
+                pretrain(config=pre)
+            with cluster() as c, Client(c) as dask:
+                warm(dask)
+                loop.runner.address = c.scheduler_address
+                cpu0 = cpu_times()
+                result = secl(config=loop)["rounds"][0]
+                return result, steal_fraction(cpu0, cpu_times())
+
+    if args.flow_first:
+        out, flow_steal = run_flow()
+        bare, measure_s, bare_steal = run_bare()
+    else:
+        bare, measure_s, bare_steal = run_bare()
+        out, flow_steal = run_flow()
+    bare_s = sum(bare.values())
     flow_stages = out["seconds"]
     round_s = out["round_seconds"]
     print(f"{'stage':16s} {'bare s':>8s} {'flow s':>8s}")
     for k in ["deploy", "measure", "select_boundary", "collect", "train_adapter", "fuse",
-              "evaluate", "verdict", "register"]:
+              "evaluate", "videos", "verdict", "register"]:
         print(f"{k:16s} {bare.get(k, 0.0):8.2f} {flow_stages.get(k, 0.0):8.2f}")
     print(f"{'total':16s} {bare_s:8.2f} {round_s:8.2f}   (flow round status: {out['status']})")
     if measure_s is not None:
@@ -211,6 +234,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"round_s": round(round_s, 2), "bare_round_s": round(bare_s, 2),
               "orchestration_fraction": round((round_s - bare_s) / round_s, 3),
               "mode": "cold" if args.cold else "steady",
+              "order": "flow, bare" if args.flow_first else "bare, flow",
               "measure_s": None if measure_s is None else round(measure_s, 2), "cold_round_s": round(cold_s, 2),
               "steal_bare": bare_steal, "steal_flow": flow_steal,
               "stages_flow_s": {k: round(v, 2) for k, v in flow_stages.items()},

@@ -60,8 +60,9 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         if not boundary:
             return stages.end_round(client, rnd, "empty-boundary",
                                     f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
+        chosen = [s for s in settings if s.name in boundary]
         with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
-            pending = stages.submit_collect(client, rnd, deployed, [s for s in settings if s.name in boundary], cfg)
+            pending = stages.submit_collect(client, rnd, deployed, chosen, cfg)
             topup = stages.submit_measures(deployed.checkpoint, deployed.digest, stages.extension_jobs(
                 {r.setting: r.episodes for r in before}, settings, boundary, cfg.verdict.boundary_episodes),
                 deployed.artifact_uri, cfg.timeouts.task_s, cfg.rollout)
@@ -74,20 +75,19 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         online = None
         if cfg.evaluate_online:
             with clock("evaluate_online"):
-                online = stages.evaluate_online(client, rnd, deployed, online_dir,
-                                                [s for s in settings if s.name in boundary], cfg.timeouts.task_s,
+                online = stages.evaluate_online(client, rnd, deployed, online_dir, chosen, cfg.timeouts.task_s,
                                                 cfg.rollout)
         with clock("fuse"):
             candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
-        with clock("evaluate"):
+        with clock("evaluate"):  # the videos' tasks first, so they run beside the evaluation, not after it
+            videos = stages.submit_videos(client, rnd, deployed, candidate, chosen, cfg) if cfg.videos else None
             after = stages.evaluate(candidate.checkpoint, candidate.digest, candidate.artifact_uri, settings,
                                     boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
             matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online,
                                            candidate.artifact_uri)
-        if cfg.videos:
-            with clock("videos"):
-                stages.record_videos(client, rnd, deployed, candidate, [s for s in settings if s.name in boundary],
-                                     cfg)
+        if videos is not None:
+            with clock("videos"):  # what is left of them once the evaluation is in
+                stages.log_videos(client, rnd, deployed, chosen, videos, cfg)
         with clock("verdict"):
             judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary, candidate.artifact_uri)
         with clock("register"):

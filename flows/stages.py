@@ -502,23 +502,38 @@ def log_evaluation(client: MlflowClient, rnd: Round, deployed: Deployed, before:
     return matrix
 
 
-def record_videos(client: MlflowClient, rnd: Round, deployed: Deployed, candidate: Candidate,
-                  settings: list[Setting], cfg: LoopConfig) -> int:
-    """The first held-out episode of each boundary setting, deployed model then candidate, as MP4s in
-    the round run's `videos/` (`<setting>__before-v<k>__<outcome>.mp4`, `<setting>__after__<outcome>.mp4`).
-    A video that cannot be made is a warning (tag `secl.video_error`), never a failed round."""
-    import tempfile
-
+def submit_videos(client: MlflowClient, rnd: Round, deployed: Deployed, candidate: Candidate,
+                  settings: list[Setting], cfg: LoopConfig) -> list | None:
+    """One `video` task per boundary setting: its first held-out episode, deployed model then
+    candidate. Submitted before the candidate's evaluation, so the videos (among the round's
+    longest tasks: a worker's first rendering env takes seconds to start) run beside it rather than
+    after it. None, with a warning and tag `secl.video_error`, where they cannot be submitted."""
     try:
         code = codeversion.current()[0]
         task_ = tasks.bounded(tasks.video, cfg.timeouts.task_s)
-        futures = [task_.submit([deployed.checkpoint, candidate.checkpoint], [deployed.digest, candidate.digest], s,
-                                s.seed, code, [deployed.artifact_uri, candidate.artifact_uri], cfg.rollout)
-                   for s in settings]
-        results = wait(futures, cfg.timeouts.task_s)
+        futures = {i: submit_in_order(lambda s=settings[i]: task_.submit(
+                       [deployed.checkpoint, candidate.checkpoint], [deployed.digest, candidate.digest], s, s.seed,
+                       code, [deployed.artifact_uri, candidate.artifact_uri], cfg.rollout))
+                   for i in longest_first(settings)}
+        return [futures[i] for i in range(len(settings))]
     except Exception as e:  # noqa: BLE001
-        client.set_tag(rnd.run_id, "secl.video_error", f"{type(e).__name__}: {e}"[:4000])
-        print(f"WARNING: no videos this round ({type(e).__name__}: {e})")
+        _video_error(client, rnd, e)
+        return None
+
+
+def log_videos(client: MlflowClient, rnd: Round, deployed: Deployed, settings: list[Setting],
+               pending: list | None, cfg: LoopConfig) -> int:
+    """Wait for `submit_videos`' tasks and log their MP4s to the round run's `videos/`
+    (`<setting>__before-v<k>__<outcome>.mp4`, `<setting>__after__<outcome>.mp4`). A video that
+    cannot be made is a warning (tag `secl.video_error`), never a failed round."""
+    import tempfile
+
+    if pending is None:
+        return 0
+    try:
+        results = wait(pending, cfg.timeouts.task_s)
+    except Exception as e:  # noqa: BLE001
+        _video_error(client, rnd, e)
         return 0
     n = 0
     with tempfile.TemporaryDirectory() as tmp:
@@ -530,6 +545,11 @@ def record_videos(client: MlflowClient, rnd: Round, deployed: Deployed, candidat
         client.log_artifacts(rnd.run_id, tmp, "videos")
     print(f"videos: {n} episodes of {len(settings)} boundary settings logged to videos/")
     return n
+
+
+def _video_error(client: MlflowClient, rnd: Round, e: Exception) -> None:
+    client.set_tag(rnd.run_id, "secl.video_error", f"{type(e).__name__}: {e}"[:4000])
+    print(f"WARNING: no videos this round ({type(e).__name__}: {e})")
 
 
 @dataclass
