@@ -32,7 +32,7 @@ OBS_MODE = "none"
 """ManiSkill computes no observation of its own: `SECLObservation` builds the state vector."""
 REWARD_MODE = "none"
 """No reward: the pipeline judges episodes by the task's `success` alone, and the tasks' dense
-rewards (more grasp tests and pose algebra) took about a tenth of a CPU step (2026-12-17). The
+rewards (more grasp tests and pose algebra) took 10-14% of a CPU step (2026-12-17). The
 reward ManiSkill returns is then zeros; success, termination and the simulation are unchanged."""
 Backend = Literal["auto", "cpu", "gpu"]
 
