@@ -14,6 +14,7 @@ what the policy commanded (before any disturbance).
 """
 from __future__ import annotations
 
+import functools
 import gc
 from typing import Literal
 
@@ -61,9 +62,7 @@ def resolve_backend(backend: Backend, num_envs: int) -> str:
     raise ValueError(f"backend must be 'auto', 'cpu' or 'gpu', got {backend!r}")
 
 
-_heap_frozen = False
-
-
+@functools.cache
 def _freeze_heap() -> None:
     """Once per process, before its first env: collect, then move every object alive now (modules,
     a loaded policy) into the collector's permanent generation (`gc.freeze`).
@@ -72,11 +71,8 @@ def _freeze_heap() -> None:
     ManiSkill and a policy that scan took about two thirds of building a render-free env
     (2026-12-17). Frozen objects are skipped by it. They are only ever freed by reference counting,
     which is what a process's imports and its cached policies need."""
-    global _heap_frozen
-    if not _heap_frozen:
-        gc.collect()
-        gc.freeze()
-        _heap_frozen = True
+    gc.collect()
+    gc.freeze()
 
 
 def make_env(
