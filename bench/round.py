@@ -15,8 +15,8 @@ loaded in every worker first, env pools empty, as in a flow run):
    (+ the boundary's "before" top-up beside it) -> train -> fuse -> evaluate (+ top-up, + the
    videos' episodes and MP4s beside it, not logged) -> verdict (Dask `client.submit` of the
    same worker functions, in the flow's order, no Prefect, no MLflow);
-2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, task
-   caching disabled so every stage really runs), timed by stage inside the flow.
+2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, a fresh
+   task cache: only what this run cached itself is reused), timed by stage inside the flow.
 orchestration_fraction = (flow round - bare round) / flow round. The two rounds run one after
 the other, bare first (`--flow-first`: the flow first), so a host whose speed drifts between them
 biases the fraction; the JSON's `order` says which ran first, and a fraction is worth reporting
@@ -124,7 +124,8 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
     t["fuse"] = time.perf_counter() - t0
     t0 = time.perf_counter()  # the videos' tasks first, beside the evaluation, as `stages.submit_videos`
     videos = [client.submit(video.record, [checkpoint, str(cand)], chosen[i], chosen[i].seed, cfg.rollout,
-                            pure=False, priority=-next(_SUBMITTED)) for i in longest_first(chosen)] if cfg.videos else []
+                            pure=False, priority=-next(_SUBMITTED))
+              for i in longest_first(chosen)] if cfg.videos else []
     jobs = [(s, 0) for s in settings]
     done = client.gather(submit_on(client, cfg, str(cand), jobs + extension_jobs(
         {s.name: s.episodes for s in settings}, settings, boundary, extra)))
