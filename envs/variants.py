@@ -1,7 +1,7 @@
 """Parameterised ManiSkill tabletop tasks: one registered env per family, knobs as kwargs.
 
 Each class subclasses the built-in task and changes it only through ManiSkill's hooks
-(`_load_scene`, `_initialize_episode`, `evaluate`). Every knob defaults to the built-in
+(`_load_agent`, `_load_scene`, `_initialize_episode`, `evaluate`). Every knob defaults to the built-in
 value, and a nominal variant draws the same random numbers in the same order as the
 built-in task, so its seeded episodes are identical to the built-in ones.
 
@@ -40,6 +40,8 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs import Actor, Pose
 from transforms3d.euler import euler2quat
 
+from envs import lean
+
 NOMINAL_DENSITY = 1000.0
 """SAPIEN's default density for collision shapes (kg/m^3): the built-in cubes' density."""
 DISTRACTOR_COLOR = (1.0, 0.8, 0.0, 1.0)
@@ -74,6 +76,15 @@ def _segment_distance(points: torch.Tensor, start: torch.Tensor, end: torch.Tens
     rel = points - start[:, None, :]
     t = ((rel * seg).sum(-1) / seg.pow(2).sum(-1).clamp_min(1e-12)).clamp(0.0, 1.0)
     return torch.linalg.norm(rel - t[..., None] * seg, dim=-1)
+
+
+class _LeanAgentMixin:
+    """Loads the task's agent as ManiSkill does, then switches it to `envs.lean`'s CPU fast paths
+    (results identical; on every scene build, reconfigures included)."""
+
+    def _load_agent(self, options: dict, *args, **kwargs):
+        super()._load_agent(options, *args, **kwargs)
+        lean.adopt(self.agent)
 
 
 class _DistractorMixin:
@@ -128,7 +139,7 @@ class _DistractorMixin:
 
 
 @register_env("SECL-PickCube-v1", max_episode_steps=50)
-class SECLPickCubeEnv(_DistractorMixin, PickCubeEnv):
+class SECLPickCubeEnv(_LeanAgentMixin, _DistractorMixin, PickCubeEnv):
     """PickCube-v1 with cube size, spawn region, goal tolerance, density and a distractor as knobs."""
 
     def __init__(
@@ -211,7 +222,7 @@ class _SlideCubeMixin(_DistractorMixin):
 
 
 @register_env("SECL-PushCube-v1", max_episode_steps=50)
-class SECLPushCubeEnv(_SlideCubeMixin, PushCubeEnv):
+class SECLPushCubeEnv(_LeanAgentMixin, _SlideCubeMixin, PushCubeEnv):
     """PushCube-v1 with cube size, spawn region, goal radius, density and a distractor as knobs."""
 
     goal_direction = 1.0
@@ -226,7 +237,7 @@ class SECLPushCubeEnv(_SlideCubeMixin, PushCubeEnv):
 
 
 @register_env("SECL-PullCube-v1", max_episode_steps=50)
-class SECLPullCubeEnv(_SlideCubeMixin, PullCubeEnv):
+class SECLPullCubeEnv(_LeanAgentMixin, _SlideCubeMixin, PullCubeEnv):
     """PullCube-v1 with cube size, spawn region, goal radius, density and a distractor as knobs."""
 
     goal_direction = -1.0
@@ -241,7 +252,7 @@ class SECLPullCubeEnv(_SlideCubeMixin, PullCubeEnv):
 
 
 @register_env("SECL-StackCube-v1", max_episode_steps=50)
-class SECLStackCubeEnv(StackCubeEnv):
+class SECLStackCubeEnv(_LeanAgentMixin, StackCubeEnv):
     """StackCube-v1 with cube size, spawn region and density as knobs.
 
     It takes no distractor: cube B is already a second cube that must not be picked.

@@ -236,3 +236,51 @@ def test_gpu_backend_batches_envs():
         assert torch.isfinite(obs).all()
     finally:
         env.close()
+
+
+def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor], int]:
+    """Per-step (obs, success, grasp flag) of the scripted expert; also how many steps the lean
+    grasp test agreed with ManiSkill's own, called on the same state, while the cube was held."""
+    from mani_skill.agents.controllers.pd_ee_pose import PDEEPosController
+    from mani_skill.agents.robots.panda.panda import Panda
+
+    expert, env = make_expert(setting.family), make_env(setting)
+    trace, held = [], 0
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            expert.reset(env)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, info = env.step(expert.act(env))
+                agent, cube = env.unwrapped.agent, env.unwrapped.cubeA if setting.family == "stack_cube" else env.unwrapped.cube
+                grasped = agent.is_grasping(cube)
+                assert torch.equal(grasped, Panda.is_grasping(agent, cube))
+                arm = agent.controller.controllers["arm"]
+                assert torch.equal(arm.ee_pose_at_base.raw_pose, PDEEPosController.ee_pose_at_base.fget(arm).raw_pose)
+                held += int(grasped.any())
+                trace += [obs, info["success"], grasped]
+                done = bool(terminated[0]) or bool(truncated[0])
+    finally:
+        env.close()
+    return trace, held
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", ["pick_nominal", "stack_nominal"])
+def test_lean_fast_paths_change_nothing(name, monkeypatch):
+    """envs.lean's controller and grasp test give bit-identical episodes to ManiSkill's own code."""
+    from envs import lean
+
+    setting = load_grid("default")[name]
+    env = make_env(setting)
+    try:
+        assert isinstance(env.unwrapped.agent, lean.LeanGrasp)
+        assert type(env.unwrapped.agent.controller.controllers["arm"]) is lean.LeanEEPosController
+    finally:
+        env.close()
+    fast, held = _expert_trace(setting, [0, 1])
+    assert held > 5  # the expert held the cube, so the full grasp test ran too
+    monkeypatch.setattr(lean, "adopt", lambda agent: None)
+    plain, _ = _expert_trace(setting, [0, 1])
+    assert len(fast) == len(plain) and all(torch.equal(a, b) for a, b in zip(fast, plain))
