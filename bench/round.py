@@ -22,7 +22,10 @@ the other, bare first (`--flow-first`: the flow first), so a host whose speed dr
 biases the fraction; the JSON's `order` says which ran first, and a fraction is worth reporting
 only where both orders agree. `steal_bare` / `steal_flow`: the share of CPU time the hypervisor
 gave to other guests during each (/proc/stat), the mark of a noisy host: compare rounds only
-where it is low.
+where it is low. `cpu_s_bare` / `cpu_s_flow`: CPU seconds each round used, by process: `driver`
+(this process: the flow engine, MLflow's client and SQLite store, the Dask scheduler and nannies),
+`workers` (the Dask workers, where the episodes run) and `server` (the Prefect test server): on a
+2-core host whatever the driver and server use beside the workers is taken from them.
 Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
 """
 from __future__ import annotations
@@ -51,6 +54,28 @@ def steal_fraction(before: list[int] | None, after: list[int] | None) -> float |
         return None
     d = [b - a for a, b in zip(before, after)]
     return round(d[7] / max(sum(d), 1), 3)
+
+
+def process_cpu(worker_pids: set[int]) -> dict[str, float]:
+    """CPU seconds (user + system) used so far by this process ("driver": the flow, MLflow's client,
+    the Dask scheduler and nannies), the Dask `worker_pids`, and every other descendant ("server":
+    the Prefect test server and its helpers)."""
+    import psutil
+
+    me = psutil.Process()
+    out = {"driver": 0.0, "workers": 0.0, "server": 0.0}
+    for proc in [me, *me.children(recursive=True)]:
+        try:
+            t = proc.cpu_times()
+        except psutil.Error:  # ended between the listing and the read
+            continue
+        role = "driver" if proc.pid == me.pid else "workers" if proc.pid in worker_pids else "server"
+        out[role] += t.user + t.system
+    return out
+
+
+def cpu_used(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    return {k: round(after[k] - before[k], 1) for k in before}
 
 
 _SUBMITTED = itertools.count()  # Dask priorities in submission order, as `stages.submit_in_order`
@@ -187,6 +212,8 @@ def main(argv: list[str] | None = None) -> dict:
         dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
                      for w in dask.scheduler_info()["workers"]])
 
+    roles: dict[str, dict[str, float]] = {}  # "bare" / "flow" -> `cpu_used` by process role
+
     def run_bare() -> tuple[dict[str, float], float | None, float | None]:
         with cluster() as c, Client(c) as dask:
             warm(dask)
@@ -195,8 +222,10 @@ def main(argv: list[str] | None = None) -> dict:
                 t0 = time.perf_counter()
                 before = measure_on(dask, loop, checkpoint, settings)
                 measure_s = time.perf_counter() - t0
-            cpu0 = cpu_times()
+            cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
+            proc0 = process_cpu(pids)
             stages_s = bare_round(dask, loop, checkpoint, settings, tmp, before)
+            roles["bare"] = cpu_used(proc0, process_cpu(pids))
             return stages_s, measure_s, steal_fraction(cpu0, cpu_times())
 
     def run_flow() -> tuple[dict, float | None]:
@@ -209,8 +238,10 @@ def main(argv: list[str] | None = None) -> dict:
             with cluster() as c, Client(c) as dask:
                 warm(dask)
                 loop.runner.address = c.scheduler_address
-                cpu0 = cpu_times()
+                cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
+                proc0 = process_cpu(pids)
                 result = secl(config=loop)["rounds"][0]
+                roles["flow"] = cpu_used(proc0, process_cpu(pids))
                 return result, steal_fraction(cpu0, cpu_times())
 
     if args.flow_first:
@@ -227,6 +258,8 @@ def main(argv: list[str] | None = None) -> dict:
               "evaluate", "videos", "verdict", "register"]:
         print(f"{k:16s} {bare.get(k, 0.0):8.2f} {flow_stages.get(k, 0.0):8.2f}")
     print(f"{'total':16s} {bare_s:8.2f} {round_s:8.2f}   (flow round status: {out['status']})")
+    for name, used in roles.items():
+        print(f"CPU seconds of the {name} round: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
     if measure_s is not None:
         print(f"W_base's measure (run beforehand, reused by both rounds): {measure_s:.1f} s")
         if flow_stages.get("measure", 0.0) > 0.25 * measure_s:
@@ -238,6 +271,7 @@ def main(argv: list[str] | None = None) -> dict:
               "order": "flow, bare" if args.flow_first else "bare, flow",
               "measure_s": None if measure_s is None else round(measure_s, 2), "cold_round_s": round(cold_s, 2),
               "steal_bare": bare_steal, "steal_flow": flow_steal,
+              "cpu_s_bare": roles.get("bare"), "cpu_s_flow": roles.get("flow"),
               "stages_flow_s": {k: round(v, 2) for k, v in flow_stages.items()},
               "stages_bare_s": {k: round(v, 2) for k, v in bare.items()}, "profile": args.profile}
     print(json.dumps(result))
