@@ -262,7 +262,9 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"CPU seconds of the {name} round: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
     if measure_s is not None:
         print(f"W_base's measure (run beforehand, reused by both rounds): {measure_s:.1f} s")
-        if flow_stages.get("measure", 0.0) > 0.25 * measure_s:
+        # a cached measure still costs its task runs (about 6 s for 19 settings): only a measure long
+        # enough to tell a rerun from those (not the smoke profile's 3-4 s) is checked
+        if measure_s >= 20.0 and flow_stages.get("measure", 0.0) > 0.5 * measure_s:
             print("warning: the flow round's measure was not served from the cache (it ran again)")
     cold_s = round_s + (measure_s or 0.0)
     result = {"round_s": round(round_s, 2), "bare_round_s": round(bare_s, 2),
