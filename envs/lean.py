@@ -42,6 +42,8 @@ class LeanEEPosController(PDEEPosController):
 
     @property
     def ee_pose_at_base(self) -> Pose:
+        if self.scene.gpu_sim_enabled:  # a cache check there would be a device sync per step
+            return super().ee_pose_at_base
         root = self.root_link.pose
         raw = root.raw_pose
         if self._root_raw is None or not torch.equal(raw, self._root_raw):
