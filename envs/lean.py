@@ -7,16 +7,17 @@ this project's 2-core machine, 2026-12-17, `python -m bench.profile`):
 - `PDEEPosController.set_action` (the arm of `pd_ee_delta_pos`) computes the end effector's
   pose in the robot's base frame twice per step: once as the IK target's origin, and once as
   `current_pose` for `Kinematics.compute_ik`, whose CPU branch (pinocchio) ignores it. Each
-  costs a pose inverse and a pose product. `LeanEEPosController` computes it
-  once, and keeps the inverse of the robot's root pose while that pose is unchanged (a
-  fixed-base arm's root moves only when an episode resets it).
+  costs a pose inverse and a pose product. `LeanEEPosController` computes it once, and keeps
+  the inverse of the robot's root pose while that pose is unchanged (a fixed-base arm's root
+  moves only when an episode resets it).
 - `Panda.is_grasping` computes both fingers' contact directions and angles before it combines
   them with the contact forces. When either finger's force is below `min_force` the answer is
   False whatever the angles, which is the case at most steps. `LeanGrasp.is_grasping` returns
   it without the angles.
 
-Both classes add behaviour only (methods, and the controller's cached root inverse), so `adopt(agent)` switches an already built agent and its arm
-controller to them (`__class__` assignment). The `SECL-*-v1` envs call it from `_load_agent`,
+Both classes add behaviour only (methods, and the controller's cached root inverse), so
+`adopt(agent)` switches an already built agent and its arm controller to them (`__class__`
+assignment). The `SECL-*-v1` envs call it from `_load_agent`,
 so every scene they build, and every rebuild of it (`reconfigure`), uses them. On the GPU
 simulator (a batch of envs, where the shortcut would need a device-to-host sync each step) both
 defer to ManiSkill's code. `tests/test_envs_sim.py` checks that observations, successes and

@@ -239,8 +239,8 @@ def test_gpu_backend_batches_envs():
 
 
 def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor], int]:
-    """Per-step (obs, success, grasp flag) of the scripted expert; also how many steps the lean
-    grasp test agreed with ManiSkill's own, called on the same state, while the cube was held."""
+    """Per-step (obs, success, grasp flag) of the scripted expert, and how many steps it held the
+    cube; at every step the grasp test and base-frame pose must equal ManiSkill's own methods'."""
     from mani_skill.agents.controllers.pd_ee_pose import PDEEPosController
     from mani_skill.agents.robots.panda.panda import Panda
 
@@ -253,7 +253,8 @@ def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor
             done = False
             while not done:
                 obs, _, terminated, truncated, info = env.step(expert.act(env))
-                agent, cube = env.unwrapped.agent, env.unwrapped.cubeA if setting.family == "stack_cube" else env.unwrapped.cube
+                base = env.unwrapped
+                agent, cube = base.agent, base.cubeA if setting.family == "stack_cube" else base.cube
                 grasped = agent.is_grasping(cube)
                 assert torch.equal(grasped, Panda.is_grasping(agent, cube))
                 arm = agent.controller.controllers["arm"]
