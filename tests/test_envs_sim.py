@@ -258,13 +258,38 @@ def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor
                 grasped = agent.is_grasping(cube)
                 assert torch.equal(grasped, Panda.is_grasping(agent, cube))
                 arm = agent.controller.controllers["arm"]
-                assert torch.equal(arm.ee_pose_at_base.raw_pose, PDEEPosController.ee_pose_at_base.fget(arm).raw_pose)
+                at_base = PDEEPosController.ee_pose_at_base.fget(arm)
+                assert torch.equal(arm.ee_pose_at_base.raw_pose, at_base.raw_pose)
+                delta = torch.rand(1, 3) * 0.2 - 0.1  # a target from an arbitrary step, both ways
+                assert torch.equal(arm.compute_target_pose(at_base, delta).raw_pose,
+                                   PDEEPosController.compute_target_pose(arm, at_base, delta).raw_pose)
                 held += int(grasped.any())
                 trace += [obs, info["success"], grasped]
                 done = bool(terminated[0]) or bool(truncated[0])
     finally:
         env.close()
     return trace, held
+
+
+def test_lean_pose_product_is_maniskills_bit_for_bit():
+    """envs.lean.pose_product against ManiSkill's Pose.__mul__ on random poses, both quaternion
+    signs (the standardisation), translations only (the controller's delta) and the identity."""
+    from mani_skill.utils.structs import Pose
+
+    from envs.lean import pose_product
+
+    g = torch.Generator().manual_seed(0)
+    q = torch.nn.functional.normalize(torch.randn(400, 4, generator=g), dim=1)
+    raw = torch.cat([torch.randn(400, 3, generator=g), q], 1)
+    raw[:50, 3:] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # translation-only poses
+    assert (raw[:, 3] < 0).any() and (raw[:, 3] > 0).any()
+    for a, b in zip(raw[:200], raw[200:].flip(0)):
+        for x, y in ((a, b), (b, a)):
+            want = (Pose(raw_pose=x[None].clone()) * Pose(raw_pose=y[None].clone())).raw_pose[0]
+            got = torch.from_numpy(pose_product(x.numpy(), y.numpy()))
+            assert torch.equal(got, want), (x, y, got - want)
+    with pytest.raises(TypeError, match="float32"):
+        pose_product(raw[0].double().numpy(), raw[1].numpy())
 
 
 @pytest.mark.sim
