@@ -25,8 +25,8 @@ assignment). The `SECL-*-v1` envs call it from `_load_agent`,
 so every scene they build, and every rebuild of it (`reconfigure`), uses them. On the GPU
 simulator (a batch of envs, where the shortcut would need a device-to-host sync each step) both
 defer to ManiSkill's code. `tests/test_envs_sim.py` checks that observations, successes and
-grasp flags are bit-identical with and without them, and checks
-`pose_product` against `Pose.__mul__` bit for bit.
+grasp flags are bit-identical with and without them, and checks `pose_product` against
+`Pose.__mul__` bit for bit.
 """
 from __future__ import annotations
 

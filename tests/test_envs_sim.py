@@ -246,6 +246,7 @@ def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor
 
     expert, env = make_expert(setting.family), make_env(setting)
     trace, held = [], 0
+    deltas = torch.Generator().manual_seed(0)  # the same arbitrary IK targets in every run
     try:
         for seed in seeds:
             obs, _ = env.reset(seed=seed)
@@ -260,7 +261,7 @@ def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor
                 arm = agent.controller.controllers["arm"]
                 at_base = PDEEPosController.ee_pose_at_base.fget(arm)
                 assert torch.equal(arm.ee_pose_at_base.raw_pose, at_base.raw_pose)
-                delta = torch.rand(1, 3) * 0.2 - 0.1  # a target from an arbitrary step, both ways
+                delta = torch.rand(1, 3, generator=deltas) * 0.2 - 0.1  # an arbitrary action, both ways
                 assert torch.equal(arm.compute_target_pose(at_base, delta).raw_pose,
                                    PDEEPosController.compute_target_pose(arm, at_base, delta).raw_pose)
                 held += int(grasped.any())
@@ -273,7 +274,7 @@ def _expert_trace(setting: Setting, seeds: list[int]) -> tuple[list[torch.Tensor
 
 def test_lean_pose_product_is_maniskills_bit_for_bit():
     """envs.lean.pose_product against ManiSkill's Pose.__mul__ on random poses, both quaternion
-    signs (the standardisation), translations only (the controller's delta) and the identity."""
+    signs (the standardisation) and translation-only poses (the controller's delta)."""
     from mani_skill.utils.structs import Pose
 
     from envs.lean import pose_product
