@@ -1,13 +1,18 @@
 """The version of the code that produces a result: part of every cache key, recorded on every run.
 
-    git trees of envs/ and sentinel/  +  hash of uncommitted changes there  +  simulator and torch versions
+    git trees of envs/, sentinel/ and flows/  +  hash of uncommitted changes there  +  simulator and torch versions
 
-A cached measurement or collection is reused only if all of it is unchanged: a change to the
-controller, the policy, a task variant or the simulator gives new keys, so round k+1's "before"
-is never round k's "after" from other code. A commit that touches neither folder (a test, the
-README, a report) keeps every key. The commit itself is recorded on runs but is not part of the
-key. Without git (an installed copy), the hash covers every source file under envs/ and
-sentinel/ instead.
+A cached measurement, collection, EC-Gen shard or trained adapter is reused only if all of it is
+unchanged: a change to the controller, the policy, a task variant, the simulator, or the flow code
+that decides what a cached task is asked to do (its seed offsets, stage logic, the tasks
+themselves) gives new keys, so round k+1's "before" is never round k's "after" from other code.
+`CODE_DIRS` is every package whose code shapes a cached result: the tasks of flows/tasks.py run
+envs/ and sentinel/ code and are submitted by flows/. reports/ and bench/ are not in it: no cached
+task calls them for its result (sentinel's MLflow modules import reports.forgetting for the matrix
+and the lineage metrics, which no cached task computes), so a commit that touches only them, a
+test, the README or docs keeps every key. The commit itself is recorded on runs but is not part of
+the key. Without git (an installed copy), the hash covers every source file under `CODE_DIRS`
+instead.
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CODE_DIRS = ("envs", "sentinel")
+CODE_DIRS = ("envs", "sentinel", "flows")
 PACKAGES = ("mani-skill", "sapien", "torch")
 
 
@@ -48,11 +53,12 @@ def _tree_hash(root: Path, files: list[Path]) -> str:
 
 
 def code_version(root: Path = ROOT) -> dict[str, str]:
-    """{'git_commit', 'code_tree' (git tree ids of envs/ and sentinel/ at HEAD), 'dirty' (hash of
+    """{'git_commit', 'code_tree' (git tree ids of `CODE_DIRS` at HEAD), 'dirty' (hash of
     uncommitted changes there, or 'clean'), package versions}."""
     commit = (_git(root, "rev-parse", "HEAD") or "").strip()
     if commit:
-        trees = _git(root, "rev-parse", *(f"HEAD:{d}" for d in CODE_DIRS)) or ""
+        # one line per folder that HEAD has ("<mode> tree <id>\t<folder>"); a missing one is left out
+        trees = _git(root, "ls-tree", "HEAD", "--", *CODE_DIRS) or ""
         code_tree = hashlib.sha256(trees.encode()).hexdigest()[:16] if trees.strip() else commit
         status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *CODE_DIRS) or ""
         changed = [root / line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]

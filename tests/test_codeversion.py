@@ -1,5 +1,5 @@
-"""The code version that keys every cache: it moves with code under envs/ and sentinel/ and with
-the simulator and torch versions, and with nothing else."""
+"""The code version that keys every cache: it moves with code under envs/, sentinel/ and flows/
+and with the simulator and torch versions, and with nothing else (not reports/, bench/, docs)."""
 from __future__ import annotations
 
 import subprocess
@@ -14,10 +14,13 @@ def git(root: Path, *args: str) -> None:
 
 
 def repo(tmp_path: Path) -> Path:
-    for d in ("envs", "sentinel", "docs"):
+    for d in ("envs", "sentinel", "flows", "reports", "bench", "docs"):
         (tmp_path / d).mkdir()
     (tmp_path / "envs" / "variants.py").write_text("CUBE = 0.02\n")
     (tmp_path / "sentinel" / "controller.py").write_text("EVERY = 4\n")
+    (tmp_path / "flows" / "stages.py").write_text("COLLECT_OFFSET = 1000\n")
+    (tmp_path / "reports" / "html.py").write_text("TITLE = 'SECL'\n")
+    (tmp_path / "bench" / "round.py").write_text("ROUNDS = 3\n")
     (tmp_path / "docs" / "notes.md").write_text("notes\n")
     git(tmp_path, "init", "-q")
     git(tmp_path, "add", ".")
@@ -57,6 +60,46 @@ def test_code_version_follows_code_under_envs_and_sentinel(tmp_path):
     assert docs["git_commit"] != committed["git_commit"] and codeversion.key_of(docs) == codeversion.key_of(committed)
 
 
+def test_flows_code_shapes_cached_results_reports_and_bench_do_not(tmp_path):
+    """A flow's seed offsets and stage logic decide what a cached task computes: a change under
+    flows/ (uncommitted or committed) gives a new key; reports/ and bench/ compute no cached
+    result, so changing them keeps the key."""
+    root = repo(tmp_path)
+    clean = codeversion.code_version(root)
+
+    (root / "flows" / "stages.py").write_text("COLLECT_OFFSET = 2000\n")
+    edited = codeversion.code_version(root)
+    assert edited["dirty"] != "clean" and codeversion.key_of(edited) != codeversion.key_of(clean)
+    (root / "flows" / "tasks.py").write_text("RETRIES = 1\n")  # an untracked new flow module counts too
+    assert codeversion.code_version(root)["dirty"] not in ("clean", edited["dirty"])
+
+    git(root, "add", ".")
+    git(root, "commit", "-qm", "new seed offsets")
+    committed = codeversion.code_version(root)
+    assert committed["dirty"] == "clean" and committed["code_tree"] != clean["code_tree"]
+    assert codeversion.key_of(committed) != codeversion.key_of(clean)
+
+    (root / "reports" / "html.py").write_text("TITLE = 'SECL report'\n")
+    (root / "bench" / "round.py").write_text("ROUNDS = 5\n")
+    assert codeversion.code_version(root) == committed  # uncommitted: not part of the key
+    git(root, "commit", "-qam", "report title, bench rounds")
+    later = codeversion.code_version(root)
+    assert later["git_commit"] != committed["git_commit"] and codeversion.key_of(later) == codeversion.key_of(committed)
+
+
+def test_a_code_folder_missing_from_the_repository_is_left_out(tmp_path):
+    """A checkout without one of the folders (here flows/) still keys on the trees it has, so a
+    commit elsewhere keeps its key (a failed tree lookup would fall back to the commit)."""
+    root = repo(tmp_path)
+    git(root, "rm", "-rq", "flows")
+    git(root, "commit", "-qm", "no flows")
+    before = codeversion.code_version(root)
+    assert before["code_tree"] != before["git_commit"]
+    (root / "docs" / "notes.md").write_text("more notes\n")
+    git(root, "commit", "-qam", "docs")
+    assert codeversion.key_of(codeversion.code_version(root)) == codeversion.key_of(before)
+
+
 def test_without_git_the_key_hashes_the_source(tmp_path):
     root = tmp_path
     (root / "envs").mkdir()
@@ -65,7 +108,11 @@ def test_without_git_the_key_hashes_the_source(tmp_path):
     before = codeversion.code_version(root)
     assert before["git_commit"] == "none"
     (root / "sentinel" / "policy.py").write_text("D = 256\n")
-    assert codeversion.code_version(root)["dirty"] != before["dirty"]
+    after = codeversion.code_version(root)
+    assert after["dirty"] != before["dirty"]
+    (root / "flows").mkdir()
+    (root / "flows" / "stages.py").write_text("COLLECT_OFFSET = 1000\n")
+    assert codeversion.code_version(root)["dirty"] != after["dirty"]
 
 
 def test_runs_record_the_version():
