@@ -10,8 +10,8 @@ flow sampling), not the simulator's. Modes:
 * sentinel (`on_demand`): Algorithm 1: monitor at every policy call, think only when not Normal;
 * base (`never`): no monitor, no thoughts (the flow-matching policy alone, like PI0);
 * always: the policy is called and thinks at every env step (ECoT-style reasoning per action);
-* sentinel_nodraft: `on_demand` with every thought decoded token by token (no drafts: the
-  decoding before 2026-12-15); its thoughts and actions must equal the Sentinel's;
+* sentinel_nodraft: `on_demand` with every thought decoded token by token (no drafts: plain
+  greedy decoding); its thoughts and actions must equal the Sentinel's;
 * sentinel_reuse: `on_demand` with `thought_reuse` (a row whose status repeats its last
   thought's, memory unchanged, re-applies that thought instead of generating it): not Algorithm 1.
 

@@ -33,7 +33,7 @@ OBS_MODE = "none"
 """ManiSkill computes no observation of its own: `SECLObservation` builds the state vector."""
 REWARD_MODE = "none"
 """No reward: the pipeline judges episodes by the task's `success` alone, and the tasks' dense
-rewards (more grasp tests and pose algebra) took 10-14% of a CPU step (2026-12-17). The
+rewards (more grasp tests and pose algebra) took 10-14% of a CPU step. The
 reward ManiSkill returns is then zeros; success, termination and the simulation are unchanged."""
 Backend = Literal["auto", "cpu", "gpu"]
 
@@ -69,8 +69,9 @@ def _freeze_heap() -> None:
 
     ManiSkill runs a full `gc.collect()` every time it builds a scene; in a process holding torch,
     ManiSkill and a policy that scan took about two thirds of building a render-free env
-    (2026-12-17). Frozen objects are skipped by it. They are only ever freed by reference counting,
-    which is what a process's imports and its cached policies need."""
+    (docs/benchmarks.md, "Simulator fast paths"). Frozen objects are skipped by it. They are only
+    ever freed by reference counting, which is what a process's imports and its cached policies
+    need."""
     gc.collect()
     gc.freeze()
 
@@ -90,7 +91,7 @@ def make_env(
     sim_backend = resolve_backend(backend, num_envs)
     _freeze_heap()
     # without render_size no renderer at all: building the robot's render bodies was most of an env's
-    # construction (0.6 -> 0.23 s per env, 2026-12-17); the simulation does not use them
+    # construction (0.6 -> 0.23 s per env, docs/benchmarks.md); the simulation does not use them
     render = {"render_backend": "none"} if render_size is None else {
         "render_mode": "rgb_array", "human_render_camera_configs": {"width": render_size, "height": render_size}}
     env = gym.make(

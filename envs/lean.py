@@ -1,8 +1,8 @@
 """Leaner CPU versions of two ManiSkill hot spots, with results identical to the originals.
 
 On the CPU, ManiSkill steps one env with many tiny torch ops, and two of its methods spent
-most of a step's time on work whose result is never used or is known without it (measured on
-this project's 2-core machine, 2026-12-17, `python -m bench.profile`):
+most of a step's time on work whose result is never used or is known without it (see
+docs/benchmarks.md, "Simulator fast paths", and `python -m bench.profile`):
 
 - `PDEEPosController.set_action` (the arm of `pd_ee_delta_pos`) computes the end effector's
   pose in the robot's base frame twice per step: once as the IK target's origin, and once as

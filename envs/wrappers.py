@@ -96,7 +96,7 @@ class InferenceMode(gym.Wrapper):
 
     On the CPU, ManiSkill steps one env with many tiny torch ops (the controller's pose and
     quaternion algebra, the grasp test); without autograd's bookkeeping each op is cheaper, and a
-    raw step ran 6-20% faster (2026-12-17, three settings, README "Rollout throughput"). The
+    raw step runs 6-20% faster on three settings (docs/benchmarks.md, "Simulator fast paths"). The
     numbers are the same kernels' numbers, so episodes are bit-identical.
 
     What these calls return are inference tensors: read them, copy them, compute on them, but do

@@ -39,8 +39,8 @@ time at p = 0.35), so even p = 0 or 1 costs 12 episodes. The 50% episode target 
 errs 7.2% at the zone edges and 8.3% on the measured SRs.
 
 In the pipeline the batch is the worker's K (`rollout.envs_per_worker`, default 4): looks every
-4 episodes. Measured with `python -m bench.sequential --batch 4`: 40% of the fixed budget, exact
-worst error outside the zones 4.7%, misclassification 9.9% of the measured SRs (the fixed rule
+4 episodes. Measured with `python -m bench.sequential --batch 4` (docs/benchmarks.md): 40% of
+the fixed budget, exact worst error outside the zones 4.7%, misclassification 9.9% of the measured SRs (the fixed rule
 7.1%); with K = 8: 44%, 4.85%, 9.0%. On a GPU all episodes of a setting are one batch, so the rule is the fixed one.
 """
 from __future__ import annotations
