@@ -26,6 +26,9 @@ from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> dict:
+    from sentinel import overrides as ov
+    from sentinel.config import profile_names
+
     ap = argparse.ArgumentParser(prog="python -m bench.frontier", description=__doc__.split("\n\n")[0])
     ap.add_argument("--online", required=True, help="online adapter directory of one round")
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="the model the adapter was trained on")
@@ -33,7 +36,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--alphas", default="0.9,0.5,0")
     ap.add_argument("--fusion", choices=["ema", "residual"], default=None, help="default: the profile's")
     ap.add_argument("--round", type=int, default=1, help="the round number the candidates carry")
-    ap.add_argument("--profile", default="default", choices=["default", "smoke", "paper"])
+    ov.add_arguments(ap, profile_names())
     ap.add_argument("--cache", default=None, help="final-evaluation cache (default: a new temporary directory)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
@@ -41,7 +44,7 @@ def main(argv: list[str] | None = None) -> dict:
     from envs.settings import load_grid
     from flows import stages
     from sentinel import learn, verdict
-    from sentinel.config import loop_profile
+    from sentinel.config import loop_config
 
     from flows.ablation import final_measure
 
@@ -53,7 +56,10 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--alphas: each in [0, 1], got {bad}")
     if not (Path(args.online) / "adapter_config.json").exists():
         ap.error(f"--online: no adapter_config.json in {args.online!r}")
-    loop = loop_profile(args.profile)
+    try:
+        loop = loop_config(args.profile, args.overrides)
+    except ValueError as e:
+        ap.error(str(e))
     fusion = args.fusion or loop.secl.fusion
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
     names = {s.name for s in settings}

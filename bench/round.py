@@ -1,6 +1,6 @@
 """Wall time of one smoke round, by stage, and the fraction spent in Prefect + MLflow.
 
-    python -m bench.round [--profile smoke] [--checkpoint DIR] [--cold] [--flow-first]
+    python -m bench.round [--profile smoke] [--set KEY=VALUE ...] [--checkpoint DIR] [--cold] [--flow-first]
 
 By default the round is the loop's steady state: the deployed model's measure stage is served
 from its earlier evaluation (here W_base's round-0 row, which the pretrain flow measures and
@@ -167,8 +167,11 @@ def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) 
 
 
 def main(argv: list[str] | None = None) -> dict:
+    from sentinel import overrides as ov
+    from sentinel.config import loop_config, profile_names
+
     ap = argparse.ArgumentParser(prog="python -m bench.round")
-    ap.add_argument("--profile", default="smoke")
+    ov.add_arguments(ap, profile_names(), default="smoke")
     ap.add_argument("--checkpoint", default=None, help="W_base to start from (default: the committed smoke policy)")
     ap.add_argument("--cold", action="store_true",
                     help="read no cache: the round's measure runs too (default: served from W_base's round-0 row)")
@@ -176,6 +179,10 @@ def main(argv: list[str] | None = None) -> dict:
                     help="run the flow round before the bare one (default: bare first); on a host whose speed drifts, "
                          "run both orders and compare `orchestration_fraction`")
     args = ap.parse_args(argv)
+    try:
+        loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
+    except ValueError as e:
+        ap.error(str(e))
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
                       SECL_CACHE=str(tmp / "cache"), SECL_WORK_DIR=str(tmp / "work"),
@@ -192,13 +199,14 @@ def main(argv: list[str] | None = None) -> dict:
     from flows.pretrain import pretrain
     from flows.secl import secl
     from sentinel import workers
-    from sentinel.config import SMOKE_CHECKPOINT, TrackingConfig, loop_profile, pretrain_profile
+    from sentinel.config import SMOKE_CHECKPOINT, TrackingConfig
 
     uri = f"sqlite:///{tmp}/mlflow.db"
     MlflowClient(uri, uri).create_experiment("bench", artifact_location=str(tmp / "artifacts"))
-    tracking = TrackingConfig(tracking_uri=uri, experiment="bench", model_name="bench-policy")
+    tracking = TrackingConfig(tracking_uri=uri, experiment="bench", model_name="bench-policy").model_dump()
     # evaluate_online is a diagnostic the bare round does not run: off, so both do the same work
-    loop = loop_profile(args.profile).model_copy(update={"tracking": tracking, "evaluate_online": False})
+    changes = {**ov.as_mapping(args.overrides), "tracking": tracking, "evaluate_online": False}
+    loop = loop_config(args.profile, changes)
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
     checkpoint = str(Path(args.checkpoint or SMOKE_CHECKPOINT).resolve())
 
@@ -231,16 +239,14 @@ def main(argv: list[str] | None = None) -> dict:
     def run_flow() -> tuple[dict, float | None]:
         with prefect_test_harness(server_startup_timeout=120):
             with cluster() as c, Client(c):  # registers W_base and its round-0 row (not timed)
-                pre = pretrain_profile(args.profile).model_copy(update={"tracking": tracking,
-                                                                        "checkpoint": checkpoint})
-                pre.runner.address = c.scheduler_address
-                pretrain(config=pre)
+                pretrain(profile=args.profile, overrides={"tracking": tracking, "checkpoint": checkpoint,
+                                                          "runner.address": c.scheduler_address})
             with cluster() as c, Client(c) as dask:
                 warm(dask)
-                loop.runner.address = c.scheduler_address
                 cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
                 proc0 = process_cpu(pids)
-                result = secl(config=loop)["rounds"][0]
+                result = secl(profile=args.profile,
+                              overrides={**changes, "runner.address": c.scheduler_address})["rounds"][0]
                 roles["flow"] = cpu_used(proc0, process_cpu(pids))
                 return result, steal_fraction(cpu0, cpu_times())
 

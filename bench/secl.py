@@ -1,7 +1,7 @@
 """Arms x rounds of the SECL loop through the real flows, judged paired on held-out seeds.
 
     python -m bench.secl [--arms default] [--rounds 3] [--checkpoint tests/data/smoke_policy]
-                         [--profile default] [--work DIR] [--workers 2]
+                         [--profile default] [--set KEY=VALUE ...] [--work DIR] [--workers 2]
 
 The `ablation` flow (`flows/ablation.py`, which lists the arms) in a Prefect test server and an
 MLflow SQLite store under `--work` (default: a new temporary directory; pass the same one to
@@ -23,6 +23,8 @@ import time
 from pathlib import Path
 
 from flows.ablation import ARMS, check_arms
+from sentinel import overrides as ov
+from sentinel.config import loop_config
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -30,13 +32,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--arms", default="default", help=f"comma-separated, of {', '.join(ARMS)}")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
-    ap.add_argument("--profile", default="default", choices=["default", "smoke"])
+    ov.add_arguments(ap, ["default", "smoke"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
         check_arms(arms, args.rounds)
+        loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
         ap.error(str(e))
     work = Path(args.work or tempfile.mkdtemp(prefix="secl-bench-secl-")).resolve()
@@ -49,18 +52,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     from flows.ablation import ablation
     from flows.pretrain import pretrain
-    from sentinel.config import TrackingConfig, pretrain_profile
+    from sentinel.config import TrackingConfig
 
     t0 = time.perf_counter()
     uri = f"sqlite:///{work}/mlflow.db"
     client = MlflowClient(uri, uri)
     if client.get_experiment_by_name("bench-secl") is None:
         client.create_experiment("bench-secl", artifact_location=str(work / "artifacts"))
-    base = TrackingConfig(tracking_uri=uri, experiment="bench-secl", model_name="bench-base")
+    base = TrackingConfig(tracking_uri=uri, experiment="bench-secl", model_name="bench-base").model_dump()
     with prefect_test_harness(server_startup_timeout=120):
-        pre = pretrain_profile(args.profile).model_copy(update={"tracking": base, "checkpoint": args.checkpoint})
-        pretrain(config=pre)
-        out = ablation(arms=arms, rounds=args.rounds, profile=args.profile, tracking_config=base, prefix="bench",
+        pretrain(profile=args.profile, overrides={"tracking": base, "checkpoint": args.checkpoint})
+        out = ablation(arms=arms, rounds=args.rounds, profile=args.profile,
+                       overrides={**ov.as_mapping(args.overrides), "tracking": base}, prefix="bench",
                        workers=args.workers)
     out |= {"minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
     print(json.dumps(out))

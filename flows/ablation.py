@@ -34,16 +34,25 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from prefect import flow
 
 from envs.settings import Setting, load_grid
 from flows import stages
 from sentinel import tracking
-from sentinel.config import LoopConfig, RolloutConfig, TrackingConfig, loop_profile
+from sentinel.config import PAPER_ALGORITHM, LoopConfig, RolloutConfig, TrackingConfig, loop_config
 
 ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
+ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
+    "default": {},
+    "successes_only": {"collect.hindsight": 0},
+    "plain_lora": {"secl.beta": 0.0},
+    "paper": PAPER_ALGORITHM,
+    "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure
+    "advantage": {"collect.hindsight": 0, "collect.strategy": "advantage"},
+}
+SMOKE_PAPER = {"collect.starts": 8, "collect.budget": 8}  # the paper arm's collection on the smoke grid
 DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]
 
 
@@ -59,23 +68,19 @@ def check_arms(arms: list[str], rounds: int) -> None:
         raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
 
 
-def arm_config(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None) -> LoopConfig:
-    """The loop config of one arm: its own lineage `<prefix>-<arm>` forked from `base.model_name`."""
-    cfg = loop_profile("paper" if arm == "paper" else profile)
-    if arm == "paper" and profile == "smoke":  # the paper's values on the smoke grid
-        cfg = loop_profile("smoke").model_copy(update={"secl": cfg.secl, "collect": cfg.collect.model_copy(
-            update={"starts": 8, "budget": 8}), "lora": cfg.lora})
-    t = base.model_copy(update={"model_name": f"{prefix or base.model_name}-{arm}", "base_model": base.model_name})
-    cfg = cfg.model_copy(update={"variant": arm, "tracking": t, "rounds": rounds})
-    if arm == "plain_lora":
-        cfg.secl = cfg.secl.model_copy(update={"beta": 0.0})
-    if arm in ("successes_only", "control", "advantage"):  # these learn from no relabelled failure
-        cfg.collect = cfg.collect.model_copy(update={"hindsight": 0})
-    if arm == "control":
-        cfg.collect = cfg.collect.model_copy(update={"strategy": "expert"})
-    if arm == "advantage":
-        cfg.collect = cfg.collect.model_copy(update={"strategy": "advantage"})
-    return cfg
+def arm_overrides(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None
+                  ) -> dict[str, Any]:
+    """The fields one arm changes on `profile`: its algorithm (`ARM_CHANGES`) and its own lineage
+    `<prefix>-<arm>`, forked from `base.model_name`."""
+    changes = {**ARM_CHANGES[arm], **(SMOKE_PAPER if arm == "paper" and profile == "smoke" else {})}
+    lineage = base.model_dump() | {"model_name": f"{prefix or base.model_name}-{arm}", "base_model": base.model_name}
+    return {**changes, "variant": arm, "rounds": rounds, "tracking": lineage}
+
+
+def arm_config(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None,
+               overrides: dict[str, Any] | None = None) -> LoopConfig:
+    """The loop config of one arm: the profile, the ablation's `overrides`, then the arm's own changes."""
+    return loop_config(profile, {**(overrides or {}), **arm_overrides(arm, profile, base, rounds, prefix)})
 
 
 def rounds_done(client, experiment: str, variant: str) -> int:
@@ -170,15 +175,18 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 
 @flow(name="ablation", log_prints=True)
 def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
-             tracking_config: TrackingConfig | None = None, prefix: str | None = None, workers: int = 2) -> dict:
-    """Run `rounds` rounds of every arm (resuming), then the paired final evaluation and Table 4."""
+             overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2) -> dict:
+    """Run `rounds` rounds of every arm (resuming), then the paired final evaluation and Table 4. `overrides`
+    (dotted keys) change the profile for every arm; each arm's own changes come on top (`ARM_CHANGES`)."""
     from flows.secl import secl
 
     check_arms(arms, rounds)
     t0 = time.perf_counter()
-    loop = loop_profile(profile)
-    base = tracking_config or loop.tracking
-    configs = {a: arm_config(a, profile, base, rounds, prefix) for a in arms if a != "none"}  # bad config fails here
+    overrides = dict(overrides or {})
+    loop = loop_config(profile, overrides)
+    base = loop.tracking
+    configs = {a: arm_config(a, profile, base, rounds, prefix, overrides)
+               for a in arms if a != "none"}  # bad config fails here
     settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
     client = tracking.connect(base)
     w_base = tracking.round0_version(client, base.model_name)  # not whatever is deployed now
@@ -190,7 +198,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
         left = rounds - rounds_done(client, base.experiment, arm)
         t_arm = time.perf_counter()
         if left > 0:
-            secl(config=cfg.model_copy(update={"rounds": left}))
+            secl(profile=profile, overrides={**overrides, **arm_overrides(arm, profile, base, left, prefix)})
         minutes[arm] = round((time.perf_counter() - t_arm) / 60, 1)
         print(f"arm {arm}: {rounds} round(s) done ({minutes[arm]} min this run)", flush=True)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import Counter
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
 from prefect import flow
 
@@ -25,7 +25,7 @@ from flows.tasks import bounded, ecgen_shard
 from reports import forgetting
 from sentinel import codeversion, learn, lineagelog, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
-from sentinel.config import PretrainConfig, pretrain_profile
+from sentinel.config import PretrainConfig, ProfileName, pretrain_config
 
 
 def data_settings(cfg: PretrainConfig) -> list[Setting]:
@@ -120,10 +120,10 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
 
 
 @flow(name="pretrain", log_prints=True)
-def pretrain(profile: Literal["smoke", "default", "paper"] = "default", config: PretrainConfig | None = None,
-             force: bool = False) -> dict:
-    """Train W_base from EC-Gen data and register it (round 0) unless a deployed version exists."""
-    cfg = config or pretrain_profile(profile)
+def pretrain(profile: ProfileName = "default", overrides: dict[str, Any] | None = None, force: bool = False) -> dict:
+    """Train W_base from EC-Gen data and register it (round 0) unless a deployed version exists: the named
+    profile with `overrides` (dotted keys, e.g. {"train.steps": 500}) changed."""
+    cfg = pretrain_config(profile, overrides)
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
     if not cfg.checkpoint:
         check_spec(cfg.ecgen, data_settings(cfg))  # bad data settings fail here, before any compute

@@ -22,7 +22,8 @@ round is bounded by `timeouts.round_s`, each fan-out task by `timeouts.task_s`.
 """
 from __future__ import annotations
 
-from typing import Literal
+import json
+from typing import Any
 
 from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
@@ -32,7 +33,8 @@ from envs.settings import Setting, load_grid
 from flows import recovery, stages
 from flows.runner import dask_address, task_runner
 from sentinel import tracking
-from sentinel.config import LoopConfig, loop_profile
+from sentinel import overrides as ov
+from sentinel.config import LoopConfig, ProfileName, loop_config
 
 
 @flow(name="secl-round", log_prints=True)
@@ -105,9 +107,10 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
 
 
 @flow(name="secl", log_prints=True)
-def secl(profile: Literal["smoke", "default", "paper"] = "default", config: LoopConfig | None = None) -> dict:
-    """Run `rounds` SECL rounds on the deployed policy. `config` overrides the named profile."""
-    cfg = config or loop_profile(profile)
+def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = None) -> dict:
+    """Run `rounds` SECL rounds on the deployed policy: the named profile with `overrides` (dotted keys,
+    e.g. {"secl.alpha": 0.3, "rounds": 3}) changed; every other field stays the profile's."""
+    cfg = loop_config(profile, overrides)                                     # unknown keys, bad values fail here
     settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
     client = tracking.connect(cfg.tracking)                                   # unreachable server too
     recovery.check_heartbeats()                                               # heartbeats the zombie automation accepts
@@ -116,6 +119,7 @@ def secl(profile: Literal["smoke", "default", "paper"] = "default", config: Loop
     change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
     stages.open_lineage(client, cfg)                                          # the lineage's run: rounds as lines
     parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
+    client.set_tag(parent, "secl.overrides", json.dumps(ov.flat(overrides, LoopConfig), default=str)[:5000])
     outcomes: list[dict] = []
     try:
         with dask_address(cfg.runner) as address:

@@ -16,7 +16,7 @@ echo "[demo] deployed secl/loop (nightly 02:00 UTC) and pretrain/offline"
 "$VENV_BIN/python" -m flows.cli ensure-automations
 "$SECL_ROOT/scripts/services.sh" worker
 
-MODEL=$("$VENV_BIN/python" -c "from sentinel.config import loop_profile as p; print(p('$PROFILE').tracking.model_name)")
+MODEL=$("$VENV_BIN/python" -c "from sentinel.config import loop_config as p; print(p('$PROFILE').tracking.model_name)")
 if ! "$VENV_BIN/python" -m flows.cli has-model --profile "$PROFILE"; then
   echo "[demo] no '$MODEL@deployed' in the registry yet: running pretrain/offline (profile $PROFILE)"
   "$P" deployment run pretrain/offline -p profile="$PROFILE" --watch
@@ -24,7 +24,7 @@ fi
 echo "[demo] running secl/loop (profile $PROFILE)"
 "$P" deployment run secl/loop -p profile="$PROFILE" --watch
 
-EXP=$("$VENV_BIN/python" -c "from sentinel.config import loop_profile as p; print(p('$PROFILE').tracking.experiment)")
+EXP=$("$VENV_BIN/python" -c "from sentinel.config import loop_config as p; print(p('$PROFILE').tracking.experiment)")
 EXP_URL=$("$VENV_BIN/python" -c "
 from mlflow.tracking import MlflowClient
 from sentinel.tracking import ui_url

@@ -1,18 +1,30 @@
 """One typed configuration tree for pretraining and the SECL loop.
 
-Every stage reads its part of `LoopConfig` / `PretrainConfig`; Prefect flow parameters ARE
-these models, so the Prefect server validates them. Named profiles (`smoke`, `default`) live
-in `PROFILES`; `profile("defualt")` suggests the nearest name.
+Every stage reads its part of `LoopConfig` / `PretrainConfig`. Each field's default is the
+`default` profile's value, written once, here; the other named profiles (`PROFILES`: `smoke`,
+`paper`) are the fields they change. A run names a profile and, optionally, overrides:
+
+    loop_config("default", {"secl.alpha": 0.3})       # every other field stays the profile's
+    python -m sentinel.config show paper --set collect.budget=32
+    python -m sentinel.config docs > docs/config.md    # every group and field, from the descriptions
+
+Unknown profile names and keys suggest the nearest valid one (`sentinel/overrides.py`).
 """
 from __future__ import annotations
 
+import argparse
 import difflib
+import json
 import os
-from typing import Literal
+import sys
+import typing
+from typing import Any, Literal, TypeVar, get_args
 
+import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from envs.ecgen import ECGenConfig
+from sentinel import overrides as ov
 
 
 def _work_dir() -> str:
@@ -61,7 +73,7 @@ class PolicyConfig(_Cfg):
 class TrainConfig(_Cfg):
     """Optimisation of the policy (pretraining) or of an online adapter (SECL)."""
 
-    steps: int = Field(4000, gt=0, description="Optimizer steps.")
+    steps: int = Field(3000, gt=0, description="Optimizer steps.")
     batch_size: int = Field(256, gt=0, description="Samples (state, action chunk) per step.")
     lr: float = Field(1e-3, gt=0, description="Peak learning rate (AdamW, cosine decay).")
     weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
@@ -70,6 +82,13 @@ class TrainConfig(_Cfg):
                                       "their thought memory (fewer encoder passes over memory prefixes; every row "
                                       "stays uniformly sampled). None: plain uniform batches.")
     log_every: int = Field(100, gt=0, description="Log losses to MLflow every this many steps.")
+
+
+class AdapterTrainConfig(TrainConfig):
+    """Optimisation of a round's online adapter (SECL): fewer steps and a lower rate than pretraining."""
+
+    steps: int = Field(1500, gt=0, description="Optimizer steps.")
+    lr: float = Field(5e-4, gt=0, description="Peak learning rate (AdamW, cosine decay).")
 
 
 class LoraConfig(_Cfg):
@@ -83,21 +102,21 @@ class LoraConfig(_Cfg):
         description="Names (suffixes) of the nn.Linear layers that get adapters.",
     )
     scope: Literal["all", "action"] = Field(
-        "all", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
+        "action", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
         "only the action expert E_act's layers, so the status monitor and the thoughts stay exactly the deployed "
         "model's (SECL rows carry no status or thought labels), and training reads the frozen encoder's context "
         "once instead of at every step.")
 
 
 class SECLConfig(_Cfg):
-    """The paper's SECL hyper-parameters (section 4.1)."""
+    """SECL's band, fusion and orthogonality (section 4.1; the paper's own values are the `paper` profile)."""
 
     tau_low: float = Field(0.2, ge=0, le=1, description="Lower edge of the boundary band (inclusive).")
     tau_high: float = Field(0.8, ge=0, le=1, description="Upper edge of the boundary band (inclusive).")
-    alpha: float = Field(0.9, ge=0, le=1, description="EMA weight of the old offline adapter in fusion; the "
+    alpha: float = Field(0.5, ge=0, le=1, description="EMA weight of the old offline adapter in fusion; the "
                          "online adapter enters with weight 1 - alpha.")
     fusion: Literal["ema", "residual"] = Field(
-        "ema", description="'ema' (the paper): dW_offline <- alpha dW_offline + (1 - alpha) dW_online. 'residual': "
+        "residual", description="'ema' (the paper): dW_offline <- alpha dW_offline + (1 - alpha) dW_online. 'residual': "
         "dW_offline <- dW_offline + (1 - alpha) dW_online, so a round never shrinks what earlier rounds learned (the "
         "online adapter is trained on top of the whole offline one).")
     beta: float = Field(0.5, ge=0, description="Weight of the orthogonality penalty L_ortho.")
@@ -137,12 +156,12 @@ class CollectConfig(_Cfg):
     fresh_starts: bool = Field(True, description="Each round collects on its own block of initial states "
                                "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
                                "round collects on the same starts (only a retry after a rejected candidate moves on).")
-    hindsight: int = Field(0, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
+    hindsight: int = Field(24, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
                            "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the air "
                            "or moved on the table; the goal in the state vector rewritten, the episode cut where it "
                            "first got there), on top of the kept successes. 0: off. Not with 'advantage' or 'expert'.")
     rows: Literal["every_step", "decisions"] = Field(
-        "every_step", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
+        "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
         "'decisions': one row per policy call, at the step it was made, with the `execute` actions of that one "
         "sample (the rest of the chunk masked).")
@@ -179,8 +198,7 @@ class RolloutConfig(_Cfg):
     envs_per_worker: int = Field(4, gt=0, le=64, description="CPU envs a worker steps side by side, their states "
                                  "stacked into one policy call (K). Outcomes do not depend on it (same seeds, same "
                                  "episodes). Chosen by `python -m bench.rollout --sweep`: K = 4 ran as fast as 8 and "
-                                 "builds half the envs (once per setting and worker; 0.36 s each then, 0.08 s since the env is built "
-                                 "without a renderer).")
+                                 "builds half the envs (once per setting and worker).")
     backend: Literal["auto", "cpu", "gpu"] = Field(
         "auto", description="'auto': with CUDA, all episodes of a setting run as one physx_cuda batch (one sampler "
         "seed per env); without it, K CPU envs. 'cpu' / 'gpu' force one.")
@@ -188,8 +206,8 @@ class RolloutConfig(_Cfg):
         "float64", description="Inference precision. float64 keeps a row's actions independent of the batch it is "
         "in (float32 products differ in the last bits with the batch size); the policy is small enough that it "
         "costs little on a CPU.")
-    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (0.09-0.12 s "
-                              "an episode on 2 CPU cores, 2026-12-17): episodes become bit-identical whatever ran before in the env. Off, CPU "
+    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.1 s "
+                              "an episode on 2 CPU cores): episodes become bit-identical whatever ran before in the env. Off, CPU "
                               "PhysX keeps some solver state across resets (rare 1e-5 drifts at first contact).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
@@ -275,13 +293,13 @@ class PretrainConfig(_Cfg):
                                       "(failed ones are skipped and counted).")
     ecgen: ECGenConfig = Field(default_factory=ECGenConfig, description="Error injection and labelling.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig, description="Policy shape.")
-    train: TrainConfig = Field(default_factory=lambda: TrainConfig(steps=3000), description="Optimisation.")
+    train: TrainConfig = Field(default_factory=TrainConfig, description="Optimisation.")
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
     timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
-    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where EC-Gen data and the base checkpoint are kept.")
+    work_dir: str = Field(default_factory=_work_dir, description="Where EC-Gen data and the base checkpoint are kept.")
     checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
                                    "working directory) as W_base instead of generating data and training.")
 
@@ -295,25 +313,17 @@ class LoopConfig(_Cfg):
     grid: str = Field("default", description="Settings grid (name or YAML path).")
     rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
     eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
-    # The default learning step, by `python -m bench.strategies` (2026-12-15, one round from the committed
-    # W_base, 360 held-out boundary pairs; README "Did a round help?"): adapters on the action expert only,
-    # one row per policy call, alpha 0.5 gained 5.6 points [2.2, 9.2] on the boundary and lost nothing
-    # mastered; the paper's values are the `paper` profile.
-    secl: SECLConfig = Field(default_factory=lambda: SECLConfig(alpha=0.5, fusion="residual"),
-                             description="Boundary band, EMA and orthogonality.")
+    # The default learning step (adapters on the action expert, one row per policy call, residual fusion
+    # with alpha 0.5, relabelled failures) was chosen by `python -m bench.strategies` and `bench.secl`
+    # (docs/results.md); the paper's values are the `paper` profile.
+    secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
     selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
     verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")
     gate: GateConfig = Field(default_factory=GateConfig, description="Promotion gate.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
-    # Hindsight relabelling by `python -m bench.secl --arms hindsight --rounds 3` (2026-12-15, README "Failures
-    # relabelled with the goal they reached"): +13 points on the round-0 boundary after 3 rounds, against +3 for
-    # the successes alone.
-    collect: CollectConfig = Field(default_factory=lambda: CollectConfig(rows="decisions", hindsight=24),
-                                   description="Boundary rollout collection.")
-    lora: LoraConfig = Field(default_factory=lambda: LoraConfig(scope="action"), description="Online adapter shape.")
-    train: TrainConfig = Field(
-        default_factory=lambda: TrainConfig(steps=1500, lr=5e-4), description="Online adapter training."
-    )
+    collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
+    lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
+    train: AdapterTrainConfig = Field(default_factory=AdapterTrainConfig, description="Online adapter training.")
     evaluate_online: bool = Field(
         True, description="Also measure W_deploy + Delta W_online (before EMA fusion) on the boundary settings, "
         "to tell what the round's training learned apart from what the fusion kept (logged as online_sr/*).")
@@ -326,7 +336,7 @@ class LoopConfig(_Cfg):
         "refuse", description="When the grid's settings differ from the deployed lineage's matrix: 'refuse' stops "
         "before any compute (use another tracking.model_name for a separate lineage); 'record' goes on, adds new "
         "settings as matrix columns, leaves dropped ones empty for this round and tags the round 'secl.grid_change'.")
-    work_dir: str = Field(default_factory=lambda: _work_dir(), description="Where datasets, adapters and candidate checkpoints are kept "
+    work_dir: str = Field(default_factory=_work_dir, description="Where datasets, adapters and candidate checkpoints are kept "
                           "(relative to the working directory); cached task results point into it.")
 
     @model_validator(mode="after")
@@ -340,59 +350,53 @@ class LoopConfig(_Cfg):
 # Small checkpoint committed for tests and `make demo PROFILE=smoke` (regenerate: `make checkpoint`).
 SMOKE_CHECKPOINT = "tests/data/smoke_policy"
 
+ProfileName = Literal["smoke", "default", "paper"]
+"""The named profiles, as a type: the flows' `profile` parameter (the Prefect server validates it)."""
 
-def _smoke_loop() -> LoopConfig:
-    return LoopConfig(
-        profile="smoke", grid="smoke", rounds=1, eval_episodes=6,
-        # the smoke grid is tiny; a wide band makes sure the round exercises every stage
-        secl=SECLConfig(tau_low=0.0, tau_high=1.0),
-        verdict=VerdictConfig(boundary_episodes=8, bootstrap=2000),
-        collect=CollectConfig(strategy="successes", starts=4, attempts=2, budget=8),
-        train=TrainConfig(steps=20, batch_size=64, lr=5e-4, log_every=5),
-        tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
-    )
-
-
-def _paper_loop() -> LoopConfig:
-    """The paper's SECL (section 4.1) as its own lineage from the default W_base: every success in a
-    boundary setting, adapters on every layer, one row per env step, alpha 0.9, beta 0.5."""
-    return LoopConfig(
-        profile="paper", variant="paper",
-        secl=SECLConfig(tau_low=0.2, tau_high=0.8, alpha=0.9, beta=0.5),
-        collect=CollectConfig(strategy="successes", starts=96, attempts=1, budget=64),
-        lora=LoraConfig(scope="all"),
-        tracking=TrackingConfig(model_name="secl-policy-paper", base_model="secl-policy"),
-    )
-
-
-def _smoke_pretrain() -> PretrainConfig:
-    return PretrainConfig(
-        profile="smoke", grid="smoke", data_settings=["pick_distractor"], episodes_per_setting=4, eval_episodes=6,
-        checkpoint=SMOKE_CHECKPOINT,
-        train=TrainConfig(steps=30, batch_size=64, log_every=10),
-        tracking=TrackingConfig(model_name="secl-policy-smoke", experiment="secl-smoke"),
-    )
-
-
-def _default_pretrain() -> PretrainConfig:
-    # EC-Gen data in each family's nominal task (plus distractor scenes for semantic errors):
-    # the default grid's variants are deployment conditions the base policy was not trained on,
-    # so it lands below, inside and above the boundary band
-    return PretrainConfig()
-
-
-PROFILES: dict[str, dict[str, object]] = {
-    "smoke": {"loop": _smoke_loop, "pretrain": _smoke_pretrain},
-    "default": {"loop": LoopConfig, "pretrain": _default_pretrain},
-    "paper": {"loop": _paper_loop, "pretrain": _default_pretrain},
+# The paper's SECL (section 4.1): every success in a boundary setting, adapters on every layer, one row
+# per env step, EMA fusion with alpha 0.9, beta 0.5. Also the `paper` arm of an ablation (flows/ablation.py).
+PAPER_ALGORITHM: dict[str, Any] = {
+    "secl.alpha": 0.9, "secl.fusion": "ema", "secl.beta": 0.5, "secl.tau_low": 0.2, "secl.tau_high": 0.8,
+    "collect.strategy": "successes", "collect.starts": 96, "collect.attempts": 1, "collect.budget": 64,
+    "collect.hindsight": 0, "collect.rows": "every_step",
+    "lora.scope": "all",
 }
+
+# Each profile: the fields it changes, for the loop (flow `secl`) and for pretraining (flow `pretrain`).
+# `default` is the fields' own defaults.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "default": {"loop": {}, "pretrain": {}},
+    "smoke": {  # the tiny grid and budgets the tests and CI run; a wide band makes every stage run
+        "loop": {
+            "grid": "smoke", "rounds": 1, "eval_episodes": 6,
+            "secl.tau_low": 0.0, "secl.tau_high": 1.0, "secl.alpha": 0.9, "secl.fusion": "ema",
+            "verdict.boundary_episodes": 8, "verdict.bootstrap": 2000,
+            "collect.strategy": "successes", "collect.starts": 4, "collect.attempts": 2, "collect.budget": 8,
+            "collect.hindsight": 0, "collect.rows": "every_step",
+            "train.steps": 20, "train.batch_size": 64, "train.log_every": 5,
+            "tracking.model_name": "secl-policy-smoke", "tracking.experiment": "secl-smoke",
+        },
+        "pretrain": {
+            "grid": "smoke", "data_settings": ["pick_distractor"], "episodes_per_setting": 4, "eval_episodes": 6,
+            "checkpoint": SMOKE_CHECKPOINT, "train.steps": 30, "train.batch_size": 64, "train.log_every": 10,
+            "tracking.model_name": "secl-policy-smoke", "tracking.experiment": "secl-smoke",
+        },
+    },
+    "paper": {  # its own lineage from the default W_base
+        "loop": {"variant": "paper", **PAPER_ALGORITHM,
+                 "tracking.model_name": "secl-policy-paper", "tracking.base_model": "secl-policy"},
+        "pretrain": {},
+    },
+}
+
+C = TypeVar("C", LoopConfig, PretrainConfig)
 
 
 def profile_names() -> list[str]:
     return sorted(PROFILES)
 
 
-def _lookup(name: str) -> dict[str, object]:
+def _lookup(name: str) -> dict[str, dict[str, Any]]:
     if name not in PROFILES:
         near = difflib.get_close_matches(name, PROFILES, n=1)
         hint = f"; did you mean '{near[0]}'?" if near else ""
@@ -400,9 +404,97 @@ def _lookup(name: str) -> dict[str, object]:
     return PROFILES[name]
 
 
-def loop_profile(name: str) -> LoopConfig:
-    return _lookup(name)["loop"]()  # type: ignore[operator]
+def _build(kind: type[C], part: str, profile: str, overrides: ov.Overrides) -> C:
+    changes = ov.as_mapping(overrides)
+    if "profile" in changes:
+        raise ValueError(f"overrides: 'profile' is not a field to override (got {changes['profile']!r}); "
+                         f"name the profile itself")
+    named = ov.apply(kind(), {**_lookup(profile)[part], "profile": profile})
+    return ov.apply(named, changes)
 
 
-def pretrain_profile(name: str) -> PretrainConfig:
-    return _lookup(name)["pretrain"]()  # type: ignore[operator]
+def loop_config(profile: str = "default", overrides: ov.Overrides = None) -> LoopConfig:
+    """The named profile's loop config with `overrides` (dotted keys or `KEY=VALUE` strings) changed."""
+    return _build(LoopConfig, "loop", profile, overrides)
+
+
+def pretrain_config(profile: str = "default", overrides: ov.Overrides = None) -> PretrainConfig:
+    """The named profile's pretraining config with `overrides` changed."""
+    return _build(PretrainConfig, "pretrain", profile, overrides)
+
+
+def markdown(model: type[BaseModel] = LoopConfig, title: str = "") -> str:
+    """Every group and field of a config tree with its type, default and description (docs/config.md)."""
+    def rows(m: type[BaseModel], prefix: str) -> list[str]:
+        out = []
+        for name, info in m.model_fields.items():
+            sub = ov._model_of(info.annotation)
+            if sub is not None:
+                continue
+            if info.default_factory is _work_dir:  # read from the environment at run time
+                default = "`$SECL_WORK_DIR` or `.secl/work`"
+            else:
+                default = f"`{json.dumps(info.get_default(call_default_factory=True), default=str)}`"
+            ann = info.annotation
+            if typing.get_origin(ann) is Literal:
+                kind = " \\| ".join(f'"{a}"' for a in get_args(ann))
+            else:
+                kind = (getattr(ann, "__name__", None) or str(ann).replace("typing.", "")).replace("|", "\\|")
+            desc = (info.description or "").replace("|", "\\|").replace("\n", " ")
+            out.append(f"| `{prefix}{name}` | {kind} | {default} | {desc} |")
+        return out
+    def groups(m: type[BaseModel], prefix: str) -> list[tuple[str, type[BaseModel]]]:
+        out = []
+        for name, info in m.model_fields.items():
+            sub = ov._model_of(info.annotation)
+            if sub is not None:
+                out.append((prefix + name, sub))
+                out += groups(sub, f"{prefix}{name}.")
+        return out
+    head = ["| field | type | default | description |", "|---|---|---|---|"]
+    text = [f"## {title or model.__name__}", "", (model.__doc__ or "").strip(), "", *head, *rows(model, "")]
+    for name, sub in groups(model, ""):
+        text += ["", f"### `{name}.*`: {sub.__name__}", "", (sub.__doc__ or "").strip(), "", *head, *rows(sub, name + ".")]
+    return "\n".join(text) + "\n"
+
+
+def docs() -> str:
+    """docs/config.md: the profiles and every field of both config trees."""
+    lines = ["# Configuration", "",
+             "Generated by `python -m sentinel.config docs > docs/config.md` from the `Field` descriptions in",
+             "`sentinel/config.py` (a test checks it is current). Defaults are the `default` profile's values;",
+             "the other profiles change these fields:", ""]
+    for name in profile_names():
+        for part in ("loop", "pretrain"):
+            changes = ov.flat(PROFILES[name][part], LoopConfig if part == "loop" else PretrainConfig)
+            shown = ", ".join(f"`{k}={json.dumps(v)}`" for k, v in changes.items()) or "(none)"
+            lines.append(f"- `{name}` ({part}): {shown}")
+    lines += ["", "Override any field on the command line (`--set secl.alpha=0.3`), in Python",
+              "(`loop_config(\"default\", {\"secl.alpha\": 0.3})`) or through Prefect",
+              "(`prefect deployment run secl/loop -p overrides='{\"secl.alpha\": 0.3}'`).", ""]
+    return "\n".join(lines) + "\n" + markdown(LoopConfig, "LoopConfig (flow `secl`, deployment `loop`)") + "\n" + \
+        markdown(PretrainConfig, "PretrainConfig (flow `pretrain`, deployment `offline`)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m sentinel.config", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    show = sub.add_parser("show", help="print a profile's complete config, with overrides")
+    show.add_argument("profile", nargs="?", default="default", choices=profile_names())
+    show.add_argument("--pretrain", action="store_true", help="the pretraining config instead of the loop's")
+    show.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    sub.add_parser("docs", help="print docs/config.md")
+    args = p.parse_args(argv)
+    if args.cmd == "docs":
+        sys.stdout.write(docs())
+        return
+    build = pretrain_config if args.pretrain else loop_config
+    try:
+        cfg = build(args.profile, args.overrides)
+    except ValueError as e:
+        p.exit(2, f"error: {e}\n")
+    sys.stdout.write(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+
+
+if __name__ == "__main__":
+    main()

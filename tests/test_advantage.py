@@ -120,8 +120,8 @@ def test_fpo_pulls_successes_in_pushes_failures_away_and_stops_at_the_clip(tmp_p
 
 def test_the_advantage_strategy_needs_the_action_scope():
     with pytest.raises(ValidationError, match="lora.scope='all'"):
-        LoopConfig(collect={"strategy": "advantage"}, lora={"scope": "all"})
-    assert LoopConfig(collect={"strategy": "advantage"}).lora.scope == "action"
+        LoopConfig(collect={"strategy": "advantage", "hindsight": 0}, lora={"scope": "all"})
+    assert LoopConfig(collect={"strategy": "advantage", "hindsight": 0}).lora.scope == "action"
 
 
 def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkeypatch):
@@ -133,7 +133,7 @@ def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkey
     save_base(SentinelPolicy(CFG, TOK).eval(), tmp_path / "ck")
     rolls = advantage_rollouts([[roll(0, True), roll(1, False)], [roll(2, False), roll(3, True)]], budget=10)
     path = save_rollouts(rolls, tmp_path / "d.npz")
-    cfg = LoopConfig(collect={"strategy": "advantage", "clip": 0.3, "draws": 2})
+    cfg = LoopConfig(collect={"strategy": "advantage", "clip": 0.3, "draws": 2, "hindsight": 0})
     objective = stages.training_objective(cfg)
     assert objective == {"objective": "fpo", "clip": 0.3, "draws": 2}
     assert stages.training_objective(LoopConfig()) is None

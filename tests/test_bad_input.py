@@ -11,7 +11,7 @@ from envs.ecgen import ECGenConfig
 from flows.pretrain import pretrain
 from flows.secl import secl
 from sentinel import tracking
-from sentinel.config import LoopConfig, PretrainConfig, SECLConfig, TrackingConfig
+from sentinel.config import LoopConfig, SECLConfig, TrackingConfig
 
 
 @pytest.fixture
@@ -35,28 +35,28 @@ def write(tmp_path, text: str) -> str:
 
 def test_yaml_that_does_not_parse(tmp_path, store):
     with pytest.raises(SettingsError, match="grid.yaml"):
-        secl.fn(config=LoopConfig(grid=write(tmp_path, "name: x\nsettings: [\n  - {name: a"), tracking=store))
+        secl.fn("default", dict(grid=write(tmp_path, "name: x\nsettings: [\n  - {name: a"), tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_unknown_env_id(tmp_path, store):
     grid = write(tmp_path, "name: x\nsettings:\n  - {name: a, family: pick_cube, env_id: PickCub-v1}\n")
     with pytest.raises(SettingsError, match="env_id.*PickCub-v1"):
-        secl.fn(config=LoopConfig(grid=grid, tracking=store))
+        secl.fn("default", dict(grid=grid, tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_duplicate_setting_name(tmp_path, store):
     grid = write(tmp_path, "name: x\nsettings:\n  - {name: a, family: pick_cube}\n  - {name: a, family: push_cube}\n")
     with pytest.raises(SettingsError, match="duplicate.*'a'"):
-        secl.fn(config=LoopConfig(grid=grid, tracking=store))
+        secl.fn("default", dict(grid=grid, tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_non_positive_episodes(tmp_path, store):
     grid = write(tmp_path, "name: x\nsettings:\n  - {name: a, family: pick_cube, episodes: 0}\n")
     with pytest.raises(SettingsError, match="episodes"):
-        secl.fn(config=LoopConfig(grid=grid, tracking=store))
+        secl.fn("default", dict(grid=grid, tracking=store.model_dump()))
     with pytest.raises(ValidationError, match="eval_episodes"):
         LoopConfig(eval_episodes=-3)
 
@@ -70,35 +70,35 @@ def test_bad_secl_hyper_parameters(kw, field):
 
 def test_alias_that_names_no_model(store):
     with pytest.raises(tracking.TrackingError, match="alias 'deployed' names no version of registered model 'bad-policy'"):
-        secl.fn(config=LoopConfig(grid="smoke", tracking=store))
+        secl.fn("default", dict(grid="smoke", tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_unreachable_tracking_server(store):
     cfg = store.model_copy(update={"tracking_uri": "http://127.0.0.1:9"})
     with pytest.raises(tracking.TrackingError, match="cannot reach the MLflow tracking server at 'http://127.0.0.1:9'"):
-        secl.fn(config=LoopConfig(grid="smoke", tracking=cfg))
+        secl.fn("default", dict(grid="smoke", tracking=cfg.model_dump()))
     with pytest.raises(tracking.TrackingError, match="tracking_uri"):
-        pretrain.fn(config=PretrainConfig(grid="smoke", tracking=cfg))
+        pretrain.fn("default", dict(grid="smoke", tracking=cfg.model_dump()))
 
 
 def test_pretrain_checkpoint_that_does_not_exist(store, tmp_path):
     with pytest.raises(ValueError, match="checkpoint.*nowhere"):
-        pretrain.fn(config=PretrainConfig(grid="smoke", checkpoint=str(tmp_path / "nowhere"), tracking=store))
+        pretrain.fn("default", dict(grid="smoke", checkpoint=str(tmp_path / "nowhere"), tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_pretrain_data_setting_not_in_grid(store):
     with pytest.raises(ValueError, match="data_settings.*'nope'"):
-        pretrain.fn(config=PretrainConfig(grid="smoke", data_settings=["nope"], tracking=store))
+        pretrain.fn("default", dict(grid="smoke", data_settings=["nope"], tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
 def test_pretrain_semantic_errors_need_a_distractor(store):
-    cfg = PretrainConfig(grid="smoke", data_settings=["pick_nominal"], ecgen=ECGenConfig(error_types=["semantic"]),
-                         tracking=store)
+    changes = {"grid": "smoke", "data_settings": ["pick_nominal"], "ecgen.error_types": ["semantic"],
+               "tracking": store.model_dump()}
     with pytest.raises(ValueError, match="pick_nominal.*semantic|semantic.*pick_nominal"):
-        pretrain.fn(config=cfg)
+        pretrain.fn("default", changes)
     assert nothing_logged(store)
 
 

@@ -21,7 +21,6 @@ import requests
 from mlflow.tracking import MlflowClient
 
 from sentinel import tracking
-from sentinel.config import loop_profile
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[1]
@@ -221,9 +220,8 @@ def subflows(env: dict, parent_id: str) -> list[dict]:
     return api(env, "/flow_runs/filter", {"flow_runs": {"parent_task_run_id": {"any_": ids}}}) if ids else []
 
 
-def start_loop(sh, config=None) -> str:
-    params = ["-p", "profile=smoke"] if config is None else ["--params", json.dumps(
-        {"profile": "smoke", "config": json.loads(config.model_dump_json())})]
+def start_loop(sh, overrides: dict | None = None) -> str:
+    params = ["-p", "profile=smoke"] + ([] if overrides is None else ["-p", f"overrides={json.dumps(overrides)}"])
     out = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", *params).stdout
     return re.search(r"UUID: ([0-9a-f-]{36})", out).group(1)
 
@@ -262,8 +260,7 @@ def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
     client, _ = mlflow_runs(env, "")
     versions_before = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
     # 5 episodes per setting instead of 6: the deployed version's measurement is not in the cache
-    cfg = loop_profile("smoke").model_copy(update={"eval_episodes": 5, "work_dir": env["SECL_WORK_DIR"]})
-    fid = start_loop(sh, cfg)
+    fid = start_loop(sh, {"eval_episodes": 5, "work_dir": env["SECL_WORK_DIR"]})
 
     def measuring():
         running = api(env, "/task_runs/filter", {"task_runs": {"name": {"like_": "measure-"},

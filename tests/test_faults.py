@@ -17,7 +17,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from sentinel import tracking
-from sentinel.config import LoopConfig, TimeoutConfig, TrackingConfig, loop_profile, pretrain_profile
+from sentinel.config import TrackingConfig
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
@@ -30,9 +30,8 @@ def store(tmp_path_factory, harness, smoke_checkpoint) -> TrackingConfig:
     uri = f"sqlite:///{d}/mlflow.db"
     MlflowClient(uri, uri).create_experiment("secl-faults", artifact_location=str(d / "artifacts"))
     cfg = TrackingConfig(tracking_uri=uri, experiment="secl-faults", model_name="secl-faults-policy")
-    pre = pretrain_profile("smoke").model_copy(update={"tracking": cfg, "checkpoint": str(smoke_checkpoint)})
-    pre.runner.n_workers = 1
-    assert pretrain(config=pre)["status"] == "trained"
+    pre = {"tracking": cfg.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.n_workers": 1}
+    assert pretrain("smoke", pre)["status"] == "trained"
     return cfg
 
 
@@ -40,10 +39,9 @@ def client(store: TrackingConfig) -> MlflowClient:
     return MlflowClient(store.tracking_uri, store.tracking_uri)
 
 
-def loop_cfg(store: TrackingConfig, **kw) -> LoopConfig:
-    c = loop_profile("smoke").model_copy(update={"tracking": store, **kw})
-    c.runner.n_workers = 1
-    return c
+def loop_cfg(store: TrackingConfig, **kw) -> dict:
+    """Overrides of the smoke profile: this module's store, one worker, and `kw`."""
+    return {"tracking": store.model_dump(), "runner.n_workers": 1, **kw}
 
 
 def versions(store: TrackingConfig) -> list[int]:
@@ -82,14 +80,14 @@ def test_an_mlflow_error_during_registration_fails_the_round_then_a_rerun_comple
 
     monkeypatch.setattr(MlflowClient, "search_model_versions", internal_error)
     with pytest.raises(tracking.MlflowCallError, match="search_model_versions") as e:
-        secl(config=loop_cfg(store))
+        secl("smoke", loop_cfg(store))
     assert store.tracking_uri in str(e.value) and "INTERNAL_ERROR" in str(e.value)
     monkeypatch.setattr(MlflowClient, "search_model_versions", real)
     rnd = last_round(store)
     assert rnd.info.status == "FAILED" and "search_model_versions" in rnd.data.tags["secl.error"]
     assert versions(store) == [1] and deployed(store) == "1"  # nothing registered, the alias did not move
 
-    out = secl(config=loop_cfg(store))
+    out = secl("smoke", loop_cfg(store))
     assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["version"] == "2"
     assert versions(store) == [1, 2] and deployed(store) == "2"
     tags = last_round(store).data.tags
@@ -99,19 +97,18 @@ def test_an_mlflow_error_during_registration_fails_the_round_then_a_rerun_comple
 def test_pretraining_never_resets_an_existing_lineage(store, monkeypatch):
     from flows.pretrain import pretrain
 
-    pre = pretrain_profile("smoke").model_copy(update={"tracking": store})
-    pre.runner.n_workers = 1
+    pre = {"tracking": store.model_dump(), "runner.n_workers": 1}
     c = client(store)
     c.delete_registered_model_alias(store.model_name, "deployed")  # versions exist, the alias does not
     try:
-        assert pretrain(config=pre)["status"] == "exists"
+        assert pretrain("smoke", pre)["status"] == "exists"
 
         def internal_error(self, *a, **k):
             raise MlflowException("connection reset", error_code="INTERNAL_ERROR")
 
         monkeypatch.setattr(MlflowClient, "get_registered_model", internal_error)
         with pytest.raises(tracking.MlflowCallError, match="get_registered_model"):
-            pretrain(config=pre)  # an error is not "absent": no retraining, no new round 0
+            pretrain("smoke", pre)  # an error is not "absent": no retraining, no new round 0
     finally:
         monkeypatch.undo()
         c.set_registered_model_alias(store.model_name, "deployed", "2")
@@ -130,7 +127,7 @@ def test_a_second_writer_moving_the_alias_mid_round_stops_the_round(store, monke
 
     monkeypatch.setattr(stages, "register", pretrain_forced_meanwhile)
     with pytest.raises(tracking.TrackingError, match="moved from v2 to v1"):
-        secl(config=loop_cfg(store))
+        secl("smoke", loop_cfg(store))
     assert versions(store) == [1, 2] and deployed(store) == "1"
     client(store).set_registered_model_alias(store.model_name, "deployed", "2")
 
@@ -153,7 +150,7 @@ def test_registration_waits_for_the_lineage_lock(store):
     t = threading.Thread(target=other_writer)
     t.start()
     assert held.wait(60)
-    out = secl(config=loop_cfg(store))  # every stage is cached now, only registration is new
+    out = secl("smoke", loop_cfg(store))  # every stage is cached now, only registration is new
     t.join()
     assert out["rounds"][0]["status"] == "finished"
     mv = client(store).get_model_version(store.model_name, out["rounds"][0]["version"])
@@ -175,10 +172,10 @@ def test_a_hung_simulation_is_retried_once_then_fails_the_round(store, monkeypat
     monkeypatch.setattr(secl_module, "dask_address", lambda runner: thread_cluster())
     monkeypatch.setattr(codeversion, "current", lambda: ("hung-code", {"git_commit": "x", "dirty": "clean"}))
     before = versions(store)
-    cfg = loop_cfg(store, timeouts=TimeoutConfig(task_s=3))
+    cfg = loop_cfg(store, **{"timeouts.task_s": 3})
     t0 = time.time()
     with pytest.raises(Exception, match="[Tt]imed out"):
-        secl_module.secl(config=cfg)
+        secl_module.secl("smoke", cfg)
     assert time.time() - t0 < 120
     # the first setting's task: one try and one retry, each interrupted; then the round stops
     assert attempts.count("pick_nominal") == 2, attempts
@@ -233,11 +230,11 @@ def test_a_round_on_another_grid_is_refused_or_recorded(store, tmp_path):
     before = versions(store)
 
     with pytest.raises(ValueError, match=r"adds \['push_tight_goal'\] and drops \['push_nominal'\]"):
-        secl(config=loop_cfg(store, grid=str(grid)))
+        secl("smoke", loop_cfg(store, grid=str(grid)))
     assert len(client(store).search_runs([exp.experiment_id], "tags.`secl.kind` = 'loop'")) == parents
     assert versions(store) == before  # refused before any compute
 
-    out = secl(config=loop_cfg(store, grid=str(grid), grid_change="record"))
+    out = secl("smoke", loop_cfg(store, grid=str(grid), grid_change="record"))
     assert out["rounds"][0]["status"] == "finished"
     mv = client(store).get_model_version_by_alias(store.model_name, "deployed")
     matrix, _ = tracking.load_matrix(client(store), mv.tags["matrix_run_id"])
@@ -262,7 +259,7 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
     monkeypatch.setattr(stages, "judge", reject)
     was, n_versions = deployed(store), len(versions(store))
     # the grid test before this one recorded an extra setting in the lineage: keep recording
-    out = secl(config=loop_cfg(store, rounds=2, grid_change="record"))
+    out = secl("smoke", loop_cfg(store, rounds=2, grid_change="record"))
     assert [r["status"] for r in out["rounds"]] == ["rejected", "rejected"], out
     assert deployed(store) == was                       # the alias never moved
     assert len(versions(store)) == n_versions + 2       # both candidates registered, tagged with the reason
@@ -284,11 +281,10 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
 
 def test_an_arm_forks_its_own_lineage_from_w_base_and_never_moves_the_main_alias(store):
     from flows.secl import secl
-    from sentinel.config import GateConfig
 
     main_was = deployed(store)
     arm = store.model_copy(update={"model_name": "secl-faults-arm", "base_model": store.model_name})
-    out = secl(config=loop_cfg(arm, variant="arm", gate=GateConfig(enabled=False)))
+    out = secl("smoke", loop_cfg(arm, variant="arm", **{"gate.enabled": False}))
     assert out["rounds"][0]["status"] == "finished", out
     assert deployed(store) == main_was
     c = client(store)

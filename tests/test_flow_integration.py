@@ -11,7 +11,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from sentinel import tracking
-from sentinel.config import LoopConfig, TrackingConfig, loop_profile, pretrain_profile
+from sentinel.config import TrackingConfig
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
@@ -25,10 +25,9 @@ def store(tmp_path_factory) -> TrackingConfig:
     return TrackingConfig(tracking_uri=uri, experiment="secl-it", model_name="secl-it-policy")
 
 
-def loop_cfg(store: TrackingConfig, **kw) -> LoopConfig:
-    c = loop_profile("smoke").model_copy(update={"tracking": store, **kw})
-    c.runner.n_workers = 1
-    return c
+def loop_cfg(store: TrackingConfig, **kw) -> dict:
+    """Overrides of the smoke profile: this module's store, one worker, and `kw`."""
+    return {"tracking": store.model_dump(), "runner.n_workers": 1, **kw}
 
 
 def runs(store: TrackingConfig, kind: str):
@@ -45,16 +44,15 @@ def test_secl_without_a_registered_model_fails_before_compute(harness, store):
     from flows.secl import secl
 
     with pytest.raises(tracking.TrackingError, match="alias 'deployed' names no version"):
-        secl(config=loop_cfg(store))
+        secl("smoke", loop_cfg(store))
     assert runs(store, "loop") == []
 
 
 def test_pretrain_registers_round_zero(harness, store, smoke_checkpoint):
     from flows.pretrain import pretrain
 
-    cfg = pretrain_profile("smoke").model_copy(update={"tracking": store, "checkpoint": str(smoke_checkpoint)})
-    cfg.runner.n_workers = 1
-    out = pretrain(config=cfg)
+    cfg = {"tracking": store.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.n_workers": 1}
+    out = pretrain("smoke", cfg)
     assert out["status"] == "trained"
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
     assert mv.tags["round"] == "0" and mv.tags["matrix_run_id"]
@@ -63,14 +61,14 @@ def test_pretrain_registers_round_zero(harness, store, smoke_checkpoint):
     (lineage,) = runs(store, "lineage")  # round 0 is the first step of the lineage run
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
     assert [m.step for m in client.get_metric_history(lineage.info.run_id, "mean_sr")] == [0]
-    assert pretrain(config=cfg)["status"] == "exists"  # a second call registers nothing
+    assert pretrain("smoke", cfg)["status"] == "exists"  # a second call registers nothing
     assert len(versions(store)) == 1
 
 
 def test_a_round_end_to_end(harness, store):
     from flows.secl import secl
 
-    out = secl(config=loop_cfg(store))
+    out = secl("smoke", loop_cfg(store))
     assert out["rounds"][0]["status"] == "finished", out
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
     parent = client.get_run(out["parent_run_id"])
@@ -124,7 +122,7 @@ def test_failure_inside_a_round_marks_it_failed_and_keeps_the_alias(harness, sto
 
     monkeypatch.setattr(stages, "fuse", boom)
     with pytest.raises(RuntimeError, match="injected failure"):
-        secl(config=loop_cfg(store))
+        secl("smoke", loop_cfg(store))
     failed = runs(store, "round")[-1]
     assert failed.info.status == "FAILED"
     assert "injected failure in fuse" in failed.data.tags["secl.error"]
@@ -145,12 +143,12 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
 
     monkeypatch.setattr(tracking, "move_alias", crash)
     with pytest.raises(RuntimeError, match="worker died"):
-        secl(config=loop_cfg(store))
+        secl("smoke", loop_cfg(store))
     assert len(versions(store)) == 3  # the version exists, the alias did not move
     assert MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed").version == 2
 
     monkeypatch.setattr(tracking, "move_alias", real_move)
-    out = secl(config=loop_cfg(store))
+    out = secl("smoke", loop_cfg(store))
     assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["version"] == "3"
     assert len(versions(store)) == 3  # found by its key, not registered again
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
@@ -159,11 +157,10 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
 
 def test_an_empty_boundary_ends_the_round_cleanly(harness, store, tmp_path):
     from flows.secl import secl
-    from sentinel.config import SECLConfig
 
     before = len(versions(store))
     # 6 episodes give SRs in steps of 1/6: nothing can land in [0.9, 0.95]
-    out = secl(config=loop_cfg(store, secl=SECLConfig(tau_low=0.9, tau_high=0.95), rounds=3))
+    out = secl("smoke", loop_cfg(store, **{"secl.tau_low": 0.9, "secl.tau_high": 0.95, "rounds": 3}))
     assert [o["status"] for o in out["rounds"]] == ["empty-boundary"]  # and it stops, not 3 empty rounds
     rnd = runs(store, "round")[-1]
     assert rnd.info.status == "FINISHED" and rnd.data.tags["secl.status"] == "empty-boundary"
@@ -181,17 +178,15 @@ def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, t
     """The pretrain flow without a given checkpoint: EC-Gen shards fan out, L_DCoT trains, the
     data is an MLflow dataset input and the policy's thoughts are an artifact."""
     from flows.pretrain import pretrain
-    from sentinel.config import TrainConfig
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     client = MlflowClient(uri, uri)
     client.create_experiment("secl-ecgen", artifact_location=str(tmp_path / "artifacts"))
     store = TrackingConfig(tracking_uri=uri, experiment="secl-ecgen", model_name="secl-it-ecgen")
-    cfg = pretrain_profile("smoke").model_copy(update={
-        "tracking": store, "checkpoint": None, "work_dir": str(tmp_path / "work"), "eval_episodes": 2,
-        "episodes_per_setting": 3, "train": TrainConfig(steps=4, batch_size=32, log_every=2)})
-    cfg.runner.n_workers = 1
-    out = pretrain(config=cfg)
+    cfg = {"tracking": store.model_dump(), "checkpoint": None, "work_dir": str(tmp_path / "work"), "eval_episodes": 2,
+           "episodes_per_setting": 3, "train.steps": 4, "train.batch_size": 32, "train.log_every": 2,
+           "runner.n_workers": 1}
+    out = pretrain("smoke", cfg)
     assert out["status"] == "trained"
     (run,) = runs(store, "pretrain")
     metrics = run.data.metrics

@@ -204,7 +204,7 @@ def test_lora_targets_match_the_policy_and_start_at_zero(tmp_path):
     b = fake_batch(CFG, TOK)
     prefix = policy.prefix_tokens(b["instr"], b["mem_in"])
     feats0, _ = policy.encode(b["state"], prefix)
-    peft_model = adapters.attach(load_base(tmp_path / "ck"), lora_spec(LoraConfig(r=4)))
+    peft_model = adapters.attach(load_base(tmp_path / "ck"), lora_spec(LoraConfig(r=4, scope="all")))
     adapted = {n.split("base_model.model.", 1)[1].split(".lora_A")[0]
                for n, _ in peft_model.named_parameters() if "lora_A" in n}
     linear_names = {n for n, m in policy.named_modules()

@@ -19,7 +19,7 @@ import pytest
 import requests
 from mlflow.tracking import MlflowClient
 
-from sentinel.config import TrackingConfig, loop_profile, pretrain_profile
+from sentinel.config import TrackingConfig, loop_config
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(900)]
 BIN = Path(sys.executable).parent
@@ -106,19 +106,17 @@ def test_a_round_on_an_existing_dask_cluster_fetches_every_checkpoint(cluster, s
     monkeypatch.setenv("SECL_CACHE", "cache")  # relative: these paths do not exist in the workers' directory
     store = TrackingConfig(tracking_uri=cluster["uri"], experiment="secl-remote", model_name="secl-remote-policy")
 
-    pre = pretrain_profile("smoke").model_copy(update={"tracking": store, "checkpoint": str(smoke_checkpoint),
-                                                      "work_dir": "work"})
-    pre.runner.address = cluster["address"]
-    assert pretrain(config=pre)["status"] == "trained"
+    pre = {"tracking": store.model_dump(), "checkpoint": str(smoke_checkpoint), "work_dir": "work",
+           "runner.address": cluster["address"]}
+    assert pretrain("smoke", pre)["status"] == "trained"
 
     # Inputs no other test module uses: Prefect hands the flow's result storage to the tasks it
     # sends to Dask, so on this one machine an identical measurement cached by another module
     # would be reused instead of fetched and simulated.
-    cfg = loop_profile("smoke").model_copy(update={"tracking": store, "work_dir": "work", "eval_episodes": 4})
-    cfg.collect.starts = 3
-    cfg.runner.address = cluster["address"]
-    assert cfg.evaluate_online
-    out = secl(config=cfg)
+    cfg = {"tracking": store.model_dump(), "work_dir": "work", "eval_episodes": 4, "collect.starts": 3,
+           "runner.address": cluster["address"]}
+    assert loop_config("smoke", cfg).evaluate_online
+    out = secl("smoke", cfg)
     assert out["rounds"][0]["status"] == "finished", out
 
     client = MlflowClient(store.tracking_uri, store.tracking_uri)

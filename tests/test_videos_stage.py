@@ -6,7 +6,7 @@ import pytest
 
 from envs.settings import load_grid
 from flows import stages
-from sentinel.config import loop_profile
+from sentinel.config import loop_config
 from sentinel.video import Video
 
 
@@ -37,7 +37,7 @@ def round_parts():
     settings = [s for s in load_grid("default").settings if s.name in ("pick_nominal", "stack_nominal")]
     deployed = stages.Deployed("3", 2, "ckpt-a", "da", "runs:/a", pd.DataFrame(), {})
     candidate = stages.Candidate("ckpt-b", "db", "runs:/b", {})
-    return stages.Round("run", 3, "parent"), deployed, candidate, settings, loop_profile("default")
+    return stages.Round("run", 3, "parent"), deployed, candidate, settings, loop_config("default")
 
 
 def video(name: str, success: bool) -> Video:
