@@ -414,8 +414,12 @@ def finish_collect(client: MlflowClient, rnd: Round, deployed: Deployed, cfg: Lo
     if any(r.advantage is not None for r in rollouts):  # 'advantage': failures are in it too
         features |= {"success": np.array([r.success for r in rollouts], bool),
                      "advantage": np.array([r.advantage for r in rollouts], np.float64)}
+    from sentinel.data import arrays_digest
+
+    with np.load(path) as saved:  # the training cache key: every element of every array train_adapter reads
+        full = arrays_digest(saved)
     digest = tracking.log_dataset(client, rnd.run_id, features, name=f"boundary-successes-round-{rnd.round}",
-                                  source=str(Path(path).resolve()))
+                                  source=str(Path(path).resolve()), digest=full)
     client.log_artifact(rnd.run_id, str(path), "dataset")
     transitions = int(sum(r.steps for r in rollouts))
     print(f"dataset: {len(rollouts)} trajectories, {transitions} transitions, digest {digest}")

@@ -5,8 +5,11 @@ runner; their results are cached on their inputs and persisted, so a rerun after
 reuses them. `measure` is keyed on the checkpoint's content digest, not its path: the same
 model measured in the same setting is never simulated twice, even across flow runs, unless
 the code changed: every cached task takes `code`, the code version of the flow
-(`sentinel.codeversion`: git commit, uncommitted changes under envs/ and sentinel/, mani-skill,
-sapien and torch versions), as an input, so other code never reuses a result.
+(`sentinel.codeversion`: the git trees of envs/, sentinel/ and flows/, uncommitted changes there,
+mani-skill, sapien and torch versions), as an input, so other code never reuses a result.
+`train_adapter` is keyed on `dataset_digest`, a hash of every element of every array in the
+collected dataset file it reads (`sentinel.data.arrays_digest`, computed by `stages.finish_collect`),
+not on the file's path.
 
 Each fan-out task is retried once (a timed-out or crashed attempt gets a fresh one); the flow
 sets `timeout_seconds` from `config.timeouts.task_s` when it submits them (`bounded`).

@@ -17,7 +17,7 @@ thoughts are stored once in token tables and indexed per sample.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -176,14 +176,16 @@ def vocabulary_texts(episodes: Sequence) -> list[str]:
     return list(out)
 
 
-def episodes_digest(episodes: Sequence) -> str:
-    """Content hash of a list of episodes (what MLflow's dataset digest records)."""
+def arrays_digest(arrays: Mapping[str, np.ndarray]) -> str:
+    """Content hash of named arrays: every element of each, with its name, dtype and shape (an
+    `.npz` file opened with `np.load` is such a mapping). The round's dataset digest, which keys
+    the cached adapter training; MLflow's own numpy digest reads only the first 10,000 elements of
+    each array, so two collections that differ further on would share it and reuse one adapter."""
     h = hashlib.sha256()
-    for ep in episodes:
-        h.update(np.ascontiguousarray(ep.obs, np.float32).tobytes())
-        h.update(np.ascontiguousarray(ep.actions, np.float32).tobytes())
-        h.update(ep.instruction.encode())
-        status = getattr(ep, "status", None)
-        if status is not None:
-            h.update(np.ascontiguousarray(status, np.int64).tobytes())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        if a.dtype.hasobject:
+            raise TypeError(f"arrays_digest: array {name!r} holds Python objects, which have no stable bytes")
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
     return h.hexdigest()[:16]

@@ -21,7 +21,6 @@ import shutil
 import tempfile
 import threading
 import time
-from importlib import metadata
 from pathlib import Path
 
 import mlflow
@@ -243,16 +242,31 @@ def versions_tags(round_: int, dataset_digest: str) -> dict[str, str]:
 
 
 def log_policy(run_id: str, checkpoint: Path) -> str:
-    """Log the checkpoint as an MLflow pyfunc model of `run_id`; returns its model URI."""
-    from sentinel.pyfunc import SentinelPyfunc
+    """Log the checkpoint as an MLflow pyfunc model of `run_id`; returns its model URI. The model
+    carries the code it imports (sentinel/, envs/), its signature and explicit pip requirements,
+    so it loads and predicts where this repository is not installed (sentinel/pyfunc.py)."""
+    from sentinel import pyfunc
 
     with mlflow.start_run(run_id=run_id, nested=True):
         info = mlflow.pyfunc.log_model(
-            name="policy", python_model=SentinelPyfunc(), artifacts={"checkpoint": str(checkpoint)},
-            pip_requirements=[f"torch=={metadata.version('torch')}", f"peft=={metadata.version('peft')}",
-                              f"mlflow=={metadata.version('mlflow')}"],
+            name="policy", python_model=pyfunc.SentinelPyfunc(), artifacts={"checkpoint": str(checkpoint)},
+            code_paths=pyfunc.code_paths(), signature=pyfunc.signature(), pip_requirements=pyfunc.pip_requirements(),
         )
     return info.model_uri
+
+
+def logged_model_id(client: MlflowClient, model_uri: str) -> str | None:
+    """The LoggedModel a model URI names: `models:/m-<id>` (what `log_policy` returns: MLflow's
+    `ModelInfo.model_uri` is `models:/<ModelInfo.model_id>`), or a registered version's
+    (`models:/<name>/<version>`, as MLflow records it); None for any other URI."""
+    from sentinel.roundlog import model_id
+
+    if (mid := model_id(model_uri)) is not None:
+        return mid
+    parts = model_uri.removeprefix("models:/").split("/") if model_uri.startswith("models:/") else []
+    if len(parts) == 2 and parts[1].isdigit():
+        return client.get_model_version(parts[0], parts[1]).model_id
+    return None
 
 
 def find_versions(client: MlflowClient, name: str, key: str) -> list[ModelVersion]:
@@ -275,10 +289,8 @@ def register(client: MlflowClient, name: str, model_uri: str, key: str, tags: di
         return existing
     if registered_model(client, name) is None:
         client.create_registered_model(name, description="SECL policy: W_base + consolidated offline adapter")
-    from mlflow.store.artifact.utils.models import _parse_model_id_if_present
-
     mv = client.create_model_version(name, model_uri, run_id=run_id, tags={**tags, "secl.key": key},
-                                     model_id=_parse_model_id_if_present(model_uri))
+                                     model_id=logged_model_id(client, model_uri))
     try:
         for _ in range(60):
             mv = client.get_model_version(name, mv.version)
@@ -360,12 +372,19 @@ def log_params_flat(client: MlflowClient, run_id: str, cfg, prefix: str = "") ->
 
 
 def log_dataset(client: MlflowClient, run_id: str, features: dict, name: str, source: str,
-                context: str = "training") -> str:
-    """Log a numpy dataset as an input of `run_id` (mlflow.log_input); returns its digest.
-    `source` is where the data lies on the machine that wrote it (it is also logged as an artifact)."""
-    from mlflow.entities import DatasetInput, InputTag
+                context: str = "training", digest: str | None = None) -> str:
+    """Log a numpy dataset as an input of `run_id`; returns its digest. `digest`: the content hash
+    of what the data's consumer reads (a file holding more arrays than `features`); by default a
+    hash of every element of `features` (`sentinel.data.arrays_digest`: MLflow's own digest reads
+    only an array's first 10,000 elements). The dataset input carries the same digest, so MLflow
+    shows the key that caches training. `source` is where the data lies on the machine that wrote it."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
 
-    ds = mlflow.data.from_numpy(features=features, source=source, name=name)
-    client.log_inputs(run_id, datasets=[DatasetInput(ds._to_mlflow_entity(),
+    from sentinel.data import arrays_digest
+
+    ds = mlflow.data.from_numpy(features=features, source=source, name=name, digest=digest or arrays_digest(features))
+    # MlflowClient.log_inputs by run id (mlflow.log_input would need this thread's active run), with
+    # the dataset entity built from the dataset's public dict (name, digest, source, schema, profile)
+    client.log_inputs(run_id, datasets=[DatasetInput(Dataset(**ds.to_dict()),
                                                      tags=[InputTag("mlflow.data.context", context)])])
     return ds.digest
