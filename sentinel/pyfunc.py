@@ -6,13 +6,54 @@ Input: a DataFrame with columns `state` (32 floats per row), `instruction` (str)
 `memory` (the thought memory text returned by the previous call; empty at an episode's start).
 Output: a DataFrame with columns `actions` (chunk x 4 floats, flattened), `status`, `thought`
 (the text generated on this call, empty on Normal) and `memory` (to pass to the next call).
+Params: `seed` (int, default 0), the controller's sampling seed. `signature()` states all of it.
+
+The logged model loads where this repository is not installed: it carries the packages its code
+imports (`CODE_PACKAGES`, as MLflow `code_paths`) and names its pip requirements.
 """
 from __future__ import annotations
+
+from importlib import import_module, metadata
+from pathlib import Path
 
 import mlflow.pyfunc
 import numpy as np
 import pandas as pd
 import torch
+
+# What loading and predicting import: sentinel.pyfunc (the pickled model's class), .checkpoint,
+# .policy, .adapters, .attention, .config, .tokenizer, .controller, and from envs .thoughts, and
+# .ecgen, .experts, .families, .observation, .runtime (sentinel.config imports envs.ecgen). Not
+# flows/, reports/, bench/ or tests/.
+CODE_PACKAGES = ("sentinel", "envs")
+# the third-party imports of that code, pinned to this environment's versions (inferring costs seconds)
+REQUIREMENTS = ("torch", "peft", "safetensors", "pydantic", "numpy", "mlflow")
+
+
+def code_paths() -> list[str]:
+    """The package folders to log with the model (MLflow copies them without __pycache__)."""
+    return [str(Path(import_module(p).__file__).parent) for p in CODE_PACKAGES]
+
+
+def pip_requirements() -> list[str]:
+    return [f"{p}=={metadata.version(p)}" for p in REQUIREMENTS]
+
+
+def signature():
+    """The model's input, output and params (the module docstring), as an MLflow ModelSignature."""
+    from mlflow.models import ModelSignature
+    from mlflow.types import ColSpec, DataType, ParamSchema, ParamSpec, Schema
+    from mlflow.types.schema import Array
+
+    text = DataType.string
+    # a state in double: float32 arrays widen to it safely, and so do JSON's (serving) or Python's floats;
+    # predict casts it to float32. The actions come out as float32.
+    return ModelSignature(
+        inputs=Schema([ColSpec(Array(DataType.double), "state"), ColSpec(text, "instruction"),
+                       ColSpec(text, "memory", required=False)]),
+        outputs=Schema([ColSpec(Array(DataType.float), "actions"), ColSpec(text, "status"), ColSpec(text, "thought"),
+                        ColSpec(text, "memory")]),
+        params=ParamSchema([ParamSpec("seed", DataType.long, 0)]))
 
 
 class SentinelPyfunc(mlflow.pyfunc.PythonModel):
