@@ -11,7 +11,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from sentinel import tracking
-from sentinel.config import TrackingConfig
+from sentinel.config import TrackingConfig, loop_config
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
@@ -84,7 +84,7 @@ def test_a_round_end_to_end(harness, store):
     assert "stage_seconds/collect" in rnd.data.metrics
     assert rnd.data.params["collect.seed_block"] == "0" and rnd.data.params["collect.fresh_starts"] == "True"
     # the paired verdict on held-out seeds: every boundary setting topped up to verdict.boundary_episodes
-    cfg = loop_cfg(store)
+    cfg = loop_config("smoke", loop_cfg(store))
     assert rnd.data.metrics["verdict/boundary/n"] == 3 * cfg.verdict.boundary_episodes
     assert rnd.data.metrics["verdict/boundary/ci_low"] <= rnd.data.metrics["verdict/boundary/diff"] \
         <= rnd.data.metrics["verdict/boundary/ci_high"]
