@@ -9,7 +9,7 @@ BACKEND ?= sqlite
 export PROFILE PREFECT_PORT MLFLOW_PORT BACKEND
 PY := .venv/bin/python
 
-.PHONY: install demo stop status test test-fast bench bench-sentinel checkpoint settings
+.PHONY: install demo stop status test test-fast lint bench bench-sentinel checkpoint settings
 
 install:
 	@bash scripts/install.sh
@@ -23,11 +23,16 @@ stop:
 status:
 	@bash scripts/services.sh status
 
+# The whole suite (unit, real-simulation integration, end to end, browser); `--durations` names the slow ones.
 test: install
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra --durations=15
 
+# Unit tests only: no simulation, no Prefect or MLflow server, no Dask cluster.
 test-fast: install
-	$(PY) -m pytest -q -ra -m "not sim and not e2e"
+	$(PY) -m pytest -q -ra -m "not sim and not e2e and not server and not gpu"
+
+lint: install
+	$(PY) -m ruff check envs sentinel flows reports bench tests
 
 # Rollout throughput and round time (README "Rollout throughput"); bench.gpu needs CUDA.
 bench: install

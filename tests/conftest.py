@@ -40,10 +40,58 @@ def smoke_checkpoint() -> Path:
     return SMOKE_CHECKPOINT
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
+def sqlite_uri(tmp_path_factory):
+    """`sqlite_uri(directory)`: an MLflow SQLite store at `directory/mlflow.db`, copied from one
+    store whose schema was created (and migrated) once per session, which takes seconds each time."""
+    import shutil
+
+    from mlflow.tracking import MlflowClient
+
+    template = tmp_path_factory.mktemp("mlflow-template") / "mlflow.db"
+    MlflowClient(f"sqlite:///{template}", f"sqlite:///{template}").search_experiments()  # creates the schema
+
+    def make(directory: Path, name: str = "mlflow.db") -> str:
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(template, directory / name)
+        return f"sqlite:///{directory / name}"
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def harness():
-    """A temporary Prefect server for the flows of one test module (Prefect's own test harness)."""
+    """A temporary Prefect server for the flows of the whole session (Prefect's own test harness):
+    one start-up instead of one per module; each module keeps its own MLflow store and model names."""
     from prefect.testing.utilities import prefect_test_harness
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+@pytest.fixture(scope="session")
+def dask_scheduler() -> str:
+    """One local Dask cluster (2 spawned worker processes, as a flow run's own) that the flow tests
+    pass as `runner.address`, so each flow run skips starting workers and importing torch and
+    ManiSkill in them; the workers' env pools carry over between tests, as they do between the
+    stages of one flow run. Tests that monkeypatch worker code use their own in-process cluster."""
+    from distributed import LocalCluster
+
+    cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                           host="127.0.0.1")
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
+
+
+SERVER_FIXTURES = {"harness", "dask_scheduler"}
+
+
+def pytest_collection_modifyitems(items):
+    """Tests that start a Prefect server or a Dask cluster through a fixture carry `server`, so
+    `make test-fast` (`-m "not sim and not e2e and not server"`) runs neither."""
+    for item in items:
+        if SERVER_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.server)

@@ -124,7 +124,7 @@ def test_the_advantage_strategy_needs_the_action_scope():
     assert LoopConfig(collect={"strategy": "advantage", "hindsight": 0}).lora.scope == "action"
 
 
-def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkeypatch):
+def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkeypatch, sqlite_uri):
     """The flow's path: stages.training_objective -> tasks.train_adapter -> learn (no Prefect run)."""
     from flows import stages, tasks
     from sentinel import roundlog
@@ -141,6 +141,6 @@ def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkey
     monkeypatch.setattr(roundlog, "train_logger", lambda *a, **k: (lambda metrics, step: seen.update(metrics)))
     out = tasks.train_adapter.fn(str(tmp_path / "ck"), "d", str(path), "dd", LoraConfig(r=4, scope="action").model_dump(),
                                  TrainConfig(steps=4, batch_size=8, log_every=2).model_dump(), 0.0, "code",
-                                 str(tmp_path / "out"), "run", f"sqlite:///{tmp_path}/mlflow.db", "decisions", objective)
+                                 str(tmp_path / "out"), "run", sqlite_uri(tmp_path), "decisions", objective)
     assert Path(out["online_dir"]).is_dir()
     assert {"fpo_objective", "ratio", "clip_fraction"} <= set(seen)

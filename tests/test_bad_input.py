@@ -15,8 +15,8 @@ from sentinel.config import LoopConfig, SECLConfig, TrackingConfig
 
 
 @pytest.fixture
-def store(tmp_path) -> TrackingConfig:
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+def store(tmp_path, sqlite_uri) -> TrackingConfig:
+    uri = sqlite_uri(tmp_path)
     MlflowClient(uri, uri).create_experiment("bad", artifact_location=str(tmp_path / "artifacts"))
     return TrackingConfig(tracking_uri=uri, experiment="bad", model_name="bad-policy")
 
@@ -68,6 +68,7 @@ def test_bad_secl_hyper_parameters(kw, field):
         SECLConfig(**kw)
 
 
+@pytest.mark.server  # the flow reaches Prefect's API (heartbeat check): an ephemeral server starts
 def test_alias_that_names_no_model(store):
     with pytest.raises(tracking.TrackingError, match="alias 'deployed' names no version of registered model 'bad-policy'"):
         secl.fn("default", dict(grid="smoke", tracking=store.model_dump()))

@@ -16,8 +16,7 @@ from sentinel.checkpoint import checkpoint_digest
 CKPT = Path("tests/data/smoke_policy")
 
 
-def _register(root: Path, ckpt: Path):
-    uri = f"sqlite:///{root}/mlflow.db"
+def _register(root: Path, ckpt: Path, uri: str):
     client = MlflowClient(uri, uri)
     exp = client.create_experiment("cache", artifact_location=str(root / "artifacts"))
     run = client.create_run(exp)
@@ -28,7 +27,7 @@ def _register(root: Path, ckpt: Path):
     return client, mv
 
 
-def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, monkeypatch):
+def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, monkeypatch, sqlite_uri):
     monkeypatch.setenv("SECL_CACHE", str(tmp_path / "cache"))
     other = tmp_path / "other_policy"
     shutil.copytree(CKPT, other)
@@ -39,9 +38,9 @@ def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, mon
     (tmp_path / "b").mkdir()
     previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
     try:
-        client_a, mv_a = _register(tmp_path / "a", CKPT)
+        client_a, mv_a = _register(tmp_path / "a", CKPT, sqlite_uri(tmp_path / "a"))
         got_a = tracking.download_checkpoint(client_a, mv_a)
-        client_b, mv_b = _register(tmp_path / "b", other)
+        client_b, mv_b = _register(tmp_path / "b", other, sqlite_uri(tmp_path / "b"))
         got_b = tracking.download_checkpoint(client_b, mv_b)
     finally:
         mlflow.set_tracking_uri(previous[0])

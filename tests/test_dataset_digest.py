@@ -43,9 +43,9 @@ class Done:
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(tmp_path_factory, sqlite_uri):
     root = tmp_path_factory.mktemp("digest")
-    uri = f"sqlite:///{root}/m.db"
+    uri = sqlite_uri(root, "m.db")
     client = MlflowClient(uri, uri)
     return client, client.create_experiment("digest", artifact_location=str(root / "artifacts")), root
 

@@ -22,15 +22,20 @@ from sentinel.config import TrackingConfig
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
 
+RUNNER: dict[str, str] = {}  # the session's Dask scheduler (conftest `dask_scheduler`), set by `store`
+
+
 @pytest.fixture(scope="module")
-def store(tmp_path_factory, harness, smoke_checkpoint) -> TrackingConfig:
+def store(tmp_path_factory, harness, smoke_checkpoint, dask_scheduler, sqlite_uri) -> TrackingConfig:
     from flows.pretrain import pretrain
 
+    RUNNER["address"] = dask_scheduler
+
     d = tmp_path_factory.mktemp("mlflow-faults")
-    uri = f"sqlite:///{d}/mlflow.db"
+    uri = sqlite_uri(d)
     MlflowClient(uri, uri).create_experiment("secl-faults", artifact_location=str(d / "artifacts"))
     cfg = TrackingConfig(tracking_uri=uri, experiment="secl-faults", model_name="secl-faults-policy")
-    pre = {"tracking": cfg.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.n_workers": 1}
+    pre = {"tracking": cfg.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.address": dask_scheduler}
     assert pretrain("smoke", pre)["status"] == "trained"
     return cfg
 
@@ -40,8 +45,11 @@ def client(store: TrackingConfig) -> MlflowClient:
 
 
 def loop_cfg(store: TrackingConfig, **kw) -> dict:
-    """Overrides of the smoke profile: this module's store, one worker, and `kw`."""
-    return {"tracking": store.model_dump(), "runner.n_workers": 1, **kw}
+    """Overrides of the smoke profile: this module's store, the session's Dask workers, no videos and
+    no unfused-adapter diagnostic (no test here reads them; tests/test_e2e.py and test_flow_integration.py
+    do), and `kw`."""
+    return {"tracking": store.model_dump(), "runner.address": RUNNER["address"], "videos": False,
+            "evaluate_online": False, **kw}
 
 
 def versions(store: TrackingConfig) -> list[int]:
@@ -97,7 +105,7 @@ def test_an_mlflow_error_during_registration_fails_the_round_then_a_rerun_comple
 def test_pretraining_never_resets_an_existing_lineage(store, monkeypatch):
     from flows.pretrain import pretrain
 
-    pre = {"tracking": store.model_dump(), "runner.n_workers": 1}
+    pre = {"tracking": store.model_dump(), "runner.address": RUNNER["address"]}
     c = client(store)
     c.delete_registered_model_alias(store.model_name, "deployed")  # versions exist, the alias does not
     try:

@@ -16,18 +16,23 @@ from sentinel.config import TrackingConfig, loop_config
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(900)]
 
 
+RUNNER: dict[str, str] = {}  # the session's Dask scheduler (conftest `dask_scheduler`), set by `store`
+
+
 @pytest.fixture(scope="module")
-def store(tmp_path_factory) -> TrackingConfig:
+def store(tmp_path_factory, dask_scheduler, sqlite_uri) -> TrackingConfig:
+    RUNNER["address"] = dask_scheduler
     d = tmp_path_factory.mktemp("mlflow")
-    uri = f"sqlite:///{d}/mlflow.db"
+    uri = sqlite_uri(d)
     client = MlflowClient(uri, uri)
     client.create_experiment("secl-it", artifact_location=str(d / "artifacts"))
     return TrackingConfig(tracking_uri=uri, experiment="secl-it", model_name="secl-it-policy")
 
 
 def loop_cfg(store: TrackingConfig, **kw) -> dict:
-    """Overrides of the smoke profile: this module's store, one worker, and `kw`."""
-    return {"tracking": store.model_dump(), "runner.n_workers": 1, **kw}
+    """Overrides of the smoke profile: this module's store, the session's Dask workers, no videos
+    (tests/test_e2e.py records and plays them), and `kw`."""
+    return {"tracking": store.model_dump(), "runner.address": RUNNER["address"], "videos": False, **kw}
 
 
 def runs(store: TrackingConfig, kind: str):
@@ -51,7 +56,7 @@ def test_secl_without_a_registered_model_fails_before_compute(harness, store):
 def test_pretrain_registers_round_zero(harness, store, smoke_checkpoint):
     from flows.pretrain import pretrain
 
-    cfg = {"tracking": store.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.n_workers": 1}
+    cfg = {"tracking": store.model_dump(), "checkpoint": str(smoke_checkpoint), "runner.address": RUNNER["address"]}
     out = pretrain("smoke", cfg)
     assert out["status"] == "trained"
     mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
@@ -174,18 +179,18 @@ def test_an_empty_boundary_ends_the_round_cleanly(harness, store, tmp_path):
     assert "injected failure in fuse" in page
 
 
-def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path):
+def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path, dask_scheduler, sqlite_uri):
     """The pretrain flow without a given checkpoint: EC-Gen shards fan out, L_DCoT trains, the
     data is an MLflow dataset input and the policy's thoughts are an artifact."""
     from flows.pretrain import pretrain
 
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    uri = sqlite_uri(tmp_path)
     client = MlflowClient(uri, uri)
     client.create_experiment("secl-ecgen", artifact_location=str(tmp_path / "artifacts"))
     store = TrackingConfig(tracking_uri=uri, experiment="secl-ecgen", model_name="secl-it-ecgen")
     cfg = {"tracking": store.model_dump(), "checkpoint": None, "work_dir": str(tmp_path / "work"), "eval_episodes": 2,
            "episodes_per_setting": 3, "train.steps": 4, "train.batch_size": 32, "train.log_every": 2,
-           "runner.n_workers": 1}
+           "runner.address": dask_scheduler}
     out = pretrain("smoke", cfg)
     assert out["status"] == "trained"
     (run,) = runs(store, "pretrain")

@@ -16,8 +16,8 @@ def result(name, outcomes):
 
 
 @pytest.fixture
-def run(tmp_path):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+def run(tmp_path, sqlite_uri):
+    uri = sqlite_uri(tmp_path)
     client = MlflowClient(uri, uri)
     exp = client.create_experiment("gate", artifact_location=str(tmp_path / "artifacts"))
     rid = client.create_run(exp).info.run_id

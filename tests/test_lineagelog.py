@@ -9,8 +9,8 @@ from sentinel import lineagelog
 
 
 @pytest.fixture
-def store(tmp_path):
-    uri = f"sqlite:///{tmp_path}/mlflow.db"
+def store(tmp_path, sqlite_uri):
+    uri = sqlite_uri(tmp_path)
     client = MlflowClient(uri, uri)
     return client, client.create_experiment("lineage", artifact_location=str(tmp_path / "artifacts"))
 

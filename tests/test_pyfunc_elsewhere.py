@@ -59,8 +59,8 @@ def example() -> pd.DataFrame:
     })
 
 
-def test_registered_policy_loads_and_predicts_without_the_repository(tmp_path, monkeypatch):
-    uri = f"sqlite:///{tmp_path}/m.db"
+def test_registered_policy_loads_and_predicts_without_the_repository(tmp_path, monkeypatch, sqlite_uri):
+    uri = sqlite_uri(tmp_path, "m.db")
     client = MlflowClient(uri, uri)
     exp = client.create_experiment("elsewhere", artifact_location=str(tmp_path / "artifacts"))
     run_id = client.create_run(exp).info.run_id
