@@ -24,8 +24,9 @@ Plans (h = cube half size, c / a / b = cube / cube A / cube B centre, g = target
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import torch
 

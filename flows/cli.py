@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sentinel import tracking
 from sentinel import overrides as ov
+from sentinel import tracking
 from sentinel.config import loop_config, profile_names
 
 

@@ -35,10 +35,10 @@ class Context:
     k: torch.Tensor  # (B, H, m, dh) own earlier tokens (state tokens, generated thought tokens)
     v: torch.Tensor
 
-    def rows(self, idx: torch.Tensor) -> "Context":
+    def rows(self, idx: torch.Tensor) -> Context:
         return Context(self.prefix, self.inverse[idx], self.k[idx], self.v[idx])
 
-    def extend(self, k: torch.Tensor, v: torch.Tensor) -> "Context":
+    def extend(self, k: torch.Tensor, v: torch.Tensor) -> Context:
         return Context(self.prefix, self.inverse, torch.cat([self.k, k], 2), torch.cat([self.v, v], 2))
 
 

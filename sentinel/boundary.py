@@ -57,7 +57,7 @@ class SettingResult(BaseModel):
     def ci(self) -> tuple[float, float]:
         return wilson(self.successes, self.episodes)
 
-    def merged(self, more: "SettingResult") -> "SettingResult":
+    def merged(self, more: SettingResult) -> SettingResult:
         """This result and `more` (further seeds of the same setting) as one result."""
         if more.setting != self.setting:
             raise ValueError(f"merged: settings differ, '{self.setting}' and '{more.setting}'")

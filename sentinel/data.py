@@ -53,7 +53,7 @@ class ChunkDataset:
                 "supervised": self.supervised[idx], "mem_in": self.memories[self.mem_in[idx]],
                 "mem_out": self.memories[self.mem_out[idx]], "thought": self.thoughts[self.thought[idx]]}
 
-    def subset(self, idx: torch.Tensor) -> "ChunkDataset":
+    def subset(self, idx: torch.Tensor) -> ChunkDataset:
         """The rows `idx` (token tables shared)."""
         return ChunkDataset(self.state[idx], self.instr[idx], self.actions[idx], self.action_mask[idx].clone(),
                             self.status[idx], self.supervised[idx], self.mem_in[idx], self.mem_out[idx],

@@ -199,7 +199,7 @@ def load_with_online(checkpoint: str | Path, online_dir: str | Path) -> nn.Modul
 
 
 def fuse_into_checkpoint(checkpoint: str | Path, model: nn.Module, alpha: float, rank_cap: int | None,
-                         out_dir: str | Path, round_: int, rule: str = "ema") -> tuple[Path, "adapters.FuseReport"]:
+                         out_dir: str | Path, round_: int, rule: str = "ema") -> tuple[Path, adapters.FuseReport]:
     """Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online (rule "ema"), or
     Delta W_offline + (1 - alpha) Delta W_online (rule "residual"), saved as the next checkpoint."""
     report = adapters.fuse(model, alpha, rank_cap, rule)

@@ -46,9 +46,10 @@ the fixed budget, exact worst error outside the zones 4.7%, misclassification 9.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from itertools import islice
-from typing import Iterable, Literal
+from typing import Literal
 
 Decision = Literal["below", "inside", "above"]
 DELTA = 0.15

@@ -31,7 +31,7 @@ class Tokenizer:
         self.max_len = max_len
 
     @classmethod
-    def from_texts(cls, texts: Iterable[str], max_len: int = 16) -> "Tokenizer":
+    def from_texts(cls, texts: Iterable[str], max_len: int = 16) -> Tokenizer:
         seen: dict[str, None] = {}
         for t in texts:
             for w in words(t):
@@ -80,5 +80,5 @@ class Tokenizer:
         return {"vocab": self.vocab, "max_len": self.max_len}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Tokenizer":
+    def from_dict(cls, d: dict) -> Tokenizer:
         return cls(d["vocab"], d["max_len"])

@@ -12,7 +12,6 @@ connections) are retried with exponential backoff by MLflow's own HTTP client, c
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import inspect
 import json

@@ -10,8 +10,17 @@ import pytest
 from pydantic import BaseModel, ValidationError
 
 from sentinel import overrides as ov
-from sentinel.config import (PROFILES, LoopConfig, PolicyConfig, PretrainConfig, ProfileName, SECLConfig, docs,
-                             loop_config, pretrain_config)
+from sentinel.config import (
+    PROFILES,
+    LoopConfig,
+    PolicyConfig,
+    PretrainConfig,
+    ProfileName,
+    SECLConfig,
+    docs,
+    loop_config,
+    pretrain_config,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 BUILDERS = {"loop": (loop_config, LoopConfig), "pretrain": (pretrain_config, PretrainConfig)}

@@ -12,9 +12,23 @@ import pytest
 import envs  # noqa: F401  (Vulkan/asset env before ManiSkill)
 from envs import ecgen
 from envs.ecgen import (
-    ERROR_STEPS, ERROR_TYPES, INITIAL_STEPS, NEW_SUBTASK_STEPS, TASK_PLANS, ECGenConfig, action_mask, check_spec,
-    inject, recovery_plan, recovery_text, sample_pose_delta, semantic_shift, status_labels, step_thoughts,
-    task_plan, valid_error_types,
+    ERROR_STEPS,
+    ERROR_TYPES,
+    INITIAL_STEPS,
+    NEW_SUBTASK_STEPS,
+    TASK_PLANS,
+    ECGenConfig,
+    action_mask,
+    check_spec,
+    inject,
+    recovery_plan,
+    recovery_text,
+    sample_pose_delta,
+    semantic_shift,
+    status_labels,
+    step_thoughts,
+    task_plan,
+    valid_error_types,
 )
 from envs.ecgen_data import generate, load_ecgen, shard_paths
 from envs.experts import Waypoint
