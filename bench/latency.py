@@ -21,7 +21,8 @@ episodes where the two differ in any thought, length or outcome (it must be 0).
 row's previous thought for the same status (what `thought_reuse` saves).
 
 Last line: JSON with `sentinel_ms`, `base_ms`, `always_ms`, `overhead_ratio` (sentinel / base,
-target <= 1.5, the paper's 13 ms vs 8.5 ms), `speedup_vs_always` (always / sentinel, target >= 10), `reasoning_call_fraction`
+target <= 1.5, the paper's 13 ms vs 8.5 ms), `speedup_vs_always` (always / sentinel, target >= 10), \
+`reasoning_call_fraction`
 (share of the Sentinel's policy calls that generated a thought) and `reasoning_step_fraction`
 (share of env steps on which a thought was generated).
 """
@@ -80,8 +81,9 @@ def main(argv: list[str] | None = None) -> dict:
     for setting in settings:
         env = make_env(setting)
         try:
-            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r, precision=args.precision,
-                                          thought_reuse=m == "sentinel_reuse", drafts=m != "sentinel_nodraft")
+            ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r,
+                                          precision=args.precision, thought_reuse=m == "sentinel_reuse",
+                                          drafts=m != "sentinel_nodraft")
                     for m, r in MODES.items()}
             run_episode(env, ctls["sentinel"], setting, setting.seed)  # warm-up, not counted
             for i in range(args.episodes):
@@ -113,7 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
         "draft_mismatched_episodes": mismatched,
         "reuse_ms": round(ms["sentinel_reuse"], 3),
         "reuse_overhead_ratio": round(ms["sentinel_reuse"] / ms["base"], 3),
-        "reuse_thought_tokens_per_episode": round(totals["sentinel_reuse"]["tokens"] / (args.episodes * len(settings)), 1),
+        "reuse_thought_tokens_per_episode": round(
+            totals["sentinel_reuse"]["tokens"] / (args.episodes * len(settings)), 1),
         "success": {m: t["success"] for m, t in totals.items()},
         "episodes_per_mode": args.episodes * len(settings),
         "steps": {m: t["steps"] for m, t in totals.items()},

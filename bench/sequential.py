@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> dict:
         ocs = [rule.operating_characteristic(x) for x in MEASURED_SR]
         frac = np.mean([e for _, e in ocs]) / args.budget
         mis = np.mean([1 - pr[classify(x, 1, rule.tau_low, rule.tau_high)] for x, (pr, _) in zip(MEASURED_SR, ocs)])
-        print(f"exact over the {len(MEASURED_SR)} measured SRs: episode_fraction {frac:.3f}, misclassification {mis:.4f}")
+        print(f"exact over the {len(MEASURED_SR)} measured SRs: episode_fraction {frac:.3f}, "
+              f"misclassification {mis:.4f}")
     zone = np.minimum(abs(p - rule.tau_low), abs(p - rule.tau_high)) < rule.delta
     out = {
         "episode_fraction": round(float(r["used"].mean()) / args.budget, 4),

@@ -76,7 +76,8 @@ def record_demos(
     _add_metadata(h5_path.with_suffix(".json"), setting, attempts, failed_seeds)
     log.info("%s: kept %d successful demos, %d of %d attempts failed", setting.name, kept, len(failed_seeds), attempts)
     if kept < n_episodes:
-        log.warning("%s: only %d of %d demos succeeded within %d attempts", setting.name, kept, n_episodes, max_attempts)
+        log.warning("%s: only %d of %d demos succeeded within %d attempts", setting.name, kept, n_episodes,
+                    max_attempts)
     return h5_path
 
 

@@ -262,13 +262,22 @@ class ECGenConfig(BaseModel):
     """How EC-Gen perturbs expert episodes."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    error_fraction: float = Field(0.5, description="Share of episodes that get an injected error; the rest are clean expert episodes (Initial / New-subtask / Normal labels only).")
-    error_types: tuple[str, ...] = Field(ERROR_TYPES, description="Error types to inject; each error episode draws uniformly among those valid for its setting.")
-    pose_magnitude: tuple[float, float] = Field((0.03, 0.06), description="Range (m) of the pose error's translation length, drawn uniformly.")
-    error_hold: int = Field(5, description="Minimum steps the arm holds the erroneous waypoint, so the error shows in the state.")
-    transition_lift: float = Field(0.015, description="Height (m) of the transition waypoint above the erroneous one. Small, because the retried w_j closes the gripper while descending from it: 3 cm made StackCube's retried grasps too high to stack (1 of 11 kept), 1.5 cm keeps 11 of 11.")
-    episodes_per_shard: int = Field(25, description="Episode attempts per shard file (the unit of parallel work and of resumption).")
-    seed: int = Field(0, description="Generation seed: with the setting seed, shard and attempt index it fixes the scene and the error.")
+    error_fraction: float = Field(0.5, description="Share of episodes that get an injected error; the rest are clean "
+                                  "expert episodes (Initial / New-subtask / Normal labels only).")
+    error_types: tuple[str, ...] = Field(ERROR_TYPES, description="Error types to inject; each error episode draws "
+                                         "uniformly among those valid for its setting.")
+    pose_magnitude: tuple[float, float] = Field((0.03, 0.06), description="Range (m) of the pose error's translation "
+                                                "length, drawn uniformly.")
+    error_hold: int = Field(5, description="Minimum steps the arm holds the erroneous waypoint, so the error shows in "
+                            "the state.")
+    transition_lift: float = Field(0.015, description="Height (m) of the transition waypoint above the erroneous one. "
+                                   "Small, because the retried w_j closes the gripper while descending from it: 3 cm "
+                                   "made StackCube's retried grasps too high to stack (1 of 11 kept), 1.5 cm keeps 11 "
+                                   "of 11.")
+    episodes_per_shard: int = Field(25, description="Episode attempts per shard file (the unit of parallel work and of "
+                                    "resumption).")
+    seed: int = Field(0, description="Generation seed: with the setting seed, shard and attempt index it fixes the "
+                      "scene and the error.")
 
     @field_validator("error_types")
     @classmethod
@@ -283,7 +292,7 @@ class ECGenConfig(BaseModel):
         return v
 
     @model_validator(mode="after")
-    def _check(self) -> "ECGenConfig":
+    def _check(self) -> ECGenConfig:
         if not 0.0 <= self.error_fraction <= 1.0:
             raise ValueError(f"error_fraction must be in [0, 1], got {self.error_fraction}")
         lo, hi = self.pose_magnitude

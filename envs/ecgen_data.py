@@ -63,9 +63,24 @@ import h5py
 import numpy as np
 
 from envs.ecgen import (
-    ERROR_SITES, TASK_OBJECTS, WAYPOINT_REFERENCES, ECGenConfig, Injection, action_mask, check_plan,
-    check_spec, gripper_changes, inject, recovery_plan, recovery_text, sample_pose_delta, semantic_shift, status_labels,
-    step_thoughts, task_plan, valid_error_types,
+    ERROR_SITES,
+    TASK_OBJECTS,
+    WAYPOINT_REFERENCES,
+    ECGenConfig,
+    Injection,
+    action_mask,
+    check_plan,
+    check_spec,
+    gripper_changes,
+    inject,
+    recovery_plan,
+    recovery_text,
+    sample_pose_delta,
+    semantic_shift,
+    status_labels,
+    step_thoughts,
+    task_plan,
+    valid_error_types,
 )
 from envs.observation import LAYOUT, STATE_DIM
 from envs.reflections import reflection
@@ -255,7 +270,8 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
         for k in range(n_episodes):
             index = shard * cfg.episodes_per_shard + k
             rng = np.random.default_rng([cfg.seed, setting.seed, zlib.crc32(setting.name.encode()), shard, k])
-            label, reason, steps, meta, arrays = _run_attempt(env, expert, setting, cfg, ecgen_seed(setting, cfg, index), rng)
+            label, reason, steps, meta, arrays = _run_attempt(env, expert, setting, cfg,
+                                                              ecgen_seed(setting, cfg, index), rng)
             env.flush_trajectory(save=reason is None)
             counts = stats.by_type.setdefault(label, {"attempts": 0, "kept": 0})
             counts["attempts"] += 1
@@ -365,7 +381,8 @@ def summary(stats: list[ShardStats], wall_seconds: float | None = None) -> str:
     for name, c in per.items():
         types = sorted({k.rsplit("_", 1)[0] for k in c})
         parts.append(f"{name} " + " ".join(f"{t} {c[t + '_kept']}/{c[t + '_attempts']}" for t in types))
-    rate = f", {fresh} attempts in {wall_seconds:.0f} s ({fresh / wall_seconds:.2f}/s)" if fresh and wall_seconds else ""
+    rate = (f", {fresh} attempts in {wall_seconds:.0f} s ({fresh / wall_seconds:.2f}/s)" if fresh and wall_seconds
+            else "")
     skipped = sum(s.skipped for s in stats)
     return (f"ec-gen: kept {kept}/{attempts} ({100 * kept / max(attempts, 1):.0f}%), {skipped} shards reused{rate} | "
             + " | ".join(parts))

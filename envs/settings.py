@@ -53,8 +53,9 @@ def _suggest(value: str, choices: list[str]) -> str:
 @functools.lru_cache(maxsize=1)
 def _registry() -> dict[str, Any]:
     """ManiSkill's env registry, with the SECL variants registered."""
-    import envs.variants  # noqa: F401  (registers SECL-*-v1)
     from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import envs.variants  # noqa: F401  (registers SECL-*-v1)
 
     return REGISTERED_ENVS
 
@@ -82,7 +83,7 @@ class WrapperSpec(BaseModel):
     kwargs: dict[str, Any] = Field(default_factory=dict, description="Constructor arguments of the wrapper.")
 
     @model_validator(mode="after")
-    def _check_kwargs(self) -> "WrapperSpec":
+    def _check_kwargs(self) -> WrapperSpec:
         try:
             WRAPPER_PARAMS[self.name].model_validate(self.kwargs)
         except ValidationError as e:
@@ -95,11 +96,17 @@ class Setting(BaseModel):
     """One task configuration: a ManiSkill env, its knobs, wrappers and evaluation budget."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    name: str = Field(..., description="Unique identifier (lowercase letters, digits, '_'), used in file and metric names.")
-    family: Family = Field(..., description="Task family; fixes the instruction, the expert and the observation adapter.")
-    env_id: str = Field("", description="Registered ManiSkill env id; empty means the family's SECL variant (SECL-<Task>-v1).")
-    env_kwargs: dict[str, Any] = Field(default_factory=dict, description="Task knobs passed to gym.make (cube_half_size, spawn_half_size, goal_thresh/goal_radius, cube_density, distractor, robot_init_qpos_noise).")
-    wrappers: list[WrapperSpec] = Field(default_factory=list, description="Wrappers applied, in order, on top of the state observation.")
+    name: str = Field(..., description="Unique identifier (lowercase letters, digits, '_'), used in file and metric "
+                      "names.")
+    family: Family = Field(..., description="Task family; fixes the instruction, the expert and the observation "
+                           "adapter.")
+    env_id: str = Field("", description="Registered ManiSkill env id; empty means the family's SECL variant "
+                        "(SECL-<Task>-v1).")
+    env_kwargs: dict[str, Any] = Field(default_factory=dict, description="Task knobs passed to gym.make "
+                                       "(cube_half_size, spawn_half_size, goal_thresh/goal_radius, cube_density, "
+                                       "distractor, robot_init_qpos_noise).")
+    wrappers: list[WrapperSpec] = Field(default_factory=list, description="Wrappers applied, in order, on top of the "
+                                        "state observation.")
     episodes: int = Field(20, description="Number of evaluation episodes.")
     seed: int = Field(0, description="Seed of episode 0; episode i uses seed + i.")
     max_episode_steps: int = Field(50, description="Time limit (control steps at 20 Hz).")
@@ -119,7 +126,7 @@ class Setting(BaseModel):
         return data
 
     @model_validator(mode="after")
-    def _check(self) -> "Setting":
+    def _check(self) -> Setting:
         who = f"for setting {self.name!r}"
         for field in ("episodes", "max_episode_steps"):
             if getattr(self, field) <= 0:
@@ -183,7 +190,7 @@ class SettingsGrid(BaseModel):
     settings: list[Setting] = Field(..., min_length=1, description="The settings, in evaluation order.")
 
     @model_validator(mode="after")
-    def _unique_names(self) -> "SettingsGrid":
+    def _unique_names(self) -> SettingsGrid:
         seen: set[str] = set()
         for s in self.settings:
             if s.name in seen:

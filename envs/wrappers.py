@@ -12,7 +12,6 @@ Their parameters are pydantic models (`WRAPPER_PARAMS`) so settings validate the
 """
 from __future__ import annotations
 
-
 import gymnasium as gym
 import numpy as np
 import torch
@@ -31,15 +30,18 @@ class ActionDisturbanceParams(BaseModel):
     """Parameters of `ActionDisturbance`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    prob: float = Field(0.05, ge=0.0, le=1.0, description="Probability, per step and env, that the action is disturbed.")
-    magnitude: float = Field(0.1, ge=0.0, description="Half-width of the uniform noise added to each action dimension (actions live in [-1, 1]).")
+    prob: float = Field(0.05, ge=0.0, le=1.0, description="Probability, per step and env, that the action is "
+                        "disturbed.")
+    magnitude: float = Field(0.1, ge=0.0, description="Half-width of the uniform noise added to each action dimension "
+                             "(actions live in [-1, 1]).")
 
 
 class ObservationNoiseParams(BaseModel):
     """Parameters of `ObservationNoise`."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    std: float = Field(..., ge=0.0, description="Standard deviation of the Gaussian noise added to every state-vector entry.")
+    std: float = Field(..., ge=0.0, description="Standard deviation of the Gaussian noise added to every state-vector "
+                       "entry.")
 
 
 def _seed_of(seed: int | list[int] | None) -> int | None:

@@ -13,8 +13,8 @@ from reports import forgetting, table4
 from reports.gather import Lineage, Report, RoundRun
 from sentinel import tracking
 
-SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix", "Forgetting and transfer",  # headings
-            "Boundary history", "Rounds", "Definitions")
+SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix",  # headings
+            "Forgetting and transfer", "Boundary history", "Rounds", "Definitions")
 
 DEFINITIONS = """
 <dl class="defs">
@@ -192,7 +192,8 @@ def _before_after_html(t: pd.DataFrame | None) -> str:
 def _videos_html(rr: RoundRun) -> str:
     if not rr.videos:
         return ""
-    figs = "".join(f'<figure><video controls muted preload="auto" src="data:video/mp4;base64,{base64.b64encode(b).decode()}">'
+    figs = "".join(f'<figure><video controls muted preload="auto" '
+                   f'src="data:video/mp4;base64,{base64.b64encode(b).decode()}">'
                    f'</video><figcaption>{html.escape(p.split("/", 1)[-1].removesuffix(".mp4").replace("__", " · "))}'
                    "</figcaption></figure>"
                    for p, b in sorted(rr.videos.items(), key=lambda kv: (kv[0].split("__")[0], "__after" in kv[0])))

@@ -37,10 +37,12 @@ def summary_markdown(cfg, outcomes: list[dict], matrix: pd.DataFrame,
         lines.append(o["reason"])
         for scope, v in (o.get("verdict") or {}).items():
             lines += ["", f"Paired verdict, {scope} ({v['settings']} settings, {v['n']} held-out episode pairs): "
-                      f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], McNemar p = {v['p_value']:.3g}"]
+                      f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], "
+                      f"McNemar p = {v['p_value']:.3g}"]
         rows = [r for r in o.get("before_after", []) if r["boundary"]]
         if rows:
-            lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | online adapter, unfused |",
+            lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | "
+                      "online adapter, unfused |",
                       "|---|---|---|---|---|---|"]
             lines += [f"| {r['setting']} | {r['sr_before']:.2f} | {r['ci_before']} | {r['sr_after']:.2f} | "
                       f"{r['ci_after']} | " + ("" if r["sr_online_unfused"] is None else

@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import subprocess
-from functools import lru_cache
+from functools import cache
 from importlib import metadata
 from pathlib import Path
 
@@ -68,7 +68,8 @@ def code_version(root: Path = ROOT) -> dict[str, str]:
         commit = code_tree = "none"
         dirty = _tree_hash(root, [p for d in CODE_DIRS for p in (root / d).rglob("*")
                                   if p.suffix in (".py", ".yaml", ".yml") and "__pycache__" not in p.parts])
-    return {"git_commit": commit, "code_tree": code_tree, "dirty": dirty, **{f"{p.replace('-', '_')}_version": _package(p) for p in PACKAGES}}
+    return {"git_commit": commit, "code_tree": code_tree, "dirty": dirty,
+            **{f"{p.replace('-', '_')}_version": _package(p) for p in PACKAGES}}
 
 
 def key_of(version: dict[str, str]) -> str:
@@ -77,7 +78,7 @@ def key_of(version: dict[str, str]) -> str:
     return hashlib.sha256(json.dumps(keyed, sort_keys=True).encode()).hexdigest()[:16]
 
 
-@lru_cache(maxsize=None)
+@cache
 def current() -> tuple[str, dict[str, str]]:
     """(key, version) of the code this process runs, computed once per process."""
     version = code_version()

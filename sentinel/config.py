@@ -58,11 +58,12 @@ class PolicyConfig(_Cfg):
     memory_len: int = Field(96, gt=0, description="Thought-memory tokens the encoder reads (longer memories are cut).")
     thought_len: int = Field(80, gt=0, description="Most tokens of one generated thought.")
     thought_rows: int = Field(32, gt=0, description="L_thought is averaged over at most this many thinking rows of "
-                              "a batch, drawn at random (an unbiased estimate; thoughts repeat a lot, so a few rows suffice).")
+                              "a batch, drawn at random (an unbiased estimate; thoughts repeat a lot, so a few rows "
+                              "suffice).")
     reason_weight: float = Field(0.1, ge=0, description="lambda of L_DCoT = L_flow + lambda (L_thought + L_monitor).")
 
     @model_validator(mode="after")
-    def _check(self) -> "PolicyConfig":
+    def _check(self) -> PolicyConfig:
         if self.execute > self.chunk:
             raise ValueError(f"policy.execute must be <= policy.chunk, got execute={self.execute}, chunk={self.chunk}")
         if self.d_model % self.n_heads:
@@ -116,16 +117,18 @@ class SECLConfig(_Cfg):
     alpha: float = Field(0.5, ge=0, le=1, description="EMA weight of the old offline adapter in fusion; the "
                          "online adapter enters with weight 1 - alpha.")
     fusion: Literal["ema", "residual"] = Field(
-        "residual", description="'ema' (the paper): dW_offline <- alpha dW_offline + (1 - alpha) dW_online. 'residual': "
+        "residual", description="'ema' (the paper): dW_offline <- alpha dW_offline + (1 - alpha) dW_online. "
+        "'residual': "
         "dW_offline <- dW_offline + (1 - alpha) dW_online, so a round never shrinks what earlier rounds learned (the "
         "online adapter is trained on top of the whole offline one).")
     beta: float = Field(0.5, ge=0, description="Weight of the orthogonality penalty L_ortho.")
     rank_cap: int | None = Field(None, gt=0, description="Cap the fused offline adapter's rank by SVD (None: exact).")
 
     @model_validator(mode="after")
-    def _band(self) -> "SECLConfig":
+    def _band(self) -> SECLConfig:
         if self.tau_low > self.tau_high:
-            raise ValueError(f"secl.tau_low must be <= secl.tau_high, got tau_low={self.tau_low}, tau_high={self.tau_high}")
+            raise ValueError(f"secl.tau_low must be <= secl.tau_high, got tau_low={self.tau_low}, "
+                             f"tau_high={self.tau_high}")
         return self
 
 
@@ -157,7 +160,8 @@ class CollectConfig(_Cfg):
                                "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
                                "round collects on the same starts (only a retry after a rejected candidate moves on).")
     hindsight: int = Field(24, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
-                           "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the air "
+                           "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the "
+                           "air "
                            "or moved on the table; the goal in the state vector rewritten, the episode cut where it "
                            "first got there), on top of the kept successes. 0: off. Not with 'advantage' or 'expert'.")
     rows: Literal["every_step", "decisions"] = Field(
@@ -168,7 +172,7 @@ class CollectConfig(_Cfg):
 
 
     @model_validator(mode="after")
-    def _block(self) -> "CollectConfig":
+    def _block(self) -> CollectConfig:
         if self.hindsight and self.strategy in ("advantage", "expert"):
             raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
                              f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
@@ -207,7 +211,8 @@ class RolloutConfig(_Cfg):
         "in (float32 products differ in the last bits with the batch size); the policy is small enough that it "
         "costs little on a CPU.")
     fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.1 s "
-                              "an episode on 2 CPU cores): episodes become bit-identical whatever ran before in the env. Off, CPU "
+                              "an episode on 2 CPU cores): episodes become bit-identical whatever ran before in the "
+                              "env. Off, CPU "
                               "PhysX keeps some solver state across resets (rare 1e-5 drifts at first contact).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
@@ -250,7 +255,8 @@ class GateConfig(_Cfg):
 class RunnerConfig(_Cfg):
     """Where the measure/collect fan-out runs (Dask through prefect-dask)."""
 
-    address: str | None = Field(None, description="Existing Dask scheduler (tcp://host:8786); None starts a local cluster.")
+    address: str | None = Field(None, description="Existing Dask scheduler (tcp://host:8786); None starts a local "
+                                "cluster.")
     n_workers: int = Field(2, gt=0, description="Worker processes of the local cluster.")
 
 
@@ -260,9 +266,11 @@ class TrackingConfig(_Cfg):
     tracking_uri: str | None = Field(None, description="MLflow tracking URI; None uses MLFLOW_TRACKING_URI.")
     experiment: str = Field("secl", min_length=1, description="MLflow experiment holding every run.")
     model_name: str = Field("secl-policy", min_length=1, description="Registered model name.")
-    alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round finishes.")
+    alias: str = Field("deployed", min_length=1, description="Alias of the deployed version; moves when a round "
+                       "finishes.")
     base_model: str | None = Field(None, description="A lineage with no version yet starts from the round-0 version "
-                                   "(W_base) of this registered model: the arms of an ablation share one W_base and its "
+                                   "(W_base) of this registered model: the arms of an ablation share one W_base and "
+                                   "its "
                                    "round-0 matrix, and never touch that model's alias.")
     http_retries: int = Field(5, ge=0, le=10, description="Retries of a transient MLflow HTTP failure (408, 429, "
                               "5xx, refused connection), with exponential backoff; validation errors are not retried.")
@@ -275,7 +283,8 @@ class TimeoutConfig(_Cfg):
 
     task_s: float = Field(1800, gt=0, description="Most seconds one measure / collect / EC-Gen task may run.")
     round_s: float = Field(4 * 3600, gt=0, description="Most seconds one SECL round (subflow) may run.")
-    flow_s: float = Field(12 * 3600, gt=0, description="Most seconds the pretrain flow's stages (EC-Gen, training, round-0 "
+    flow_s: float = Field(12 * 3600, gt=0, description="Most seconds the pretrain flow's stages (EC-Gen, training, "
+                          "round-0 "
                           "evaluation) may run; a SECL flow run is bounded by rounds x round_s.")
     lock_s: float = Field(1800, gt=0, description="Most seconds to wait for the lineage's writer lock (registration "
                           "and alias moves) while another flow run holds it.")
@@ -336,11 +345,12 @@ class LoopConfig(_Cfg):
         "refuse", description="When the grid's settings differ from the deployed lineage's matrix: 'refuse' stops "
         "before any compute (use another tracking.model_name for a separate lineage); 'record' goes on, adds new "
         "settings as matrix columns, leaves dropped ones empty for this round and tags the round 'secl.grid_change'.")
-    work_dir: str = Field(default_factory=_work_dir, description="Where datasets, adapters and candidate checkpoints are kept "
+    work_dir: str = Field(default_factory=_work_dir, description="Where datasets, adapters and candidate checkpoints "
+                          "are kept "
                           "(relative to the working directory); cached task results point into it.")
 
     @model_validator(mode="after")
-    def _advantage_scope(self) -> "LoopConfig":
+    def _advantage_scope(self) -> LoopConfig:
         if self.collect.strategy == "advantage" and self.lora.scope != "action":
             raise ValueError(f"collect.strategy 'advantage' trains the action expert on frozen contexts and needs "
                              f"lora.scope 'action', got lora.scope={self.lora.scope!r}")
@@ -454,7 +464,8 @@ def markdown(model: type[BaseModel] = LoopConfig, title: str = "") -> str:
     head = ["| field | type | default | description |", "|---|---|---|---|"]
     text = [f"## {title or model.__name__}", "", (model.__doc__ or "").strip(), "", *head, *rows(model, "")]
     for name, sub in groups(model, ""):
-        text += ["", f"### `{name}.*`: {sub.__name__}", "", (sub.__doc__ or "").strip(), "", *head, *rows(sub, name + ".")]
+        text += ["", f"### `{name}.*`: {sub.__name__}", "", (sub.__doc__ or "").strip(), "", *head,
+                 *rows(sub, name + ".")]
     return "\n".join(text) + "\n"
 
 

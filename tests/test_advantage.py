@@ -18,7 +18,7 @@ from sentinel.learn import ContextRows, FPOLoss, train_online_adapter
 from sentinel.policy import SentinelPolicy
 from sentinel.rollout import Rollout
 from sentinel.workers import advantage_rollouts, load_rollouts, save_rollouts
-from tests.test_policy import CFG, TOK, OwnEp
+from tests.test_policy import CFG, TOK
 
 
 def roll(seed: int, success: bool, T: int = 6) -> Rollout:
@@ -62,7 +62,8 @@ def test_rows_carry_their_episodes_advantage_and_mixing_is_refused():
 def test_balanced_advantages_give_every_episode_its_advantage_whatever_its_length():
     from sentinel.learn import balanced_advantage
 
-    start = [dataclasses.replace(roll(0, True, T=4), advantage=0.5), dataclasses.replace(roll(1, False, T=12), advantage=-0.5)]
+    start = [dataclasses.replace(roll(0, True, T=4), advantage=0.5),
+             dataclasses.replace(roll(1, False, T=12), advantage=-0.5)]
     data = build_dataset(start, TOK, CFG)
     assert data.episode.tolist() == [0] * 4 + [1] * 12
     w = balanced_advantage(data.advantage, data.episode)
@@ -139,7 +140,8 @@ def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkey
     assert stages.training_objective(LoopConfig()) is None
     seen: dict[str, float] = {}
     monkeypatch.setattr(roundlog, "train_logger", lambda *a, **k: (lambda metrics, step: seen.update(metrics)))
-    out = tasks.train_adapter.fn(str(tmp_path / "ck"), "d", str(path), "dd", LoraConfig(r=4, scope="action").model_dump(),
+    out = tasks.train_adapter.fn(str(tmp_path / "ck"), "d", str(path), "dd",
+                                 LoraConfig(r=4, scope="action").model_dump(),
                                  TrainConfig(steps=4, batch_size=8, log_every=2).model_dump(), 0.0, "code",
                                  str(tmp_path / "out"), "run", sqlite_uri(tmp_path), "decisions", objective)
     assert Path(out["online_dir"]).is_dir()

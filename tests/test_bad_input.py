@@ -6,8 +6,8 @@ import pytest
 from mlflow.tracking import MlflowClient
 from pydantic import ValidationError
 
-from envs.settings import SettingsError
 from envs.ecgen import ECGenConfig
+from envs.settings import SettingsError
 from flows.pretrain import pretrain
 from flows.secl import secl
 from sentinel import tracking
@@ -35,7 +35,8 @@ def write(tmp_path, text: str) -> str:
 
 def test_yaml_that_does_not_parse(tmp_path, store):
     with pytest.raises(SettingsError, match="grid.yaml"):
-        secl.fn("default", dict(grid=write(tmp_path, "name: x\nsettings: [\n  - {name: a"), tracking=store.model_dump()))
+        secl.fn("default", dict(grid=write(tmp_path, "name: x\nsettings: [\n  - {name: a"),
+                                tracking=store.model_dump()))
     assert nothing_logged(store)
 
 
@@ -70,7 +71,8 @@ def test_bad_secl_hyper_parameters(kw, field):
 
 @pytest.mark.server  # the flow reaches Prefect's API (heartbeat check): an ephemeral server starts
 def test_alias_that_names_no_model(store):
-    with pytest.raises(tracking.TrackingError, match="alias 'deployed' names no version of registered model 'bad-policy'"):
+    with pytest.raises(tracking.TrackingError,
+                       match="alias 'deployed' names no version of registered model 'bad-policy'"):
         secl.fn("default", dict(grid="smoke", tracking=store.model_dump()))
     assert nothing_logged(store)
 

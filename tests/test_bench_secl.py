@@ -5,9 +5,8 @@ from __future__ import annotations
 
 from concurrent.futures import Future
 
-from flows import ablation
 from envs.settings import load_grid
-from flows import stages
+from flows import ablation, stages
 from sentinel.config import RolloutConfig, loop_config
 
 CKPT = "tests/data/smoke_policy"
@@ -68,4 +67,5 @@ def test_ablation_refuses_bad_arms_and_rounds_before_any_compute():
             ablation.check_arms(arms, rounds)
     ablation.check_arms(list(ablation.DEFAULT_ARMS), 3)
     cfg = ablation.arm_config("plain_lora", "default", loop_config("default").tracking, 3)
-    assert cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy" and cfg.tracking.model_name == "secl-policy-plain_lora"
+    assert (cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy"
+            and cfg.tracking.model_name == "secl-policy-plain_lora")

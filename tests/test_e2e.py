@@ -49,7 +49,8 @@ def services(tmp_path_factory):
     state = tmp_path_factory.mktemp("e2e")
     pp, mp, pgp = free_port(), free_port(), free_port()
     print(f"[e2e] MLflow backend: {BACKEND}"
-          + (f" (private cluster of {PG_BIN}, port {pgp})" if PG_BIN else " (no initdb under /usr/lib/postgresql/*/bin)"))
+          + (f" (private cluster of {PG_BIN}, port {pgp})" if PG_BIN
+             else " (no initdb under /usr/lib/postgresql/*/bin)"))
     env = dict(os.environ, SECL_STATE=str(state), PREFECT_PORT=str(pp), MLFLOW_PORT=str(mp),
                BACKEND=BACKEND, SECL_PG_PORT=str(pgp),
                PREFECT_HOME=str(state / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(state / "prefect" / "storage"),
@@ -317,7 +318,7 @@ def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
     a, b = wait_for("both loop runs final", both_final, 900, every=1)
     assert a["type"] == b["type"] == "COMPLETED", (a, b)
     assert seen_waiting, f"neither run waited for the other; state names seen: {sorted(seen)}"
-    _, rounds = mlflow_runs(env, f"tags.`secl.kind` = 'round'")
+    _, rounds = mlflow_runs(env, "tags.`secl.kind` = 'round'")
     parents = {p.info.run_id: p.data.tags["prefect.flow_run_id"]
                for p in mlflow_runs(env, "tags.`secl.kind` = 'loop'")[1]}
     ours = [r for r in rounds if parents.get(r.data.tags["mlflow.parentRunId"]) in (first, second)]

@@ -32,22 +32,22 @@ from sentinel import pyfunc, roundlog, tracking
 CKPT = Path(__file__).resolve().parent / "data" / "smoke_policy"
 REPO_PACKAGES = ("sentinel", "envs", "flows", "reports", "bench")
 
-CHILD = r"""
+CHILD = rf"""
 import importlib.util, json, pickle, sys
 site_dirs, tracking_uri, model_uri, frame_path, out_path = json.loads(sys.argv[1])
 sys.path.extend(site_dirs)  # third-party packages, without running site-packages' .pth files
-print("FIND_SPEC " + json.dumps({p: importlib.util.find_spec(p) is not None for p in %r}), flush=True)
+print("FIND_SPEC " + json.dumps({{p: importlib.util.find_spec(p) is not None for p in {REPO_PACKAGES!r}}}), flush=True)
 import mlflow
 mlflow.set_tracking_uri(tracking_uri)
 mlflow.set_registry_uri(tracking_uri)
 model = mlflow.pyfunc.load_model(model_uri)
 with open(frame_path, "rb") as f:
     frame = pickle.load(f)
-out = model.predict(frame, params={"seed": 3})
+out = model.predict(frame, params={{"seed": 3}})
 with open(out_path, "wb") as f:
     pickle.dump(out, f)
 print("SENTINEL_FROM " + sys.modules["sentinel"].__file__, flush=True)
-""" % (REPO_PACKAGES,)
+"""
 
 
 def example() -> pd.DataFrame:
@@ -95,7 +95,8 @@ def test_registered_policy_loads_and_predicts_without_the_repository(tmp_path, m
     elsewhere.mkdir()
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "MLFLOW_TRACKING", "MLFLOW_REGISTRY"))}
     # the editable install is what this guards against: a plain isolated interpreter still finds the repo
-    plain = subprocess.run([sys.executable, "-I", "-c", "import importlib.util; print(importlib.util.find_spec('sentinel') is not None)"],
+    plain = subprocess.run([sys.executable, "-I", "-c",
+                            "import importlib.util; print(importlib.util.find_spec('sentinel') is not None)"],
                            cwd=elsewhere, env=env, capture_output=True, text=True, timeout=60)
     assert plain.stdout.strip() == "True", plain.stderr
 

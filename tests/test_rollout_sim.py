@@ -105,8 +105,8 @@ def test_sequential_measurement_stops_at_the_first_look_that_decides(smoke_check
 
     setting = load_grid("smoke")["pick_nominal"].model_copy(update={"episodes": 24})
     rule = SequentialRule(tau_low=0.2, tau_high=0.8, batch=6, max_episodes=24)
-    r = workers.measure_setting(smoke_checkpoint, setting, 24, rollout=RolloutConfig(envs_per_worker=6, fresh_scene=True),
-                               rule=rule)
+    r = workers.measure_setting(smoke_checkpoint, setting, 24,
+                                rollout=RolloutConfig(envs_per_worker=6, fresh_scene=True), rule=rule)
     # the same seeds, all 24 episodes: the rule must have stopped at its first deciding look
     envs = [make_env(setting) for _ in range(6)]
     try:

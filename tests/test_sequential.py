@@ -51,7 +51,8 @@ def test_cap_is_select_boundarys_rule(lo, hi):
         assert got == ("below" if s / 30 < lo else "above" if s / 30 > hi else "inside")
 
 
-@pytest.mark.parametrize("rule", [RULE, SequentialRule(tau_low=0.4, tau_high=0.6), SequentialRule(alpha=0.2, delta=0.05)])
+@pytest.mark.parametrize("rule", [RULE, SequentialRule(tau_low=0.4, tau_high=0.6),
+                                  SequentialRule(alpha=0.2, delta=0.05)])
 def test_more_successes_never_lower_the_class(rule):
     for n in range(1, 31):
         decided = [ORDER[d] for s in range(n + 1) if (d := rule.decide(s, n)) is not None]

@@ -184,7 +184,8 @@ def test_postgres_cluster_is_reused_across_restarts_and_killed_sessions(tmp_path
         time.sleep(1)
         moved = dict(env, SECL_PG_PORT=str(free_port()))
         r = services(moved, "start", timeout=60)  # ... but not on another port: that is reported
-        assert r.returncode == 1 and "already running" in r.stderr and f"SECL_PG_PORT={moved['SECL_PG_PORT']}" in r.stderr
+        assert (r.returncode == 1 and "already running" in r.stderr
+                and f"SECL_PG_PORT={moved['SECL_PG_PORT']}" in r.stderr)
         r = services(env, "start")
         assert r.returncode == 0, r.stdout + r.stderr
         assert "postgres already running" in r.stdout
