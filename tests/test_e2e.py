@@ -25,6 +25,9 @@ from sentinel import tracking
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(1500)]
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+# Rounds whose videos no test plays skip them (rendering is most of a smoke round's time on the CPU);
+# the browser test's round records them.
+NO_VIDEOS = ["-p", 'overrides={"videos": false}']
 
 
 def free_port() -> int:
@@ -119,7 +122,7 @@ def test_pretrain_then_loop_through_the_worker(services):
     sh, env = services
     r = sh(str(BIN / "prefect"), "deployment", "run", "pretrain/offline", "-p", "profile=smoke", "--watch")
     assert "Completed" in r.stdout + r.stderr
-    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", "--watch")
+    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", *NO_VIDEOS, "--watch")
     assert "Completed" in r.stdout + r.stderr
 
     uri = env["MLFLOW_TRACKING_URI"]
@@ -128,6 +131,14 @@ def test_pretrain_then_loop_through_the_worker(services):
     parents = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'loop'")
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     parent = parents[0]
+    # `-p overrides` changed `videos` only: every other param is the smoke profile's (work_dir is the worker's)
+    from sentinel.config import loop_config
+
+    expected = tracking.flat_params(loop_config("smoke", {"videos": False}))
+    assert {k: parent.data.params.get(k) for k in expected if k != "work_dir"} == \
+        {k: v for k, v in expected.items() if k != "work_dir"}
+    assert parent.data.params["videos"] == "False" and json.loads(parent.data.tags["secl.overrides"]) == {
+        "videos": False}
     rounds = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
     assert [r.data.tags["secl.round"] for r in rounds] == ["1"] and rounds[0].info.status == "FINISHED"
     rnd = rounds[0]
@@ -222,7 +233,7 @@ def subflows(env: dict, parent_id: str) -> list[dict]:
 
 
 def start_loop(sh, overrides: dict | None = None) -> str:
-    params = ["-p", "profile=smoke"] + ([] if overrides is None else ["-p", f"overrides={json.dumps(overrides)}"])
+    params = ["-p", "profile=smoke", "-p", f"overrides={json.dumps({'videos': False, **(overrides or {})})}"]
     out = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", *params).stdout
     return re.search(r"UUID: ([0-9a-f-]{36})", out).group(1)
 
@@ -284,7 +295,7 @@ def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
     print(f"subflow Crashed {time.time() - t_kill:.0f} s after the kill: {state['message']}")
 
     # the next run reconciles MLflow and completes the round, with no duplicate version or matrix row
-    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", "--watch")
+    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", *NO_VIDEOS, "--watch")
     assert "Completed" in r.stdout + r.stderr
     client, everything = mlflow_runs(env, "")
     killed = [run for run in everything if run.data.tags.get("prefect.flow_run_id") in (fid, sub["id"])]
@@ -339,7 +350,8 @@ def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_th
     sh, env = services
     client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
     main_before = client.get_model_version_by_alias("secl-policy-smoke", "deployed").version
-    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1})
+    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1,
+                         "overrides": {"videos": False}})
     for attempt in (1, 2):
         r = sh(str(BIN / "prefect"), "deployment", "run", "ablation/arms", "--params", params, "--watch")
         assert "Completed" in r.stdout + r.stderr, (attempt, r.stdout[-2000:], r.stderr[-2000:])
