@@ -127,3 +127,25 @@ def verdict_table(pairs: pd.DataFrame, groups: dict[str, list[str]], boot: int =
         if not sub.empty:
             rows.append(compare(sub, label, boot, seed=seed).as_dict() | {"pooled": True})
     return pd.DataFrame(rows)
+
+
+def pooled(table: pd.DataFrame) -> dict[str, dict]:
+    """The pooled rows of a `verdict_table`, by group label ("boundary", "mastered", ...)."""
+    return {row["scope"]: row for row in table[table.pooled].to_dict("records")}
+
+
+def gain_and_drop(table: pd.DataFrame) -> dict:
+    """A candidate's verdict in one row: the pooled paired change on the boundary settings (gain) and
+    on the mastered ones (drop: positive = worse), with their 95% intervals, McNemar p and pairs;
+    None where the table has no such group."""
+    rows = pooled(table)
+    b, m = rows.get("boundary"), rows.get("mastered")
+    return {"boundary_gain": b and b["diff"], "boundary_ci": b and [b["ci_low"], b["ci_high"]],
+            "boundary_p": b and b["p_value"], "boundary_pairs": b and b["n"],
+            "mastered_drop": m and -m["diff"], "mastered_diff_ci": m and [m["ci_low"], m["ci_high"]],
+            "mastered_pairs": m and m["n"]}
+
+
+def setting_diffs(table: pd.DataFrame, names: list[str]) -> dict[str, float]:
+    """The per-setting paired change of each setting in `names` (3 decimals)."""
+    return {r["scope"]: round(r["diff"], 3) for r in table[~table.pooled].to_dict("records") if r["scope"] in names}

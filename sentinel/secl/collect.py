@@ -1,0 +1,64 @@
+"""Collection: the deployed model's rollouts in the boundary settings, and the round's dataset.
+
+Each round (with `collect.fresh_starts`) and each retry after a rejected candidate collects on its
+own block of collection seeds (`config.collect_block`). The dataset is the kept rollouts of every
+setting in one file; its digest is of every element of every array in that file
+(`sentinel.data.arrays_digest`), the cache key of the adapter training that reads it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from envs.settings import Setting
+from sentinel.config import COLLECT_BLOCK, LoopConfig, collect_block
+from sentinel.secl.executor import Executor, Model, gather, submit_all
+from sentinel.secl.log import RoundLog
+
+
+@dataclass
+class Dataset:
+    path: str
+    digest: str
+    episodes: int
+    transitions: int
+
+
+def submit(executor: Executor, model: Model, settings: list[Setting], cfg: LoopConfig, round_: int, attempt: int,
+           log: RoundLog) -> list:
+    """One `collect` job per boundary setting, on the round's block of collection seeds."""
+    block = collect_block(round_, attempt, cfg.collect.fresh_starts)
+    collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
+    log.collect_block(block)
+    return submit_all(executor, "collect", [dict(model=model, setting=s, cfg=collect_cfg, rollout=cfg.rollout)
+                                            for s in settings])
+
+
+def finish(futures: list, path: Path, timeout_s: float, log: RoundLog) -> Dataset:
+    """The kept rollouts of `submit`'s jobs, saved as the round's dataset at `path`."""
+    from sentinel import workers
+    from sentinel.data import arrays_digest
+
+    stats = gather(futures, timeout_s)
+    rollouts = [r for st in stats for r in st.rollouts]
+    saved = workers.save_rollouts(rollouts, path)
+    if not rollouts:
+        dataset = Dataset(str(saved), "", 0, 0)
+    else:
+        with np.load(saved) as arrays:  # the training cache key: every element of every array train_adapter reads
+            digest = arrays_digest(arrays)
+        dataset = Dataset(str(saved), digest, len(rollouts), int(sum(r.steps for r in rollouts)))
+    log.collected(stats, dataset)
+    return dataset
+
+
+def features(rollouts: list) -> dict[str, np.ndarray]:
+    """The arrays the dataset is shown by (its MLflow dataset input's schema and profile)."""
+    out = {"obs": np.concatenate([r.obs for r in rollouts]), "actions": np.concatenate([r.actions for r in rollouts]),
+           "steps": np.array([r.steps for r in rollouts], np.int64)}
+    if any(r.advantage is not None for r in rollouts):  # 'advantage': failures are in it too
+        out |= {"success": np.array([r.success for r in rollouts], bool),
+                "advantage": np.array([r.advantage for r in rollouts], np.float64)}
+    return out

@@ -1,0 +1,95 @@
+"""One SECL round, as a plain function: the algorithm in order.
+
+    measure -> select -> collect (+ the boundary's extra "before" episodes beside it)
+            -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it) -> verdict
+
+`deployed` is the model the round starts from (the flow deploys it from the registry; a benchmark
+names a checkpoint). Fan-out jobs go to `executor` (sentinel/secl/executor.py), results to `log`
+(sentinel/secl/log.py); this module imports neither Prefect nor MLflow. The flow (flows/secl.py)
+wraps it with the registry, the round's MLflow run and the Prefect executor; `bench.round` calls it
+on a plain Dask client with the no-op logger. Registration and the alias move are the flow's.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from envs.settings import Setting
+from sentinel.boundary import SettingResult
+from sentinel.config import LoopConfig
+from sentinel.secl import adapt, collect, gate, measure, select, videos
+from sentinel.secl.adapt import Candidate
+from sentinel.secl.collect import Dataset
+from sentinel.secl.executor import Executor, Model, gather
+from sentinel.secl.gate import Judgement
+from sentinel.secl.log import Clock, NullLog, RoundLog
+
+
+@dataclass
+class RoundResult:
+    status: str                 # "judged" (the flow registers it), "empty-boundary", "no-successes"
+    reason: str
+    seconds: dict[str, float]   # wall time per stage
+    before: list[SettingResult] = field(default_factory=list)
+    boundary: list[str] = field(default_factory=list)
+    dataset: Dataset | None = None
+    candidate: Candidate | None = None
+    after: list[SettingResult] | None = None
+    online: list[SettingResult] | None = None
+    judgement: Judgement | None = None
+
+
+def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_: int, work: Path,
+              executor: Executor, log: RoundLog | None = None, attempt: int = 0,
+              before: list[SettingResult] | None = None, clock: Clock | None = None) -> RoundResult:
+    """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
+    adapters and candidate go under `work`. `before`: the deployed model's measure, already run
+    (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
+    a new one on `log`)."""
+    log = log or NullLog()
+    clock = clock or Clock(log)
+    timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
+
+    def end(status: str, reason: str, **parts) -> RoundResult:
+        return RoundResult(status, reason, clock.seconds, **parts)
+
+    with clock("measure"):
+        if before is None:
+            before = measure.measure(executor, deployed, settings, timeout_s, rollout)
+        log.measured(before)
+    with clock("select_boundary"):
+        boundary = select.select(executor, deployed, before, settings, cfg, log)
+    if not boundary:
+        return end("empty-boundary", f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; "
+                   "nothing to learn", before=before)
+    chosen = [s for s in settings if s.name in boundary]
+    with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
+        pending = collect.submit(executor, deployed, chosen, cfg, round_, attempt, log)
+        topup = measure.submit_topup(executor, deployed, before, settings, boundary, extra, rollout)
+        dataset = collect.finish(pending, Path(work) / "boundary_successes.npz", timeout_s, log)
+        before = measure.merge_extensions(before, gather(topup, timeout_s))
+    if dataset.episodes == 0:
+        return end("no-successes", "collection kept no successful rollout", before=before, boundary=boundary,
+                   dataset=dataset)
+    with clock("train_adapter"):
+        online_dir = adapt.train(executor, deployed, dataset, cfg, work, log)
+    online = None
+    if cfg.evaluate_online:
+        with clock("evaluate_online"):
+            online_policy = adapt.online_model(deployed, online_dir, round_, log)
+            online = measure.measure(executor, online_policy, chosen, timeout_s, rollout)
+            log.online_measured(online)
+    with clock("fuse"):
+        candidate = adapt.fuse(deployed, online_dir, cfg, round_, log)
+    with clock("evaluate"):  # the videos' jobs first, so they run beside the evaluation, not after it
+        pending_videos = videos.submit(executor, deployed, candidate.model, chosen, rollout, log) \
+            if cfg.videos else None
+        after = measure.evaluate(executor, candidate.model, settings, boundary, extra, timeout_s, rollout)
+        log.evaluated(before, after, boundary, online, candidate.artifact_uri)
+    if pending_videos is not None:
+        with clock("videos"):  # what is left of them once the evaluation is in
+            videos.finish(pending_videos, chosen, timeout_s, log)
+    with clock("verdict"):
+        judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri)
+    return end("judged", judgement.reason, before=before, boundary=boundary, dataset=dataset, candidate=candidate,
+               after=after, online=online, judgement=judgement)
