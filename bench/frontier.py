@@ -25,6 +25,16 @@ from multiprocessing import get_context
 from pathlib import Path
 
 
+ROUNDED = ("boundary_gain", "boundary_ci", "mastered_drop", "mastered_diff_ci")  # to 4 decimals in the output
+
+
+def four(v):
+    """`v` (a number, a list of them, or None) to 4 decimals."""
+    if isinstance(v, list):
+        return [four(x) for x in v]
+    return v if v is None else round(v, 4)
+
+
 def main(argv: list[str] | None = None) -> dict:
     from sentinel import overrides as ov
     from sentinel.config import profile_names
@@ -42,11 +52,10 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
 
     from envs.settings import load_grid
-    from flows import stages
     from sentinel import learn, verdict
     from sentinel.config import loop_config
-
-    from flows.ablation import final_measure
+    from sentinel.secl.executor import Pool
+    from sentinel.secl.measure import grid_settings, measure_budget
 
     try:
         alphas = [float(a) for a in args.alphas.split(",")]
@@ -61,7 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
     except ValueError as e:
         ap.error(str(e))
     fusion = args.fusion or loop.secl.fusion
-    settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
+    settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
     names = {s.name for s in settings}
     boundary = args.boundary.split(",")
     if unknown := [b for b in boundary if b not in names]:
@@ -73,23 +82,18 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     rows = []
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        base = final_measure(pool, args.checkpoint, settings, budget, loop.rollout, work)
+        executor = Pool(pool)
+        base = measure_budget(executor, args.checkpoint, settings, budget, loop.rollout, cache=work)
         mastered = [r.setting for r in base if r.sr >= loop.gate.mastered and r.setting not in boundary]
         for alpha in alphas:
             model = learn.load_with_online(args.checkpoint, args.online)
             ckpt, _ = learn.fuse_into_checkpoint(args.checkpoint, model, alpha, loop.secl.rank_cap,
                                                  out / f"alpha-{alpha:g}", args.round, fusion)
-            after = final_measure(pool, str(ckpt), settings, budget, loop.rollout, work)
+            after = measure_budget(executor, str(ckpt), settings, budget, loop.rollout, cache=work)
             table = verdict.verdict_table(verdict.pair(base, after), {"boundary": boundary, "mastered": mastered})
-            pooled = {r["scope"]: r for r in table[table.pooled].to_dict("records")}
-            b, m = pooled["boundary"], pooled.get("mastered")
-            row = {"alpha": alpha, "boundary_gain": round(b["diff"], 4),
-                   "boundary_ci": [round(b["ci_low"], 4), round(b["ci_high"], 4)], "boundary_p": b["p_value"],
-                   "boundary_pairs": b["n"], "mastered_drop": m and round(-m["diff"], 4),
-                   "mastered_diff_ci": m and [round(m["ci_low"], 4), round(m["ci_high"], 4)],
-                   "mastered_pairs": m and m["n"],
-                   "per_setting": {r["scope"]: round(r["diff"], 3) for r in table[~table.pooled].to_dict("records")
-                                   if r["scope"] in boundary}}
+            judged = verdict.gain_and_drop(table)
+            row = {"alpha": alpha, **{k: four(v) if k in ROUNDED else v for k, v in judged.items()},
+                   "per_setting": verdict.setting_diffs(table, boundary)}
             print(json.dumps(row), flush=True)
             rows.append(row)
     print(f"fusion {fusion!r} of {args.online} into {args.checkpoint}; boundary {boundary}; mastered {mastered}")

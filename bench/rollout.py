@@ -79,7 +79,7 @@ def dask_throughput(n_workers: int, checkpoint: str, settings, episodes: int) ->
                            pure=False, allow_other_workers=False) for w in client.scheduler_info()["workers"]]
         client.gather([f for fs in warm for f in fs])
         t0 = time.perf_counter()
-        # longest first, started in that order (Dask priorities, as stages.submit_in_order does):
+        # longest first, started in that order (Dask priorities, as sentinel.secl.executor.submit_in_order does):
         # tasks submitted at once would otherwise start in an arbitrary order
         longest_first = sorted(settings, key=lambda s: -s.max_episode_steps * s.episodes)
         out = client.gather([client.submit(_measure, (checkpoint, s, episodes, 0), pure=False, priority=-i)

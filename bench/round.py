@@ -11,10 +11,11 @@ reads no cache at all: every stage of the round runs, the measure included.
 
 Each on a fresh local Dask cluster (same worker count, same cores; imports and the policy
 loaded in every worker first, env pools empty, as in a flow run):
-1. the round as plain function calls: measure -> select (sequential, own seeds) -> collect
-   (+ the boundary's "before" top-up beside it) -> train -> fuse -> evaluate (+ top-up, + the
-   videos' episodes and MP4s beside it, not logged) -> verdict (Dask `client.submit` of the
-   same worker functions, in the flow's order, no Prefect, no MLflow);
+1. the round as a plain function call (`sentinel.secl.round.run_round`, which the flow wraps):
+   measure -> select (sequential, own seeds) -> collect (+ the boundary's "before" top-up beside
+   it) -> train -> fuse -> evaluate (+ top-up, + the videos' episodes and MP4s beside it, not
+   logged) -> verdict, its jobs on a plain Dask client (`client.submit` of the same job functions,
+   in the flow's order) and its results to the no-op logger: no Prefect, no MLflow;
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, a fresh
    task cache: only what this run cached itself is reused), timed by stage inside the flow.
 orchestration_fraction = (flow round - bare round) / flow round. The two rounds run one after
@@ -31,7 +32,6 @@ Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import tempfile
@@ -78,92 +78,18 @@ def cpu_used(before: dict[str, float], after: dict[str, float]) -> dict[str, flo
     return {k: round(after[k] - before[k], 1) for k in before}
 
 
-_SUBMITTED = itertools.count()  # Dask priorities in submission order, as `stages.submit_in_order`
-
-
-def submit_on(client, cfg, ckpt, jobs, rules=None) -> list:
-    """`workers.measure_setting` per (setting, first seed offset) job on the Dask `client`, submitted
-    longest first as `stages.submit_measures` does; the futures, in job order."""
-    from flows.stages import longest_first
-    from sentinel import workers
-
-    order = longest_first([s for s, _ in jobs])
-    futures = {i: client.submit(workers.measure_setting, ckpt, jobs[i][0], jobs[i][0].episodes, jobs[i][1],
-                                cfg.rollout, rules[i] if rules else None, pure=False, priority=-next(_SUBMITTED))
-               for i in order}
-    return [futures[i] for i in range(len(jobs))]
-
-
-def measure_on(client, cfg, ckpt, settings) -> list:
-    return client.gather(submit_on(client, cfg, ckpt, [(s, 0) for s in settings]))
-
-
 def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) -> dict[str, float]:
-    """The flow's round as plain calls: the same episodes, seeds, selection rule and training,
-    submitted as the flow submits them. `before`: the deployed model's measure, already run (the
-    steady state); None: run it."""
-    from flows.stages import extension_jobs, longest_first, merge_extensions
-    from sentinel import learn, verdict, video, workers
-    from sentinel.boundary import select_boundary
-    from sentinel.checkpoint import save_adapter_dir
-    from sentinel.sequential import SequentialRule, sequential_boundary
+    """The flow's round as plain calls: `sentinel.secl.round.run_round`, the function the flow
+    wraps, on the Dask `client` (the same jobs, submitted in the same order) with the no-op logger
+    (no Prefect, no MLflow); its seconds by stage. `before`: the deployed model's measure, already
+    run (the steady state); None: run it."""
+    from sentinel.checkpoint import checkpoint_digest
+    from sentinel.secl.executor import DaskClient, Model
+    from sentinel.secl.log import NullLog
+    from sentinel.secl.round import run_round
 
-    t: dict[str, float] = {}
-    extra = cfg.verdict.boundary_episodes
-    t0 = time.perf_counter()
-    if before is None:
-        before = measure_on(client, cfg, checkpoint, settings)
-    t["measure"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sel, k = cfg.selection, cfg.rollout.envs_per_worker
-    if sel.rule == "sequential":
-        rules = [SequentialRule(cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha, min(k, s.episodes),
-                                s.episodes) for s in settings]
-        basis = client.gather(submit_on(client, cfg, checkpoint, [(s, sel.seed_offset) for s in settings], rules))
-        boundary = sequential_boundary(basis, cfg.secl.tau_low, cfg.secl.tau_high, sel.delta, sel.alpha,
-                                       {s.name: s.episodes for s in settings})
-    else:
-        boundary = select_boundary(before, cfg.secl.tau_low, cfg.secl.tau_high)
-    t["select_boundary"] = time.perf_counter() - t0
-    t0 = time.perf_counter()  # collect, and beside it the boundary's extra "before" episodes
-    chosen = [s for s in settings if s.name in boundary]
-    pending = {i: client.submit(workers.collect_setting, checkpoint, chosen[i], cfg.collect, cfg.rollout, pure=False,
-                                priority=-next(_SUBMITTED)) for i in longest_first(chosen)}  # as stages.submit_collect
-    pending = [pending[i] for i in range(len(chosen))]
-    topup = submit_on(client, cfg, checkpoint,
-                      extension_jobs({r.setting: r.episodes for r in before}, settings, boundary, extra))
-    stats = client.gather(pending)
-    before = merge_extensions(before, client.gather(topup))
-    rollouts = [r for st in stats for r in st.rollouts]
-    path = workers.save_rollouts(rollouts, work / "bare" / "dataset.npz")
-    t["collect"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    model, _ = learn.train_online_adapter(checkpoint, workers.load_rollouts(path), cfg.lora, cfg.train,
-                                          cfg.secl.beta, progress=None, rows=cfg.collect.rows)
-    online = save_adapter_dir(model, "online", work / "bare" / "online")
-    t["train_adapter"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    model = learn.load_with_online(checkpoint, online)
-    cand, _ = learn.fuse_into_checkpoint(checkpoint, model, cfg.secl.alpha, cfg.secl.rank_cap,
-                                         work / "bare" / "candidate", 1, cfg.secl.fusion)
-    t["fuse"] = time.perf_counter() - t0
-    t0 = time.perf_counter()  # the videos' tasks first, beside the evaluation, as `stages.submit_videos`
-    videos = [client.submit(video.record, [checkpoint, str(cand)], chosen[i], chosen[i].seed, cfg.rollout,
-                            pure=False, priority=-next(_SUBMITTED))
-              for i in longest_first(chosen)] if cfg.videos else []
-    jobs = [(s, 0) for s in settings]
-    done = client.gather(submit_on(client, cfg, str(cand), jobs + extension_jobs(
-        {s.name: s.episodes for s in settings}, settings, boundary, extra)))
-    after = merge_extensions(done[: len(jobs)], done[len(jobs):])
-    t["evaluate"] = time.perf_counter() - t0
-    if videos:
-        t0 = time.perf_counter()
-        client.gather(videos)
-        t["videos"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary}, cfg.verdict.bootstrap)
-    t["verdict"] = time.perf_counter() - t0
-    return t
+    deployed = Model(checkpoint, checkpoint_digest(checkpoint))
+    return run_round(cfg, settings, deployed, 1, work / "bare", DaskClient(client), NullLog(), before=before).seconds
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -195,11 +121,12 @@ def main(argv: list[str] | None = None) -> dict:
     from prefect.testing.utilities import prefect_test_harness
 
     from envs.settings import load_grid
-    from flows import stages
     from flows.pretrain import pretrain
     from flows.secl import secl
     from sentinel import workers
     from sentinel.config import SMOKE_CHECKPOINT, TrackingConfig
+    from sentinel.secl.executor import DaskClient, Model
+    from sentinel.secl.measure import grid_settings, measure
 
     uri = f"sqlite:///{tmp}/mlflow.db"
     MlflowClient(uri, uri).create_experiment("bench", artifact_location=str(tmp / "artifacts"))
@@ -207,7 +134,7 @@ def main(argv: list[str] | None = None) -> dict:
     # evaluate_online is a diagnostic the bare round does not run: off, so both do the same work
     changes = {**ov.as_mapping(args.overrides), "tracking": tracking, "evaluate_online": False}
     loop = loop_config(args.profile, changes)
-    settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
+    settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
     checkpoint = str(Path(args.checkpoint or SMOKE_CHECKPOINT).resolve())
 
     def cluster():
@@ -228,7 +155,7 @@ def main(argv: list[str] | None = None) -> dict:
             before, measure_s = None, None
             if not args.cold:  # W_base's measure, which the steady-state round reuses (timed, not in the round)
                 t0 = time.perf_counter()
-                before = measure_on(dask, loop, checkpoint, settings)
+                before = measure(DaskClient(dask), Model(checkpoint), settings, loop.timeouts.task_s, loop.rollout)
                 measure_s = time.perf_counter() - t0
             cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
             proc0 = process_cpu(pids)

@@ -27,9 +27,6 @@ verdict per arm as `ablation/final.json`, and metrics `<arm>/boundary_gain`, `<a
 """
 from __future__ import annotations
 
-import hashlib
-import json
-import pickle
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -38,10 +35,11 @@ from typing import Any, Literal
 
 from prefect import flow
 
-from envs.settings import Setting, load_grid
-from flows import stages
+from envs.settings import load_grid
 from sentinel import tracking
-from sentinel.config import PAPER_ALGORITHM, LoopConfig, RolloutConfig, TrackingConfig, loop_config
+from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
+from sentinel.secl.executor import Pool
+from sentinel.secl.measure import grid_settings, measure_budget
 
 ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
@@ -98,31 +96,6 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
     return [] if tag == "(empty)" else tag.split(",")
 
 
-def final_measure(pool, ckpt: str, settings: list[Setting], budget: dict[str, int], rollout: RolloutConfig,
-                  cache: Path, repeat: int = 0) -> list:
-    """The final held-out evaluation of one checkpoint (`workers.measure_setting` per setting in
-    `pool`, evaluation seed block), cached in `cache` by checkpoint digest, episode budget, rollout
-    config and code version. `repeat` > 0 is another run of the same model (the A/A arm), never
-    served from the first one's cache."""
-    from sentinel import codeversion, workers
-    from sentinel.checkpoint import checkpoint_digest
-
-    key = hashlib.sha256(json.dumps([checkpoint_digest(ckpt), sorted(budget.items()), rollout.model_dump(mode="json"),
-                                     codeversion.current()[0], repeat]).encode()).hexdigest()[:16]
-    path = Path(cache) / f"{key}.pkl"
-    if path.exists():
-        print(f"final evaluation of {ckpt}: cached ({path.name})", flush=True)
-        return pickle.loads(path.read_bytes())
-    order = sorted(settings, key=lambda s: -budget[s.name] * s.max_episode_steps)  # longest first
-    futs = {s.name: pool.submit(workers.measure_setting, ckpt, s, budget[s.name], seed_offset=0, rollout=rollout)
-            for s in order}
-    results = [futs[s.name].result() for s in settings]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.with_suffix(".tmp").write_bytes(pickle.dumps(results))
-    path.with_suffix(".tmp").replace(path)
-    return results
-
-
 def judge_arms(results: dict[str, list], arms: list[str], boundary: list[str], mastered: list[str],
                minutes: dict[str, float]) -> dict[str, dict]:
     """Each arm's final evaluation paired with W_base's: pooled change on the round-0 boundary and
@@ -133,12 +106,7 @@ def judge_arms(results: dict[str, list], arms: list[str], boundary: list[str], m
     for arm in arms:
         t = verdict.verdict_table(verdict.pair(results["W_base"], results[arm]),
                                   {"boundary": boundary, "mastered": mastered})
-        pooled = {r["scope"]: r for r in t[t.pooled].to_dict("records")}
-        b, m = pooled.get("boundary"), pooled.get("mastered")
-        table[arm] = {"boundary_gain": b and b["diff"], "boundary_ci": b and [b["ci_low"], b["ci_high"]],
-                      "boundary_p": b and b["p_value"], "boundary_pairs": b and b["n"],
-                      "mastered_drop": m and -m["diff"], "mastered_diff_ci": m and [m["ci_low"], m["ci_high"]],
-                      "mastered_pairs": m and m["n"], "minutes": minutes.get(arm, 0.0)}
+        table[arm] = verdict.gain_and_drop(t) | {"minutes": minutes.get(arm, 0.0)}
     return table
 
 
@@ -187,7 +155,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     base = loop.tracking
     configs = {a: arm_config(a, profile, base, rounds, prefix, overrides)
                for a in arms if a != "none"}  # bad config fails here
-    settings = stages.grid_settings(load_grid(loop.grid), loop.eval_episodes)
+    settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
     client = tracking.connect(base)
     w_base = tracking.round0_version(client, base.model_name)  # not whatever is deployed now
     if w_base is None:
@@ -213,11 +181,13 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     cache = Path(loop.work_dir) / "ablation-final"
     results: dict[str, list] = {}
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        executor = Pool(pool)
         for name, ck in ckpts.items():
             print(f"final evaluation: {name} ({sum(budget.values())} episodes)", flush=True)
-            results[name] = final_measure(pool, ck, settings, budget, loop.rollout, cache)
+            results[name] = measure_budget(executor, ck, settings, budget, loop.rollout, cache=cache)
         if "none" in arms:
-            results["none"] = final_measure(pool, ckpts["W_base"], settings, budget, loop.rollout, cache, repeat=1)
+            results["none"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout, cache=cache,
+                                             repeat=1)
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
     table = judge_arms(results, arms, boundary, mastered, minutes)
     print(f"round-0 boundary: {boundary}; mastered: {mastered}")

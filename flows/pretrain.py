@@ -19,13 +19,16 @@ from prefect import flow
 from envs.ecgen import check_spec
 from envs.settings import Setting, load_grid
 from envs.thoughts import STATUSES
-from flows import lineage, recovery, stages
+from flows import lineage, recovery, runs
+from flows.executor import PrefectExecutor
 from flows.runner import dask_address, task_runner
 from flows.tasks import bounded, ecgen_shard
 from reports import forgetting
 from sentinel import codeversion, learn, lineagelog, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import PretrainConfig, ProfileName, pretrain_config
+from sentinel.secl import measure
+from sentinel.secl.executor import Model, gather
 
 
 def data_settings(cfg: PretrainConfig) -> list[Setting]:
@@ -50,7 +53,7 @@ def generate_data(client, run_id: str, cfg: PretrainConfig, sources: list[Settin
     shard_task = bounded(ecgen_shard, cfg.timeouts.task_s)
     futures = [(s, k, shard_task.submit(s, k, n, cfg.ecgen, code)) for s, k, n in todo]
     for i, (s, k, f) in enumerate(futures, 1):
-        files = stages.wait([f], cfg.timeouts.task_s)[0]
+        files = gather([f], cfg.timeouts.task_s)[0]
         paths = shard_paths(out, s, k)
         paths["h5"].parent.mkdir(parents=True, exist_ok=True)
         for kind in ("h5", "json", "done"):  # the done marker last: a shard is complete only with it
@@ -97,7 +100,9 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
     digest_ckpt = checkpoint_digest(ckpt)
     model_uri = tracking.log_policy(run_id, ckpt)
 
-    results = stages.measure(str(ckpt), digest_ckpt, settings, model_uri, cfg.timeouts.task_s, cfg.rollout)
+    results = measure.measure(PrefectExecutor(cfg.timeouts.task_s), Model(str(ckpt), digest_ckpt, model_uri), settings,
+                              cfg.timeouts.task_s, cfg.rollout)
+    measure.describe(results)
     roundlog.log_results(client, [run_id], results, step=0, model_id=roundlog.model_id(model_uri))
     roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})
@@ -124,7 +129,7 @@ def pretrain(profile: ProfileName = "default", overrides: dict[str, Any] | None 
     """Train W_base from EC-Gen data and register it (round 0) unless a deployed version exists: the named
     profile with `overrides` (dotted keys, e.g. {"train.steps": 500}) changed."""
     cfg = pretrain_config(profile, overrides)
-    settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    settings = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
     if not cfg.checkpoint:
         check_spec(cfg.ecgen, data_settings(cfg))  # bad data settings fail here, before any compute
     if cfg.checkpoint and not (Path(cfg.checkpoint) / "policy.json").exists():
@@ -151,7 +156,7 @@ def pretrain(profile: ProfileName = "default", overrides: dict[str, Any] | None 
                                                        timeout_seconds=cfg.timeouts.flow_s)
             out = stages_flow(cfg, settings, run.info.run_id, force)
     except BaseException as e:
-        stages.fail_parent(client, run.info.run_id, e)
+        runs.fail_parent(client, run.info.run_id, e)
         raise
     client.set_tag(run.info.run_id, "secl.registered_version", out["version"])
     client.set_terminated(run.info.run_id, "FINISHED")

@@ -2,8 +2,13 @@
 
 Each round (a subflow, and a nested MLflow run under the flow run's parent run):
 
-    deploy -> measure -> select_boundary -> collect (+ the boundary's extra "before" episodes)
-           -> train_adapter -> fuse -> evaluate -> verdict -> register (promote, or reject)
+    deploy -> [measure -> select_boundary -> collect (+ the boundary's extra "before" episodes)
+           -> train_adapter -> fuse -> evaluate -> verdict] -> register (promote, or reject)
+
+The bracketed part is `sentinel.secl.round.run_round`, the same plain function the benchmarks
+call, here with the Prefect executor (flows/executor.py: cached, bounded, retried tasks on the
+flow's Dask task runner) and the MLflow logger (flows/mlflow_log.py); deploying, the runs
+(flows/runs.py) and registration (flows/registry.py) are the flow's.
 
 The deployed model is whatever the registry alias points at; round numbers and the
 round x setting matrix continue from it, so nightly runs pick up where the last one ended.
@@ -30,11 +35,16 @@ from prefect.artifacts import create_markdown_artifact
 from prefect.runtime import flow_run
 
 from envs.settings import Setting, load_grid
-from flows import recovery, stages
+from flows import recovery, registry, report, runs
+from flows.executor import PrefectExecutor
+from flows.mlflow_log import MlflowRoundLog
 from flows.runner import dask_address, task_runner
 from sentinel import tracking
 from sentinel import overrides as ov
 from sentinel.config import LoopConfig, ProfileName, loop_config
+from sentinel.secl.log import Clock
+from sentinel.secl.measure import grid_settings
+from sentinel.secl.round import run_round
 
 
 @flow(name="secl-round", log_prints=True)
@@ -42,67 +52,32 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
                grid_change: dict[str, list[str]] | None = None) -> dict:
     log = get_run_logger()
     client = tracking.connect(cfg.tracking)
-    t_deploy = stages.Clock.now()
-    deployed = stages.deploy(client, cfg)
-    rnd = stages.open_round(client, cfg, deployed, parent_run_id)
-    clock = stages.Clock(client, rnd, start=t_deploy)
+    t_deploy = Clock.now()
+    deployed = registry.deploy(client, cfg)
+    rnd = runs.open_round(client, cfg, deployed, parent_run_id, started=t_deploy)
+    mlog = MlflowRoundLog(client, rnd, deployed, cfg)
+    clock = Clock(mlog)
     try:
-        clock.record("deploy", stages.Clock.now() - t_deploy)
-        stages.record_grid_change(client, rnd, grid_change)
-        with clock("measure"):
-            before = stages.measure(deployed.checkpoint, deployed.digest, settings, deployed.artifact_uri,
-                                    cfg.timeouts.task_s, cfg.rollout)
-            stages.log_measure(client, rnd, before)
-        with clock("select_boundary"):
-            if cfg.selection.rule == "fixed":
-                boundary = stages.select_boundary(client, rnd, before, cfg.secl)
-            else:
-                basis = stages.measure_for_selection(client, rnd, deployed, settings, cfg)
-                boundary = stages.select_boundary(client, rnd, basis, cfg.secl, cfg.selection, settings)
-        if not boundary:
-            return stages.end_round(client, rnd, "empty-boundary",
-                                    f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; nothing to learn")
-        chosen = [s for s in settings if s.name in boundary]
-        with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
-            pending = stages.submit_collect(client, rnd, deployed, chosen, cfg)
-            topup = stages.submit_measures(deployed.checkpoint, deployed.digest, stages.extension_jobs(
-                {r.setting: r.episodes for r in before}, settings, boundary, cfg.verdict.boundary_episodes),
-                deployed.artifact_uri, cfg.timeouts.task_s, cfg.rollout)
-            dataset = stages.finish_collect(client, rnd, deployed, cfg, pending)
-            before = stages.merge_extensions(before, stages.wait(topup, cfg.timeouts.task_s))
-        if dataset.episodes == 0:
-            return stages.end_round(client, rnd, "no-successes", "collection kept no successful rollout")
-        with clock("train_adapter"):
-            online_dir = stages.train_adapter(client, rnd, deployed, dataset, cfg)
-        online = None
-        if cfg.evaluate_online:
-            with clock("evaluate_online"):
-                online = stages.evaluate_online(client, rnd, deployed, online_dir, chosen, cfg.timeouts.task_s,
-                                                cfg.rollout)
-        with clock("fuse"):
-            candidate = stages.fuse(client, rnd, deployed, online_dir, cfg)
-        with clock("evaluate"):  # the videos' tasks first, so they run beside the evaluation, not after it
-            videos = stages.submit_videos(client, rnd, deployed, candidate, chosen, cfg) if cfg.videos else None
-            after = stages.evaluate(candidate.checkpoint, candidate.digest, candidate.artifact_uri, settings,
-                                    boundary, cfg.verdict.boundary_episodes, cfg.timeouts.task_s, cfg.rollout)
-            matrix = stages.log_evaluation(client, rnd, deployed, before, after, boundary, online,
-                                           candidate.artifact_uri)
-        if videos is not None:
-            with clock("videos"):  # what is left of them once the evaluation is in
-                stages.log_videos(client, rnd, deployed, chosen, videos, cfg)
-        with clock("verdict"):
-            judgement = stages.judge(client, rnd, cfg, deployed, before, after, boundary, candidate.artifact_uri)
+        clock.record("deploy", Clock.now() - t_deploy)
+        runs.record_grid_change(client, rnd, grid_change)
+        out = run_round(cfg, settings, deployed.model, rnd.round, runs.work_dir(cfg, f"from-v{deployed.version}"),
+                        PrefectExecutor(cfg.timeouts.task_s, rnd.run_id, client.tracking_uri), mlog,
+                        attempt=rnd.info["attempt"], clock=clock)
+        if out.status != "judged":  # an empty boundary, or nothing collected: nothing to register
+            return runs.end_round(client, rnd, out.status, out.reason)
+        judgement = out.judgement
         with clock("register"):
-            version = stages.register(client, rnd, cfg, deployed, candidate, dataset, matrix, judgement)
+            version = registry.register(client, rnd, cfg, deployed, out.candidate, out.dataset, mlog.matrix,
+                                        judgement)
         if not judgement.promote:
             log.warning("round %d: candidate v%s rejected (%s); '%s' stays on v%s", rnd.round, version,
                         judgement.reason, cfg.tracking.alias, deployed.version)
-            return stages.end_round(client, rnd, "rejected", judgement.reason, version=version)
+            return runs.end_round(client, rnd, "rejected", judgement.reason, version=version)
         log.info("round %d finished: %s v%s is now '%s'", rnd.round, cfg.tracking.model_name, version,
                  cfg.tracking.alias)
-        return stages.end_round(client, rnd, "finished", f"registered version {version}", version=version)
+        return runs.end_round(client, rnd, "finished", f"registered version {version}", version=version)
     except BaseException as e:
-        stages.fail_round(client, rnd, e)
+        runs.fail_round(client, rnd, e)
         raise
 
 
@@ -111,31 +86,31 @@ def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = No
     """Run `rounds` SECL rounds on the deployed policy: the named profile with `overrides` (dotted keys,
     e.g. {"secl.alpha": 0.3, "rounds": 3}) changed; every other field stays the profile's."""
     cfg = loop_config(profile, overrides)                                     # unknown keys, bad values fail here
-    settings = stages.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)  # bad YAML fails here
+    settings = grid_settings(load_grid(cfg.grid), cfg.eval_episodes)         # bad YAML fails here
     client = tracking.connect(cfg.tracking)                                   # unreachable server too
     recovery.check_heartbeats()                                               # heartbeats the zombie automation accepts
     recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
-    stages.fork_lineage(client, cfg)                                          # an arm's first run: W_base of base_model
-    change = stages.check_grid(client, cfg, settings)                         # an alias with no model, another grid
-    stages.open_lineage(client, cfg)                                          # the lineage's run: rounds as lines
-    parent = stages.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
+    registry.fork_lineage(client, cfg)                                        # an arm's first run: W_base of base_model
+    change = registry.check_grid(client, cfg, settings)                       # an alias with no model, another grid
+    registry.open_lineage(client, cfg)                                        # the lineage's run: rounds as lines
+    parent = runs.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
     client.set_tag(parent, "secl.overrides", json.dumps(ov.flat(overrides, LoopConfig), default=str)[:5000])
     outcomes: list[dict] = []
     try:
         with dask_address(cfg.runner) as address:
             for i in range(cfg.rounds):
-                run_round = secl_round.with_options(task_runner=task_runner(address),
+                one_round = secl_round.with_options(task_runner=task_runner(address),
                                                     timeout_seconds=cfg.timeouts.round_s)
-                outcome = run_round(cfg, settings, parent, change)
+                outcome = one_round(cfg, settings, parent, change)
                 outcomes.append(outcome)
                 if outcome["status"] == "rejected":  # the next round starts again from the deployed version
                     print(f"round {outcome['round']} rejected: {outcome['reason']}")
                 elif outcome["status"] != "finished":
                     print(f"stopping after round {outcome['round']}: {outcome['reason']}")
                     break
-        summary = stages.close_parent(client, cfg, parent, outcomes)
+        summary = report.close_parent(client, cfg, parent, outcomes)
         create_markdown_artifact(summary, key="secl-summary", description="SECL rounds of this flow run")
     except BaseException as e:
-        stages.fail_parent(client, parent, e)
+        runs.fail_parent(client, parent, e)
         raise
     return {"parent_run_id": parent, "rounds": outcomes}

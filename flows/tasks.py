@@ -1,4 +1,4 @@
-"""Thin Prefect tasks over the plain stage functions in sentinel/ and envs/.
+"""Thin Prefect tasks over the round's job functions (sentinel/secl/executor.py) and envs/.
 
 Fan-out tasks (`measure`, `collect`, `ecgen_shard`) are submitted to the flow's Dask task
 runner; their results are cached on their inputs and persisted, so a rerun after a crash
@@ -8,11 +8,12 @@ the code changed: every cached task takes `code`, the code version of the flow
 (`sentinel.codeversion`: the git trees of envs/, sentinel/ and flows/, uncommitted changes there,
 mani-skill, sapien and torch versions), as an input, so other code never reuses a result.
 `train_adapter` is keyed on `dataset_digest`, a hash of every element of every array in the
-collected dataset file it reads (`sentinel.data.arrays_digest`, computed by `stages.finish_collect`),
+collected dataset file it reads (`sentinel.data.arrays_digest`, computed by `sentinel.secl.collect.finish`),
 not on the file's path.
 
-Each fan-out task is retried once (a timed-out or crashed attempt gets a fresh one); the flow
-sets `timeout_seconds` from `config.timeouts.task_s` when it submits them (`bounded`).
+Each fan-out task is retried once (a timed-out or crashed attempt gets a fresh one); the flow's
+executor (flows/executor.py) sets `timeout_seconds` from `config.timeouts.task_s` when it submits
+them (`bounded`).
 """
 from __future__ import annotations
 
@@ -26,6 +27,8 @@ from envs.settings import Setting
 from sentinel import workers
 from sentinel.boundary import SettingResult
 from sentinel.config import CollectConfig, RolloutConfig
+from sentinel.secl import executor as jobs
+from sentinel.secl.executor import Model
 
 CACHED = dict(cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "out_dir" - "artifact_uri", persist_result=True,
               cache_expiration=timedelta(days=30))
@@ -42,32 +45,20 @@ def measure(checkpoint: str, digest: str, setting: Setting, episodes: int, code:
             rule: dict | None = None, seed_offset: int = 0) -> SettingResult:
     """SR over `episodes` seeded episodes; with `rule` (SequentialRule fields but the batch, which
     is the worker's K), stopped as soon as it decides the setting's class."""
-    rollout = rollout or RolloutConfig()
-    seq = None
-    if rule is not None:
-        from sentinel.sequential import SequentialRule
-
-        batch = episodes if workers.use_gpu(rollout) else min(rollout.envs_per_worker, episodes)
-        seq = SequentialRule(**rule, batch=batch, max_episodes=episodes)
-    return workers.measure_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, episodes,
-                                   seed_offset=seed_offset, rollout=rollout, rule=seq)
+    return jobs.measure(Model(checkpoint, digest, artifact_uri), setting, episodes, seed_offset, rollout, rule)
 
 
 @task(name="collect", task_run_name="collect-{setting.name}", retries=1, **CACHED)
 def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig, code: str,
             artifact_uri: str | None = None, rollout: RolloutConfig | None = None) -> workers.CollectStats:
-    return workers.collect_setting(workers.resolve_checkpoint(checkpoint, digest, artifact_uri), setting, cfg,
-                                   rollout=rollout)
+    return jobs.collect(Model(checkpoint, digest, artifact_uri), setting, cfg, rollout)
 
 
 @task(name="video", task_run_name="video-{setting.name}", retries=1, **CACHED)
 def video(checkpoints: list[str], digests: list[str], setting: Setting, seed: int, code: str,
           artifact_uris: list[str | None], rollout: RolloutConfig | None = None) -> list:
     """MP4s of one held-out episode (env seed `seed`) of each model, in order (sentinel/video.py)."""
-    from sentinel import video as video_
-
-    paths = [workers.resolve_checkpoint(c, d, u) for c, d, u in zip(checkpoints, digests, artifact_uris)]
-    return video_.record(paths, setting, seed, rollout)
+    return jobs.video([Model(c, d, u) for c, d, u in zip(checkpoints, digests, artifact_uris)], setting, seed, rollout)
 
 
 @task(name="ecgen-shard", task_run_name="ecgen-{setting.name}-{shard}", retries=1, **CACHED)
@@ -91,21 +82,9 @@ def train_adapter(checkpoint: str, digest: str, dataset_path: str, dataset_diges
     """The round's online adapter (in the flow process: it uses every core), saved under `out_dir`.
     Losses go to `run_id` live and come back as `history`, so a cached result can log them too.
     `objective`: learn.train_online_adapter's objective, clip and draws (None: L_flow)."""
-    from pathlib import Path
-
-    from sentinel import learn, roundlog
-    from sentinel.checkpoint import save_adapter_dir
-    from sentinel.config import LoraConfig, TrainConfig
+    from sentinel import roundlog
     from sentinel.tracking import Client
 
     live = roundlog.train_logger(Client(tracking_uri, tracking_uri), run_id, "train")
-    history: list[tuple[int, dict[str, float]]] = []
-
-    def log(metrics: dict[str, float], step: int) -> None:
-        history.append((step, dict(metrics)))
-        live(metrics, step)
-
-    episodes = workers.load_rollouts(dataset_path)
-    model, _ = learn.train_online_adapter(checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
-                                          log_fn=log, rows=rows, **(objective or {}))
-    return {"online_dir": str(save_adapter_dir(model, "online", Path(out_dir) / "online")), "history": history}
+    return jobs.train_adapter(Model(checkpoint, digest), dataset_path, lora, train, beta, out_dir, rows, objective,
+                              log_fn=live)

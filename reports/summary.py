@@ -1,6 +1,6 @@
 """What a flow run shows in Prefect: the before/after table of a round and the markdown summary.
 
-The flow layer (flows/stages.py) only calls these; the HTML report (`python -m reports`) is
+The flow layer (flows/mlflow_log.py, flows/report.py) only calls these; the HTML report (`python -m reports`) is
 reports/html.py.
 """
 from __future__ import annotations

@@ -125,18 +125,19 @@ def test_the_advantage_strategy_needs_the_action_scope():
 
 
 def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkeypatch):
-    """The flow's path: stages.training_objective -> tasks.train_adapter -> learn (no Prefect run)."""
-    from flows import stages, tasks
+    """The flow's path: adapt.training_objective -> tasks.train_adapter -> learn (no Prefect run)."""
+    from flows import tasks
     from sentinel import roundlog
+    from sentinel.secl import adapt
 
     torch.manual_seed(0)
     save_base(SentinelPolicy(CFG, TOK).eval(), tmp_path / "ck")
     rolls = advantage_rollouts([[roll(0, True), roll(1, False)], [roll(2, False), roll(3, True)]], budget=10)
     path = save_rollouts(rolls, tmp_path / "d.npz")
     cfg = LoopConfig(collect={"strategy": "advantage", "clip": 0.3, "draws": 2, "hindsight": 0})
-    objective = stages.training_objective(cfg)
+    objective = adapt.training_objective(cfg)
     assert objective == {"objective": "fpo", "clip": 0.3, "draws": 2}
-    assert stages.training_objective(LoopConfig()) is None
+    assert adapt.training_objective(LoopConfig()) is None
     seen: dict[str, float] = {}
     monkeypatch.setattr(roundlog, "train_logger", lambda *a, **k: (lambda metrics, step: seen.update(metrics)))
     out = tasks.train_adapter.fn(str(tmp_path / "ck"), "d", str(path), "dd", LoraConfig(r=4, scope="action").model_dump(),

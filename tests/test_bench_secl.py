@@ -7,17 +7,19 @@ from concurrent.futures import Future
 
 from flows import ablation
 from envs.settings import load_grid
-from flows import stages
 from sentinel.config import RolloutConfig, loop_config
+from sentinel.secl.measure import grid_settings, measure_budget
 
 CKPT = "tests/data/smoke_policy"
 
 
 class CountingPool:
+    """An executor that counts its measure jobs (`sentinel.secl.executor.Executor`)."""
+
     def __init__(self):
         self.calls = []
 
-    def submit(self, fn, ckpt, setting, episodes, *rest, **kw):
+    def submit(self, kind, model, setting, episodes, **rest):
         self.calls.append((setting.name, episodes))
         f = Future()
         f.set_result(("measured", setting.name, episodes, len(self.calls)))
@@ -25,17 +27,17 @@ class CountingPool:
 
 
 def test_final_evaluation_is_cached_per_model_budget_and_repeat(tmp_path):
-    settings = stages.grid_settings(load_grid("smoke"), None)
+    settings = grid_settings(load_grid("smoke"), None)
     budget = {s.name: 4 for s in settings}
     pool = CountingPool()
-    first = ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path)
+    first = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), cache=tmp_path)
     assert len(pool.calls) == len(settings)
-    assert ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path) == first
+    assert measure_budget(pool, CKPT, settings, budget, RolloutConfig(), cache=tmp_path) == first
     assert len(pool.calls) == len(settings)                      # served from work/final/
-    again = ablation.final_measure(pool, CKPT, settings, budget, RolloutConfig(), tmp_path, repeat=1)
+    again = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), cache=tmp_path, repeat=1)
     assert len(pool.calls) == 2 * len(settings) and again != first  # the A/A run simulates again
     more = dict(budget, **{settings[0].name: 8})
-    ablation.final_measure(pool, CKPT, settings, more, RolloutConfig(), tmp_path)
+    measure_budget(pool, CKPT, settings, more, RolloutConfig(), cache=tmp_path)
     assert len(pool.calls) == 3 * len(settings)                  # another budget is another evaluation
 
 

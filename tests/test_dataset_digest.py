@@ -15,8 +15,13 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from envs.families import INSTRUCTIONS
-from flows import stages, tasks
+from flows import tasks
+from flows.mlflow_log import MlflowRoundLog
+from flows.registry import Deployed
+from flows.runs import Round, work_dir
 from sentinel import tracking
+from sentinel.secl import collect as collect_stage
+from sentinel.secl.collect import Dataset
 from sentinel.config import LoopConfig
 from sentinel.data import arrays_digest
 from sentinel.rollout import Rollout, sampler_seed
@@ -33,7 +38,7 @@ def rollouts() -> list[Rollout]:
 
 
 class Done:
-    """A finished future (what `stages.wait` reads)."""
+    """A finished future (what `sentinel.secl.executor.gather` reads)."""
 
     def __init__(self, value):
         self.value = value
@@ -50,19 +55,22 @@ def store(tmp_path_factory):
     return client, client.create_experiment("digest", artifact_location=str(root / "artifacts")), root
 
 
-def collect(store, rolls: list[Rollout], round_: int) -> tuple[stages.Dataset, str]:
-    """`finish_collect` of one collect task that kept `rolls`; (dataset, run id)."""
+def collect(store, rolls: list[Rollout], round_: int) -> tuple[Dataset, str]:
+    """`sentinel.secl.collect.finish` of one collect task that kept `rolls`, logged as the flow logs it;
+    (dataset, run id)."""
     client, exp, root = store
     run_id = client.create_run(exp).info.run_id
     stats = CollectStats(setting="pick_cube-default", strategy="successes", starts=len(rolls), attempts=1,
                          successes=len(rolls), kept=len(rolls), varying_start_fraction=None,
                          always_success_starts=len(rolls), never_success_starts=0, seconds=0.0, rollouts=rolls)
-    deployed = stages.Deployed("1", 0, "ckpt", "ckpt-digest", "models:/pol/1", pd.DataFrame(), {})
+    deployed = Deployed("1", 0, "ckpt", "ckpt-digest", "models:/pol/1", pd.DataFrame(), {})
     cfg = LoopConfig(work_dir=str(root / f"work-{run_id}"))
-    return stages.finish_collect(client, stages.Round(run_id, round_, run_id), deployed, cfg, [Done(stats)]), run_id
+    log = MlflowRoundLog(client, Round(run_id, round_, run_id), deployed, cfg)
+    path = work_dir(cfg, f"from-v{deployed.version}") / "boundary_successes.npz"
+    return collect_stage.finish([Done(stats)], path, cfg.timeouts.task_s, log), run_id
 
 
-def train_key(dataset: stages.Dataset, run_id: str) -> str:
+def train_key(dataset: Dataset, run_id: str) -> str:
     """The cache key Prefect computes for the round's `train_adapter` call on `dataset`."""
     inputs = dict(checkpoint="ckpt", digest="ckpt-digest", dataset_path=dataset.path, dataset_digest=dataset.digest,
                   lora={"rank": 8}, train={"steps": 10}, beta=0.1, code="code-key", out_dir=f"/work/{run_id}",

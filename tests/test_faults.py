@@ -116,16 +116,16 @@ def test_pretraining_never_resets_an_existing_lineage(store, monkeypatch):
 
 
 def test_a_second_writer_moving_the_alias_mid_round_stops_the_round(store, monkeypatch):
-    from flows import stages
+    from flows import registry
     from flows.secl import secl
 
-    real_register = stages.register
+    real_register = registry.register
 
     def pretrain_forced_meanwhile(client_, rnd, cfg, *a, **k):
         client_.set_registered_model_alias(cfg.tracking.model_name, cfg.tracking.alias, "1")
         return real_register(client_, rnd, cfg, *a, **k)
 
-    monkeypatch.setattr(stages, "register", pretrain_forced_meanwhile)
+    monkeypatch.setattr(registry, "register", pretrain_forced_meanwhile)
     with pytest.raises(tracking.TrackingError, match="moved from v2 to v1"):
         secl("smoke", loop_cfg(store))
     assert versions(store) == [1, 2] and deployed(store) == "1"
@@ -190,9 +190,11 @@ def test_a_code_change_invalidates_the_measure_cache(store, monkeypatch, smoke_c
     from prefect_dask import DaskTaskRunner
 
     from envs.settings import load_grid
-    from flows import stages
+    from flows.executor import PrefectExecutor
     from sentinel import codeversion, workers
     from sentinel.boundary import SettingResult
+    from sentinel.secl import measure
+    from sentinel.secl.executor import Model
 
     simulated: list[str] = []
 
@@ -204,11 +206,13 @@ def test_a_code_change_invalidates_the_measure_cache(store, monkeypatch, smoke_c
     setting = load_grid("smoke").settings[0].model_copy(update={"episodes": 2})
     digest = "digest-of-the-same-checkpoint"
 
+    def measure_in_a_flow() -> None:
+        measure.measure(PrefectExecutor(60), Model(str(smoke_checkpoint), digest), [setting], 60)
+
     def measure_with(code: str) -> None:
         monkeypatch.setattr(codeversion, "current", lambda: (code, {}))
         with thread_cluster() as address:
-            flow(stages.measure).with_options(task_runner=DaskTaskRunner(address=address))(
-                str(smoke_checkpoint), digest, [setting], None, 60)
+            flow(measure_in_a_flow).with_options(task_runner=DaskTaskRunner(address=address))()
 
     measure_with("code-a")
     measure_with("code-a")
@@ -247,16 +251,13 @@ def test_a_round_on_another_grid_is_refused_or_recorded(store, tmp_path):
 
 
 def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_round_retries(store, monkeypatch):
-    from flows import stages
     from flows.secl import secl
+    from sentinel.secl import gate
 
-    real = stages.judge
+    def reject(pooled, cfg):  # the real verdict, then a gate that always says no
+        return gate.Decision(False, "test: mastered settings lost 0.100 pooled")
 
-    def reject(*a, **kw):  # the real verdict, then a gate that always says no
-        j = real(*a, **kw)
-        return stages.Judgement(False, "test: mastered settings lost 0.100 pooled", j.table)
-
-    monkeypatch.setattr(stages, "judge", reject)
+    monkeypatch.setattr(gate, "decide", reject)
     was, n_versions = deployed(store), len(versions(store))
     # the grid test before this one recorded an extra setting in the lineage: keep recording
     out = secl("smoke", loop_cfg(store, rounds=2, grid_change="record"))

@@ -114,13 +114,13 @@ def test_a_round_end_to_end(harness, store):
 
 
 def test_failure_inside_a_round_marks_it_failed_and_keeps_the_alias(harness, store, monkeypatch):
-    from flows import stages
     from flows.secl import secl
+    from sentinel.secl import adapt
 
     def boom(*a, **k):
         raise RuntimeError("injected failure in fuse")
 
-    monkeypatch.setattr(stages, "fuse", boom)
+    monkeypatch.setattr(adapt, "fuse", boom)
     with pytest.raises(RuntimeError, match="injected failure"):
         secl("smoke", loop_cfg(store))
     failed = runs(store, "round")[-1]

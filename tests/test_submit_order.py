@@ -1,9 +1,9 @@
-"""Fan-out tasks start in the order the flow submits them (`stages.submit_in_order`)."""
+"""Fan-out tasks start in the order the round submits them (`sentinel.secl.executor.submit_in_order`)."""
 import time
 
 import dask
 
-from flows.stages import submit_in_order
+from sentinel.secl.executor import submit_in_order
 
 
 def test_each_submission_gets_a_lower_dask_priority_than_the_one_before():
