@@ -4,7 +4,8 @@
         [--strategies paper,action,action_decisions] [--alphas 0.9,0.5,0] [--episodes 30]
         [--boundary-episodes 60] [--steps N] [--band 0.2,0.8] [--workers 2] [--out DIR]
 
-From one deployed checkpoint, with plain functions (no Prefect, no MLflow), on 2 worker processes:
+From one deployed checkpoint, with plain functions (no Prefect, no MLflow), on 2 worker processes
+(the round's measure and collect jobs, `sentinel.secl.executor`, longest first on a process pool):
 
 1. boundary selection: the sequential rule on the selection seed block (`selection.seed_offset`),
    so the verdict's seeds are never seen by it;
@@ -34,12 +35,14 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-from envs.settings import Setting, load_grid
+from envs.settings import load_grid
 from sentinel import learn, verdict
-from sentinel.boundary import SettingResult
 from sentinel.checkpoint import save_adapter_dir
-from sentinel.config import LoopConfig, RolloutConfig
-from sentinel.sequential import SequentialRule, sequential_boundary
+from sentinel.config import LoopConfig
+from sentinel.secl.executor import Model, Pool, submit_all
+from sentinel.secl.measure import measure_budget
+from sentinel.secl.select import sequential_rule
+from sentinel.sequential import sequential_boundary
 
 STRATEGIES = {
     "paper": {"scope": "all", "rows": "every_step", "data": "own"},
@@ -50,27 +53,6 @@ STRATEGIES = {
     "expert": {"scope": "all", "rows": "every_step", "data": "expert"},
     "expert_action": {"scope": "action", "rows": "every_step", "data": "expert"},
 }
-
-
-def _measure(ckpt: str, setting: Setting, episodes: int, offset: int, rule: dict | None,
-             rollout: RolloutConfig) -> SettingResult:
-    from sentinel import workers
-
-    seq = SequentialRule(**rule, batch=rollout.envs_per_worker, max_episodes=episodes) if rule else None
-    return workers.measure_setting(ckpt, setting, episodes, seed_offset=offset, rollout=rollout, rule=seq)
-
-
-def _collect(ckpt: str, setting: Setting, cfg, rollout: RolloutConfig):
-    from sentinel import workers
-
-    return workers.collect_setting(ckpt, setting, cfg, rollout=rollout)
-
-
-def measure_all(pool, ckpt: str, settings: list[Setting], episodes: dict[str, int], offset: int,
-                rollout: RolloutConfig, rule: dict | None = None) -> list[SettingResult]:
-    order = sorted(settings, key=lambda s: -episodes[s.name] * s.max_episode_steps)
-    futs = {s.name: pool.submit(_measure, ckpt, s, episodes[s.name], offset, rule, rollout) for s in order}
-    return [futs[s.name].result() for s in settings]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -106,16 +88,15 @@ def main(argv: list[str] | None = None) -> dict:
     record: dict = {"checkpoint": args.checkpoint, "grid": args.grid, "models": {}}
 
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        rule = {"tau_low": cfg.secl.tau_low, "tau_high": cfg.secl.tau_high, "delta": cfg.selection.delta,
-                "alpha": cfg.selection.alpha}
-        sel = measure_all(pool, args.checkpoint, settings, {s.name: 30 for s in settings},
-                          cfg.selection.seed_offset, cfg.rollout, rule)
+        executor = Pool(pool)
+        sel = measure_budget(executor, args.checkpoint, settings, {s.name: 30 for s in settings}, cfg.rollout,
+                             cfg.selection.seed_offset, sequential_rule(cfg))
         boundary = sequential_boundary(sel, cfg.secl.tau_low, cfg.secl.tau_high, cfg.selection.delta,
                                        cfg.selection.alpha, {s.name: 30 for s in settings})
         print(f"selection ({sum(r.episodes for r in sel)} episodes): boundary {boundary}", flush=True)
         budget = {s.name: args.boundary_episodes if s.name in boundary else args.episodes for s in settings}
-        base = measure_all(pool, args.checkpoint, settings, budget, 0, cfg.rollout)
-        again = measure_all(pool, args.checkpoint, settings, budget, 0, cfg.rollout)
+        base = measure_budget(executor, args.checkpoint, settings, budget, cfg.rollout)
+        again = measure_budget(executor, args.checkpoint, settings, budget, cfg.rollout)
         mastered = [r.setting for r in base if r.sr >= 0.8]
         groups = {"boundary": boundary, "mastered": mastered}
         aa = verdict.compare(verdict.pair(base, again), "A/A")
@@ -128,9 +109,10 @@ def main(argv: list[str] | None = None) -> dict:
         for source in dict.fromkeys(STRATEGIES[n]["data"] for n in strategies):
             t_collect = time.perf_counter()
             ccfg = cfg.collect if source == "own" else cfg.collect.model_copy(update={"strategy": "expert"})
-            futs = [pool.submit(_collect, args.checkpoint, s, ccfg, cfg.rollout)
+            jobs = [dict(model=Model(args.checkpoint), setting=s, cfg=ccfg, rollout=cfg.rollout)
                     for s in settings if s.name in boundary]
-            stats = [f.result() for f in futs]
+            futures = submit_all(executor, "collect", jobs)
+            stats = [f.result() for f in futures]
             datasets[source] = [r for st in stats for r in st.rollouts]
             record["collect"][source] = {st.setting: {"kept": st.kept, "successes": st.successes} for st in stats}
             print(f"collect ({source}): {len(datasets[source])} trajectories in "
@@ -149,17 +131,10 @@ def main(argv: list[str] | None = None) -> dict:
                 fused = learn.load_with_online(args.checkpoint, online_dir)
                 ckpt, _ = learn.fuse_into_checkpoint(args.checkpoint, fused, alpha, None,
                                                      out / name / f"alpha-{alpha:g}", 1)
-                after = measure_all(pool, str(ckpt), settings, budget, 0, cfg.rollout)
+                after = measure_budget(executor, str(ckpt), settings, budget, cfg.rollout)
                 table = verdict.verdict_table(verdict.pair(base, after), groups)
-                pooled = {row["scope"]: row for row in table[table.pooled].to_dict("records")}
-                b, m = pooled.get("boundary", {}), pooled.get("mastered", {})
                 line = {"strategy": name, "alpha": alpha, "train_s": round(train_s, 1),
-                        "boundary_gain": b.get("diff"), "boundary_ci": [b.get("ci_low"), b.get("ci_high")],
-                        "boundary_p": b.get("p_value"), "boundary_pairs": b.get("n"),
-                        "mastered_drop": -m["diff"] if m else None,
-                        "mastered_diff_ci": [m.get("ci_low"), m.get("ci_high")], "mastered_pairs": m.get("n"),
-                        "per_setting": {r["scope"]: round(r["diff"], 3) for r in table[~table.pooled].to_dict("records")
-                                        if r["scope"] in boundary}}
+                        **verdict.gain_and_drop(table), "per_setting": verdict.setting_diffs(table, boundary)}
                 print(json.dumps(line), flush=True)
                 lines.append(line)
                 record["models"][f"{name}@{alpha:g}"] = [r.model_dump() for r in after]
