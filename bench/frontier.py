@@ -24,7 +24,6 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
-
 ROUNDED = ("boundary_gain", "boundary_ci", "mastered_drop", "mastered_diff_ci")  # to 4 decimals in the output
 
 

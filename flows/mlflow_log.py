@@ -20,7 +20,8 @@ from flows import videos
 from flows.registry import Deployed
 from flows.runs import Round
 from reports import forgetting, summary
-from sentinel import roundlog, tracking, verdict as verdict_
+from sentinel import roundlog, tracking
+from sentinel import verdict as verdict_
 from sentinel.config import LoopConfig
 from sentinel.secl.collect import Dataset, features
 from sentinel.secl.measure import describe

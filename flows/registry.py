@@ -67,7 +67,8 @@ def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
         matrix, history = tracking.load_matrix(client, src.tags["matrix_run_id"])
         lineagelog.ensure(client, tracking.experiment_id(client, t.experiment), t.model_name, cfg.variant, matrix,
                           history, {0: str(mv.version)})
-    print(f"lineage '{t.model_name}' (variant '{cfg.variant}') starts from {t.base_model} v{src.version}: v{mv.version}")
+    print(f"lineage '{t.model_name}' (variant '{cfg.variant}') starts from {t.base_model} v{src.version}: "
+          f"v{mv.version}")
     return str(mv.version)
 
 

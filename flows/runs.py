@@ -61,8 +61,9 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed, parent_run_id: s
         "prefect.flow_run_id": str(flow_run.get_id() or ""), **codeversion.run_tags()})
     tracking.log_params_flat(client, run.info.run_id, cfg)
     client.log_param(run.info.run_id, "round", str(k))  # a chart axis and a group-by key in the MLflow UI
-    print(f"round {k}: MLflow run {run.info.run_id}" + (f" (attempt {attempt + 1}: the gate rejected "
-                                                        f"{attempt} candidate(s) of v{deployed.version})" if attempt else ""))
+    retry = f" (attempt {attempt + 1}: the gate rejected {attempt} candidate(s) of v{deployed.version})" \
+        if attempt else ""
+    print(f"round {k}: MLflow run {run.info.run_id}" + retry)
     return Round(run.info.run_id, k, parent_run_id, {"attempt": attempt, "seconds": {}, "started": started})
 
 

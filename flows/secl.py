@@ -39,8 +39,8 @@ from flows import recovery, registry, report, runs
 from flows.executor import PrefectExecutor
 from flows.mlflow_log import MlflowRoundLog
 from flows.runner import dask_address, task_runner
-from sentinel import tracking
 from sentinel import overrides as ov
+from sentinel import tracking
 from sentinel.config import LoopConfig, ProfileName, loop_config
 from sentinel.secl.log import Clock
 from sentinel.secl.measure import grid_settings
@@ -98,7 +98,7 @@ def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = No
     outcomes: list[dict] = []
     try:
         with dask_address(cfg.runner) as address:
-            for i in range(cfg.rounds):
+            for _ in range(cfg.rounds):
                 one_round = secl_round.with_options(task_runner=task_runner(address),
                                                     timeout_seconds=cfg.timeouts.round_s)
                 outcome = one_round(cfg, settings, parent, change)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from concurrent.futures import Future
 
-from flows import ablation
 from envs.settings import load_grid
+from flows import ablation
 from sentinel.config import RolloutConfig, loop_config
 from sentinel.secl.measure import grid_settings, measure_budget
 

@@ -20,11 +20,11 @@ from flows.mlflow_log import MlflowRoundLog
 from flows.registry import Deployed
 from flows.runs import Round, work_dir
 from sentinel import tracking
-from sentinel.secl import collect as collect_stage
-from sentinel.secl.collect import Dataset
 from sentinel.config import LoopConfig
 from sentinel.data import arrays_digest
 from sentinel.rollout import Rollout, sampler_seed
+from sentinel.secl import collect as collect_stage
+from sentinel.secl.collect import Dataset
 from sentinel.workers import CollectStats
 
 T = 120  # 4 episodes: obs is 4 x 121 x 32 = 15,488 elements, past MLflow's 10,000

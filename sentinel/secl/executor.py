@@ -65,7 +65,8 @@ def collect(model: Model, setting: Setting, cfg: CollectConfig, rollout: Rollout
 
 def video(models: list[Model], setting: Setting, seed: int, rollout: RolloutConfig | None = None) -> list:
     """MP4s of one held-out episode (env seed `seed`) of each model, in order (sentinel/video.py)."""
-    from sentinel import video as video_, workers
+    from sentinel import video as video_
+    from sentinel import workers
 
     return video_.record([workers.resolve_checkpoint(m.checkpoint, m.digest, m.artifact_uri) for m in models],
                          setting, seed, rollout)
