@@ -70,4 +70,5 @@ def test_ablation_refuses_bad_arms_and_rounds_before_any_compute():
             ablation.check_arms(arms, rounds)
     ablation.check_arms(list(ablation.DEFAULT_ARMS), 3)
     cfg = ablation.arm_config("plain_lora", "default", loop_config("default").tracking, 3)
-    assert cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy" and cfg.tracking.model_name == "secl-policy-plain_lora"
+    assert (cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy"
+            and cfg.tracking.model_name == "secl-policy-plain_lora")
