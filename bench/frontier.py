@@ -10,9 +10,10 @@ this measures the gain / forgetting trade-off of `secl.alpha` on exactly one ada
 candidate and the checkpoint run the same held-out seeds (evaluation block): the `--boundary`
 settings with `verdict.boundary_episodes` episodes, the other settings with the grid's count,
 as in the `ablation` flow, and cached the same way (`--cache`: pass a bench.secl store's
-`<SECL_WORK_DIR>/ablation-final` and its W_base episodes are reused). Mastered = the other settings at or above `gate.mastered` for the
-checkpoint. Prints a table; last line: JSON with one row per alpha (`boundary_gain` and its
-interval, `mastered_drop` (positive = worse) and its interval) and `minutes`.
+`<SECL_WORK_DIR>/ablation-final` and its W_base episodes are reused). Mastered = the other
+settings at or above `gate.mastered` for the checkpoint. Prints a table; last line: JSON with
+one row per alpha (`boundary_gain` and its interval, `mastered_drop` (positive = worse) and its
+interval) and `minutes`.
 """
 from __future__ import annotations
 

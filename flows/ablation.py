@@ -31,7 +31,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from prefect import flow
 
@@ -40,6 +40,9 @@ from sentinel import tracking
 from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
 from sentinel.secl.executor import Pool
 from sentinel.secl.measure import grid_settings, measure_budget
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
@@ -111,7 +114,7 @@ def judge_arms(results: dict[str, list], arms: list[str], boundary: list[str], m
 
 
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
-                 mastered: float, final: dict, rounds: int, source: str) -> "pd.DataFrame":
+                 mastered: float, final: dict, rounds: int, source: str) -> pd.DataFrame:
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
     reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per arm as
     `ablation/final.json` and metrics `<arm>/boundary_gain`, `<arm>/mastered_drop`."""
@@ -128,7 +131,8 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
         "secl.kind": "ablation", "mlflow.note.content": f"ablation: arms {arms}, {rounds} round(s) from {source}; "
         f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
     rid = run.info.run_id
-    for k, v in {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary)}.items():
+    params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary)}
+    for k, v in params.items():
         client.log_param(rid, k, str(v))
     client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
     final_rows = [{"arm": a, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
@@ -162,7 +166,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
         raise tracking.TrackingError(f"tracking.model_name: '{base.model_name}' has no round-0 version (run the "
                                      f"pretrain flow first)")
     minutes: dict[str, float] = {}
-    for arm, cfg in configs.items():
+    for arm in configs:
         left = rounds - rounds_done(client, base.experiment, arm)
         t_arm = time.perf_counter()
         if left > 0:

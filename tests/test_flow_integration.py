@@ -150,7 +150,8 @@ def test_rerun_after_a_crash_continues_without_duplicate_versions(harness, store
     with pytest.raises(RuntimeError, match="worker died"):
         secl("smoke", loop_cfg(store))
     assert len(versions(store)) == 3  # the version exists, the alias did not move
-    assert MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed").version == 2
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    assert client.get_model_version_by_alias(store.model_name, "deployed").version == 2
 
     monkeypatch.setattr(tracking, "move_alias", real_move)
     out = secl("smoke", loop_cfg(store))
@@ -175,7 +176,7 @@ def test_an_empty_boundary_ends_the_round_cleanly(harness, store, tmp_path):
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
     page = Path(client.download_artifacts(out["parent_run_id"], "report/secl_report.html", str(tmp_path))).read_text()
     for status in ("finished", "failed", "empty-boundary"):
-        assert f'<span class="status' in page and f">{status}</span>" in page, status
+        assert '<span class="status' in page and f">{status}</span>" in page, status
     assert "injected failure in fuse" in page
 
 
