@@ -19,8 +19,8 @@ from mlflow.tracking import MlflowClient
 from flows import videos
 from flows.registry import Deployed
 from flows.runs import Round
-from reports import forgetting, summary
-from sentinel import roundlog, tracking
+from reports import summary
+from sentinel import forgetting, roundlog, tracking
 from sentinel import verdict as verdict_
 from sentinel.config import LoopConfig
 from sentinel.secl.collect import Dataset, features

@@ -23,8 +23,8 @@ from flows import lineage, recovery, runs
 from flows.executor import PrefectExecutor
 from flows.runner import dask_address, task_runner
 from flows.tasks import bounded, ecgen_shard
-from reports import forgetting
-from sentinel import codeversion, learn, lineagelog, roundlog, tracking
+from reports import figures
+from sentinel import codeversion, forgetting, learn, lineagelog, roundlog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import PretrainConfig, ProfileName, pretrain_config
 from sentinel.secl import measure
@@ -107,7 +107,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
     roundlog.log_thoughts(client, run_id, results, 0, "measure")
     matrix = forgetting.matrix_from_rows({0: {r.setting: r.sr for r in results}})
     roundlog.log_round_metrics(client, [run_id], matrix, 0)
-    tracking.log_matrix(client, run_id, matrix, {})
+    tracking.log_matrix(client, run_id, matrix, {}, figures.heatmap(matrix))
 
     tags = tracking.versions_tags(0, digest) | {"matrix_run_id": run_id, "checkpoint_digest": digest_ckpt}
     name = cfg.tracking.model_name

@@ -12,8 +12,8 @@ from mlflow.tracking import MlflowClient
 from envs.settings import Setting
 from flows import lineage
 from flows.runs import Round
-from reports import forgetting
-from sentinel import lineagelog, tracking
+from reports import figures
+from sentinel import forgetting, lineagelog, tracking
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import LoopConfig
 from sentinel.secl.adapt import Candidate
@@ -107,7 +107,7 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
     """Register the candidate; move the alias to it unless the gate rejected it (then the version
     is tagged `secl.rejected` with the reason, and the alias stays on the deployed version)."""
     history = {**deployed.boundary_history, rnd.round: rnd.info.get("boundary", [])}
-    tracking.log_matrix(client, rnd.run_id, matrix, history)
+    tracking.log_matrix(client, rnd.run_id, matrix, history, figures.heatmap(matrix))
     tags = tracking.versions_tags(rnd.round, dataset.digest) | {
         "matrix_run_id": rnd.run_id, "parent_version": deployed.version, "checkpoint_digest": candidate.digest,
         "secl.variant": cfg.variant}

@@ -7,7 +7,7 @@ import pandas as pd
 from mlflow.tracking import MlflowClient
 
 from flows.runs import work_dir
-from reports import summary
+from reports import figures, summary
 from sentinel import tracking
 from sentinel.config import LoopConfig
 
@@ -15,7 +15,7 @@ from sentinel.config import LoopConfig
 def close_parent(client: MlflowClient, cfg: LoopConfig, parent_run_id: str, outcomes: list[dict]) -> str:
     mv = tracking.resolve_alias(client, cfg.tracking)
     matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
-    tracking.log_matrix(client, parent_run_id, matrix, history)
+    tracking.log_matrix(client, parent_run_id, matrix, history, figures.heatmap(matrix))
     client.log_dict(parent_run_id, {"rounds": outcomes}, "rounds.json")
     publish_report(client, cfg, parent_run_id, matrix)
     client.set_terminated(parent_run_id, "FINISHED")

@@ -9,9 +9,9 @@ from datetime import datetime, timezone
 import numpy as np
 import pandas as pd
 
-from reports import forgetting, table4
+from reports import figures, table4
 from reports.gather import Lineage, Report, RoundRun
-from sentinel import tracking
+from sentinel import forgetting, tracking
 
 SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix",  # headings
             "Forgetting and transfer", "Boundary history", "Rounds", "Definitions")
@@ -298,7 +298,7 @@ def render(report: Report, generated: datetime | None = None) -> str:
         else:
             parts.append("<h3>Success rate over rounds</h3>" + _img(sr_figure(lin), f"SR over rounds, {slug}"))
             parts.append("<h3>Round x setting matrix</h3>"
-                         + _img(forgetting.heatmap(lin.matrix, f"{lin.model_name}: success rate"), f"heatmap {slug}")
+                         + _img(figures.heatmap(lin.matrix, f"{lin.model_name}: success rate"), f"heatmap {slug}")
                          + _matrix_html(lin.matrix, lin.history))
             parts.append("<h3>Forgetting and transfer</h3>" + _forgetting_html(lin))
             parts.append("<h3>Boundary history</h3>" + _boundary_html(lin))

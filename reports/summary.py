@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pandas as pd
 
-from reports import forgetting
+from sentinel import forgetting
 from sentinel.boundary import SettingResult
 
 
@@ -49,5 +49,24 @@ def summary_markdown(cfg, outcomes: list[dict], matrix: pd.DataFrame,
                                               f"{r['sr_online_unfused']:.2f} {r['ci_online_unfused']}") + " |"
                       for r in rows]
         lines.append("")
-    lines += ["## Round x setting success rate", "", forgetting.markdown_summary(matrix, history)]
+    lines += ["## Round x setting success rate", "", markdown_summary(matrix, history)]
+    return "\n".join(lines)
+
+
+def markdown_summary(matrix: pd.DataFrame, boundary: dict[int, list[str]] | None = None) -> str:
+    """Markdown tables: the matrix and the per-round forgetting metrics."""
+    lines = ["| round | " + " | ".join(matrix.columns) + " |",
+             "|---|" + "---|" * matrix.shape[1]]
+    for r, row in matrix.iterrows():
+        cells = []
+        for s, v in row.items():
+            mark = "*" if boundary and s in boundary.get(int(r), []) else ""
+            cells.append("" if pd.isna(v) else f"{v:.2f}{mark}")
+        lines.append(f"| {r} | " + " | ".join(cells) + " |")
+    metrics = forgetting.round_metrics(matrix)
+    lines += ["", "| round | mean SR | mean forgetting | max forgetting | BWT vs round 0 |", "|---|---|---|---|---|"]
+    for r, m in metrics.iterrows():
+        lines.append(f"| {r} | {m.mean_sr:.3f} | {m.mean_forgetting:.3f} | {m.max_forgetting:.3f} | {m.bwt:+.3f} |")
+    if boundary:
+        lines += ["", "`*` = boundary setting selected in that round (SR measured before its training)."]
     return "\n".join(lines)

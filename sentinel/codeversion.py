@@ -8,8 +8,7 @@ that decides what a cached task is asked to do (its seed offsets, stage logic, t
 themselves) gives new keys, so round k+1's "before" is never round k's "after" from other code.
 `CODE_DIRS` is every package whose code shapes a cached result: the tasks of flows/tasks.py run
 envs/ and sentinel/ code and are submitted by flows/. reports/ and bench/ are not in it: no cached
-task calls them for its result (sentinel's MLflow modules import reports.forgetting for the matrix
-and the lineage metrics, which no cached task computes), so a commit that touches only them, a
+task calls them for its result, so a commit that touches only them, a
 test, the README or docs keeps every key. The commit itself is recorded on runs but is not part of
 the key. Without git (an installed copy), the hash covers every source file under `CODE_DIRS`
 instead.

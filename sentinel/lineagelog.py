@@ -19,8 +19,7 @@ from __future__ import annotations
 import pandas as pd
 from mlflow.tracking import MlflowClient
 
-from reports import forgetting
-from sentinel import codeversion, roundlog
+from sentinel import codeversion, forgetting, roundlog
 
 KIND = "lineage"
 

@@ -8,7 +8,7 @@ import pandas as pd
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-from reports import forgetting
+from sentinel import forgetting
 from sentinel.boundary import SettingResult
 
 

@@ -29,8 +29,7 @@ from mlflow.entities.model_registry import ModelVersion
 from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
-from reports import forgetting
-from sentinel import codeversion
+from sentinel import codeversion, forgetting
 from sentinel.config import TrackingConfig
 
 MATRIX_JSON = "matrix/matrix.json"
@@ -312,18 +311,20 @@ def move_alias(client: MlflowClient, name: str, alias: str, version: str) -> Non
 
 
 def log_matrix(client: MlflowClient, run_id: str, matrix: pd.DataFrame,
-               boundary: dict[int, list[str]] | None = None) -> None:
-    """Matrix as table (long form), JSON (for continuation), heatmap figure, forgetting table."""
+               boundary: dict[int, list[str]] | None = None, figure=None) -> None:
+    """Matrix as table (long form), JSON (for continuation), forgetting table, and `figure` (a
+    matplotlib Figure of it, drawn by the caller: `reports.figures.heatmap`) as `matrix/heatmap.png`."""
     client.log_table(run_id, data=forgetting.to_long(matrix), artifact_file="matrix/matrix_table.json")
     metrics = forgetting.round_metrics(matrix).reset_index()
     client.log_table(run_id, data=metrics, artifact_file="matrix/forgetting_table.json")
     payload = {"rows": {str(int(r)): {k: float(v) for k, v in row.dropna().items()} for r, row in matrix.iterrows()},
                "boundary": {str(k): v for k, v in (boundary or {}).items()}}
     client.log_dict(run_id, payload, MATRIX_JSON)
-    fig = forgetting.heatmap(matrix)
-    client.log_figure(run_id, fig, "matrix/heatmap.png")
-    import matplotlib.pyplot as plt
-    plt.close(fig)
+    if figure is not None:
+        client.log_figure(run_id, figure, "matrix/heatmap.png")
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
 
 
 def load_matrix(client: MlflowClient, run_id: str) -> tuple[pd.DataFrame, dict[int, list[str]]]:

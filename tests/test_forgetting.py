@@ -4,7 +4,9 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from reports import forgetting
+from reports import figures
+from reports.summary import markdown_summary
+from sentinel import forgetting
 
 
 def matrix() -> pd.DataFrame:
@@ -32,9 +34,9 @@ def test_long_form_round_trip():
 
 
 def test_heatmap_and_markdown():
-    fig = forgetting.heatmap(matrix())
+    fig = figures.heatmap(matrix())
     assert len(fig.axes) == 2  # image + colorbar
-    md = forgetting.markdown_summary(matrix(), {1: ["a"]})
+    md = markdown_summary(matrix(), {1: ["a"]})
     assert "| 1 | 0.70* | 0.80 |" in md and "BWT" in md
 
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 import pytest
 from mlflow.tracking import MlflowClient
 
-from reports import forgetting
-from sentinel import lineagelog
+from sentinel import forgetting, lineagelog
 
 
 @pytest.fixture

@@ -4,8 +4,9 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from reports import forgetting, html, table4
+from reports import html, table4
 from reports.gather import Lineage, Report, RoundRun
+from sentinel import forgetting
 
 
 def episodes(model: str, outcomes: dict[str, list[int]]) -> pd.DataFrame:

@@ -1,4 +1,6 @@
-"""Forgetting analysis of the round x setting success-rate matrix.
+"""The round x setting success-rate matrix and its continual-learning metrics (forgetting,
+backward and forward transfer); drawn by reports/ (`reports.figures.heatmap`), logged by
+sentinel/tracking.py.
 
 The matrix is a pandas DataFrame: index = round (0 = the pretrained base policy), columns =
 setting names, values = success rate in [0, 1]. Definitions, for round k and setting h:
@@ -64,51 +66,6 @@ def from_long(long: pd.DataFrame) -> pd.DataFrame:
     m = long.pivot(index="round", columns="setting", values="success_rate").sort_index()
     m.columns.name = None
     return m
-
-
-def heatmap(matrix: pd.DataFrame, title: str = "success rate per setting and round"):
-    """A matplotlib Figure: settings down, rounds across (grids have many settings, runs few
-    rounds), each cell annotated with its success rate."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    m = matrix.T
-    n_s, n_r = m.shape
-    fig, ax = plt.subplots(figsize=(max(4.5, 0.8 * n_r + 3.5), max(2.5, 0.32 * n_s + 1.2)))
-    im = ax.imshow(m.to_numpy(dtype=float), vmin=0, vmax=1, cmap="viridis", aspect="auto")
-    ax.set_yticks(range(n_s), m.index, fontsize=8)
-    ax.set_xticks(range(n_r), [f"round {r}" for r in m.columns], fontsize=8)
-    for i in range(n_s):
-        for j in range(n_r):
-            v = m.iat[i, j]
-            if pd.notna(v):
-                ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7,
-                        color="black" if v > 0.6 else "white")
-    fig.colorbar(im, ax=ax, label="success rate", fraction=0.05)
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    return fig
-
-
-def markdown_summary(matrix: pd.DataFrame, boundary: dict[int, list[str]] | None = None) -> str:
-    """Markdown tables: the matrix and the per-round forgetting metrics."""
-    lines = ["| round | " + " | ".join(matrix.columns) + " |",
-             "|---|" + "---|" * matrix.shape[1]]
-    for r, row in matrix.iterrows():
-        cells = []
-        for s, v in row.items():
-            mark = "*" if boundary and s in boundary.get(int(r), []) else ""
-            cells.append("" if pd.isna(v) else f"{v:.2f}{mark}")
-        lines.append(f"| {r} | " + " | ".join(cells) + " |")
-    metrics = round_metrics(matrix)
-    lines += ["", "| round | mean SR | mean forgetting | max forgetting | BWT vs round 0 |", "|---|---|---|---|---|"]
-    for r, m in metrics.iterrows():
-        lines.append(f"| {r} | {m.mean_sr:.3f} | {m.mean_forgetting:.3f} | {m.max_forgetting:.3f} | {m.bwt:+.3f} |")
-    if boundary:
-        lines += ["", "`*` = boundary setting selected in that round (SR measured before its training)."]
-    return "\n".join(lines)
 
 
 def first_trained(history: dict[int, list[str]]) -> dict[str, int]:
