@@ -82,8 +82,8 @@ def check_grid(client: MlflowClient, cfg: LoopConfig, settings: list[Setting]) -
         raise ValueError(
             f"grid: '{cfg.grid}' does not match the settings of lineage '{cfg.tracking.model_name}' "
             f"(v{mv.version}): it adds {change['added'] or 'none'} and drops {change['removed'] or 'none'}. "
-            f"Run it as its own lineage (config.tracking.model_name), or set config.grid_change='record' "
-            f"to record a grid change in this lineage.")
+            f"Run it as its own lineage (override tracking.model_name), or override grid_change=record "
+            f"to record a grid change in this lineage (`-p overrides='{{\"grid_change\": \"record\"}}'`).")
     return change if (change["added"] or change["removed"]) else {}
 
 
