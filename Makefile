@@ -34,7 +34,7 @@ test-fast: install
 lint: install
 	$(PY) -m ruff check envs sentinel flows reports bench tests
 
-# Rollout throughput and round time (README "Rollout throughput"); bench.gpu needs CUDA.
+# Rollout throughput and round time (docs/benchmarks.md); bench.gpu needs CUDA.
 bench: install
 	$(PY) -m bench.profile
 	$(PY) -m bench.rollout
@@ -49,7 +49,7 @@ settings: install
 checkpoint: install
 	$(PY) -m sentinel.offline --data .secl/ecgen-checkpoint --episodes 125 --steps 3000 --out tests/data/smoke_policy
 
-# Latency, monitor and ablation benchmarks of the Sentinel policy (see README "Benchmarks").
+# Latency, monitor and ablation benchmarks of the Sentinel policy (docs/benchmarks.md).
 bench-sentinel: install
 	$(PY) -m bench.latency
 	$(PY) -m bench.monitor

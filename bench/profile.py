@@ -1,4 +1,4 @@
-"""Where the measure stage's rollout time goes, by component (the README's profile table).
+"""Where the measure stage's rollout time goes, by component (docs/benchmarks.md).
 
     python -m bench.profile [--grid default] [--checkpoint DIR] [--episodes 8] [--envs 8] [--settings ...]
 

@@ -25,7 +25,7 @@ from sentinel import verdict
 from sentinel.boundary import SettingResult
 from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
 
-# the round-0 boundary of the default grid from the committed W_base (README, "Which learning step?")
+# the round-0 boundary of the default grid from the committed W_base (docs/results.md, "The learning step")
 BOUNDARY0 = ("pick_tight_goal", "pick_wide_spawn_heavy", "push_wide_spawn_disturbed",
              "pull_distractor_qpos_noise", "stack_nominal", "stack_wide_spawn")
 

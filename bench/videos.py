@@ -17,7 +17,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
-# the round-1 boundary of the default grid from the committed W_base (README "A default round through the flows")
+# the round-1 boundary of the default grid from the committed W_base (docs/results.md)
 BOUNDARY = ("pick_tight_goal,pick_wide_spawn_heavy,push_wide_spawn_disturbed,pull_distractor_qpos_noise,"
             "stack_nominal,stack_wide_spawn")
 
