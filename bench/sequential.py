@@ -26,8 +26,7 @@ from sentinel.config import RolloutConfig
 from sentinel.sequential import ALPHA, DELTA, SequentialRule, classify
 
 # Successes of 30 episodes per setting of the committed base policy (the Sentinel W_base) on the
-# 19 settings of envs/grids/default.yaml (the round-0 measure of `python -m bench.secl`; docs/results.md
-# prints such rates rounded, 0.87 = 26/30).
+# 19 settings of envs/grids/default.yaml (docs/results.md prints such rates rounded, 0.87 = 26/30).
 MEASURED_SUCCESSES = {
     "pick_nominal": 26, "pick_small_cube": 1, "pick_tight_goal": 3, "pick_distractor": 22,
     "pick_wide_spawn_heavy": 11, "pick_qpos_noise": 2, "pick_disturbed": 26, "pick_large_cube_noisy": 1,
