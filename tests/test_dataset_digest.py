@@ -73,7 +73,7 @@ def collect(store, rolls: list[Rollout], round_: int) -> tuple[Dataset, str]:
 def train_key(dataset: Dataset, run_id: str) -> str:
     """The cache key Prefect computes for the round's `train_adapter` call on `dataset`."""
     inputs = dict(checkpoint="ckpt", digest="ckpt-digest", dataset_path=dataset.path, dataset_digest=dataset.digest,
-                  lora={"rank": 8}, train={"steps": 10}, beta=0.1, code="code-key", out_dir=f"/work/{run_id}",
+                  lora={"rank": 8}, train={"steps": 10}, beta=0.1, code="code-key", out_dir=f"out/{run_id}",
                   run_id=run_id, tracking_uri="sqlite:///x.db", rows="every_step", objective=None)
     return tasks.train_adapter.cache_policy.compute_key(task_ctx=SimpleNamespace(task=tasks.train_adapter),
                                                         inputs=inputs, flow_parameters={})
