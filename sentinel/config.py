@@ -438,7 +438,7 @@ def markdown(model: type[BaseModel] = LoopConfig, title: str = "") -> str:
     def rows(m: type[BaseModel], prefix: str) -> list[str]:
         out = []
         for name, info in m.model_fields.items():
-            sub = ov._model_of(info.annotation)
+            sub = ov.model_of(info.annotation)
             if sub is not None:
                 continue
             if info.default_factory is _work_dir:  # read from the environment at run time
@@ -456,7 +456,7 @@ def markdown(model: type[BaseModel] = LoopConfig, title: str = "") -> str:
     def groups(m: type[BaseModel], prefix: str) -> list[tuple[str, type[BaseModel]]]:
         out = []
         for name, info in m.model_fields.items():
-            sub = ov._model_of(info.annotation)
+            sub = ov.model_of(info.annotation)
             if sub is not None:
                 out.append((prefix + name, sub))
                 out += groups(sub, f"{prefix}{name}.")

@@ -49,7 +49,7 @@ def as_mapping(overrides: Overrides) -> dict[str, Any]:
     return parse_assignments(overrides)
 
 
-def _model_of(annotation: Any) -> type[BaseModel] | None:
+def model_of(annotation: Any) -> type[BaseModel] | None:
     """The pydantic model a field holds (`SECLConfig`, or `X | None`), else None."""
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         return annotation
@@ -62,7 +62,7 @@ def field_names(model: type[BaseModel], prefix: str = "") -> list[str]:
     names = []
     for name, info in model.model_fields.items():
         names.append(prefix + name)
-        sub = _model_of(info.annotation)
+        sub = model_of(info.annotation)
         if sub is not None:
             names += field_names(sub, f"{prefix}{name}.")
     return names
@@ -81,7 +81,7 @@ def _nest(model: type[BaseModel], overrides: Mapping[str, Any], where: str = "")
             hint = f"; did you mean '{near[0]}'?" if near else ""
             raise ValueError(f"overrides: unknown key '{full}'{hint} (the fields of this config: "
                              f"`python -m sentinel.config show`)")
-        sub = _model_of(info.annotation)
+        sub = model_of(info.annotation)
         if isinstance(value, BaseModel):
             value = value.model_dump()
         if rest or (sub is not None and isinstance(value, Mapping)):

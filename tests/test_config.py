@@ -78,7 +78,7 @@ def _candidates(value, info):
 
 def _leaves(model: type[BaseModel], prefix: str = ""):
     for name, info in model.model_fields.items():
-        sub = ov._model_of(info.annotation)
+        sub = ov.model_of(info.annotation)
         if sub is not None:
             yield from _leaves(sub, f"{prefix}{name}.")
         else:

@@ -4,7 +4,7 @@ A job is a `kind` (measure, collect, video) and its arguments; `Executor.submit(
 returns a future with `.result(timeout)`. The executors here run the job functions of `JOBS`:
 `InProcess` at once (tests), `Pool` in a `concurrent.futures` pool (bench.strategies, the
 ablation's final evaluation, bench.frontier), `DaskClient` on a plain Dask client (bench.round's
-bare round). The flow's executor (`flows/fanout.py`) submits Prefect's cached, bounded, retried
+bare round). The flow's executor (`flows/executor.py`) submits Prefect's cached, bounded, retried
 tasks instead, which call the same job functions. Training is not fanned out: `Executor.train`
 runs `train_adapter` in the calling process (the flow caches it as the task `train-adapter`).
 
