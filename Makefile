@@ -24,8 +24,11 @@ status:
 	@bash scripts/services.sh status
 
 # The whole suite (unit, real-simulation integration, end to end, browser); `--durations` names the slow ones.
+# Modules run on TEST_WORKERS parallel pytest-xdist workers, longest first (tests/conftest.py): most of
+# the end-to-end module's time is spent waiting on the Prefect worker, so 3 workers fit 2 cores.
+TEST_WORKERS ?= 3
 test: install
-	$(PY) -m pytest -q -ra --durations=15
+	$(PY) -m pytest -q -ra -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 
 # Unit tests only: no simulation, no Prefect or MLflow server, no Dask cluster.
 test-fast: install

@@ -6,7 +6,7 @@ A flow-run process that dies outright (SIGKILL, the OOM killer, a lost machine) 
 1. Prefect: every flow run, subflows included, emits `prefect.flow-run.heartbeat` events every
    `PREFECT_FLOWS_HEARTBEAT_FREQUENCY` seconds (scripts/env.sh sets 30 for the worker and the
    CLI; Prefect's default is 180). The automation `ensure_zombie_automation` creates marks a flow
-   run Crashed when its heartbeats stop for `ZOMBIE_AFTER_S` seconds (Prefect's documented
+   run Crashed when its heartbeats stop for `zombie_after_s()` seconds (Prefect's documented
    zombie-flow recipe); `check_heartbeats` refuses to start a flow whose own heartbeats would be
    too slow for that window.
 2. `reconcile`, at the start of every `secl` and `pretrain` flow run (and `python -m flows.cli
@@ -16,13 +16,29 @@ A flow-run process that dies outright (SIGKILL, the OOM killer, a lost machine) 
 """
 from __future__ import annotations
 
+import os
 from datetime import timedelta
 from uuid import UUID
 
 from mlflow.tracking import MlflowClient
 
 ZOMBIE_AUTOMATION = "secl: crash flow runs whose heartbeats stopped"
-ZOMBIE_AFTER_S = 90  # three missed heartbeats at the minimum frequency (30 s)
+ZOMBIE_AFTER_S = 90  # three missed heartbeats at the frequency scripts/env.sh sets (30 s)
+
+
+def zombie_after_s() -> float:
+    """The automation's window: `SECL_ZOMBIE_AFTER_S` if set (with a faster
+    PREFECT_FLOWS_HEARTBEAT_FREQUENCY: `check_heartbeats` holds the two together), else 90 s."""
+    raw = os.environ.get("SECL_ZOMBIE_AFTER_S")
+    if raw is None:
+        return float(ZOMBIE_AFTER_S)
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"SECL_ZOMBIE_AFTER_S: not a number of seconds: {raw!r}") from None
+    if value <= 0:
+        raise ValueError(f"SECL_ZOMBIE_AFTER_S: must be > 0, got {raw!r}")
+    return value
 
 
 def ensure_zombie_automation() -> str:
@@ -37,6 +53,7 @@ def ensure_zombie_automation() -> str:
         return str(Automation.read(name=ZOMBIE_AUTOMATION).id)
     except ValueError:
         pass
+    window = zombie_after_s()
     automation = Automation(
         name=ZOMBIE_AUTOMATION,
         description="A flow run that stops sending heartbeats (its process died) is marked Crashed.",
@@ -46,9 +63,9 @@ def ensure_zombie_automation() -> str:
                     "prefect.flow-run.Cancelled", "prefect.flow-run.Crashed"},
             match=ResourceSpecification({"prefect.resource.id": ["prefect.flow-run.*"]}),
             for_each={"prefect.resource.id"}, posture=Posture.Proactive, threshold=1,
-            within=timedelta(seconds=ZOMBIE_AFTER_S)),
+            within=timedelta(seconds=window)),
         actions=[ChangeFlowRunState(state=StateType.CRASHED, force=True,
-                                    message=f"no heartbeat for {ZOMBIE_AFTER_S} s: the flow-run process died")],
+                                    message=f"no heartbeat for {window:g} s: the flow-run process died")],
     ).create()
     return str(automation.id)
 

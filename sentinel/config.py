@@ -243,13 +243,38 @@ class VerdictConfig(_Cfg):
 
 
 class GateConfig(_Cfg):
-    """Promotion gate: the alias moves only if the candidate keeps what the deployed model mastered."""
+    """Promotion gate: the alias moves only if a sequential non-inferiority test says the candidate
+    keeps what the deployed model mastered (sentinel/noninferiority.py: with these defaults a
+    candidate with no true change is promoted at least 95% of the time and one that loses `delta`
+    pooled is rejected at least 80% of the time, for pooled discordance up to 0.2), and the
+    boundary passes `gate.boundary`."""
 
     enabled: bool = Field(True, description="Off: every finished round moves the alias (the paper's loop).")
-    max_drop: float = Field(0.02, ge=0, le=1, description="Most pooled, paired SR loss on the mastered settings "
-                            "(point estimate, candidate vs deployed on the same seeds) that still promotes.")
     mastered: float = Field(0.8, ge=0, le=1, description="A setting is mastered when the deployed model's held-out "
                             "SR is at least this.")
+    delta: float = Field(0.05, gt=0, lt=1, description="Pooled SR loss on the mastered settings the test must "
+                         "catch (its H1; H0 is no change).")
+    alpha: float = Field(0.03, gt=0, lt=0.5, description="Wald's nominal rate of rejecting a candidate with no "
+                         "true change (the simulated rate stays under 5%).")
+    beta: float = Field(0.2, gt=0, lt=0.5, description="Wald's nominal rate of promoting a candidate that loses "
+                        "`delta`.")
+    min_pairs: int = Field(90, ge=1, description="Pooled mastered pairs before the test's first look (the "
+                           "evaluation's, topped up if fewer).")
+    max_pairs: int = Field(720, ge=1, description="Cap on pooled mastered pairs; at it the point estimate decides "
+                           "(reject below -cap_split x delta).")
+    cap_split: float = Field(0.55, gt=0, lt=1, description="At the cap, reject iff the pooled change is below "
+                             "-cap_split x delta.")
+    batch: int = Field(8, ge=1, description="Episodes per mastered setting and model added at each look while the "
+                       "test is undecided (the seeds right after the evaluation's).")
+    boundary: Literal["none", "noninferior", "superior"] = Field(
+        "noninferior", description="The boundary's requirement on its pooled paired 95% interval of the change: "
+        "none; noninferior (lower end above -delta); superior (lower end above 0).")
+
+    @model_validator(mode="after")
+    def _pairs(self) -> GateConfig:
+        if self.max_pairs < self.min_pairs:
+            raise ValueError(f"gate.max_pairs ({self.max_pairs}) must be >= gate.min_pairs ({self.min_pairs})")
+        return self
 
 
 class RunnerConfig(_Cfg):
@@ -381,6 +406,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "grid": "smoke", "rounds": 1, "eval_episodes": 6,
             "secl.tau_low": 0.0, "secl.tau_high": 1.0, "secl.alpha": 0.9, "secl.fusion": "ema",
             "verdict.boundary_episodes": 8, "verdict.bootstrap": 2000,
+            "gate.boundary": "none",  # 24 boundary pairs of a 20-step adapter: an interval too wide to hold a round to
             "collect.strategy": "successes", "collect.starts": 4, "collect.attempts": 2, "collect.budget": 8,
             "collect.hindsight": 0, "collect.rows": "every_step",
             "train.steps": 20, "train.batch_size": 64, "train.log_every": 5,

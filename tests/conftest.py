@@ -87,11 +87,19 @@ def dask_scheduler() -> str:
 
 
 SERVER_FIXTURES = {"harness", "dask_scheduler"}
+# The modules that take longest, first: `make test` runs modules on parallel workers (pytest-xdist,
+# `--dist loadfile --no-loadscope-reorder`), each worker taking the next module as it frees up, so
+# the long end-to-end chain starts at once instead of last.
+LONGEST_FIRST = ("test_e2e.py", "test_faults.py", "test_remote_workers.py", "test_services.py",
+                 "test_flow_integration.py")
 
 
 def pytest_collection_modifyitems(items):
     """Tests that start a Prefect server or a Dask cluster through a fixture carry `server`, so
-    `make test-fast` (`-m "not sim and not e2e and not server"`) runs neither."""
+    `make test-fast` (`-m "not sim and not e2e and not server"`) runs neither; the longest modules
+    are collected first."""
     for item in items:
         if SERVER_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.server)
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order otherwise

@@ -58,7 +58,9 @@ def services(tmp_path_factory):
                BACKEND=BACKEND, SECL_PG_PORT=str(pgp),
                PREFECT_HOME=str(state / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(state / "prefect" / "storage"),
                PREFECT_API_URL=f"http://127.0.0.1:{pp}/api", MLFLOW_TRACKING_URI=f"http://127.0.0.1:{mp}",
-               SECL_CACHE=str(state / "cache"), SECL_WORK_DIR=str(state / "work"), PREFECT_WORKER_QUERY_SECONDS="2")
+               SECL_CACHE=str(state / "cache"), SECL_WORK_DIR=str(state / "work"), PREFECT_WORKER_QUERY_SECONDS="2",
+               # a killed run is crashed 45 s after its last heartbeat, not 90 (docs/operations.md)
+               SECL_ZOMBIE_AFTER_S="45", PREFECT_FLOWS_HEARTBEAT_FREQUENCY="15")
     env.pop("SECL_PROJECT_DIR", None)
     env.pop("SECL_PG_DATA", None)
 
@@ -266,8 +268,13 @@ def mlflow_runs(env: dict, filt: str):
     return client, client.search_runs([exp.experiment_id], filt, order_by=["start_time ASC"])
 
 
-def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
-    """SIGKILL the flow-run process (as the OOM killer does) while it measures."""
+FINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
+
+
+def test_a_killed_flow_run_ends_crashed_and_two_reruns_queue_reconcile_and_complete(services):
+    """SIGKILL the flow-run process (as the OOM killer does) while it measures; then two loop runs
+    started back to back: one waits for the other's concurrency slot (they never interleave), the
+    first reconciles what the kill left, and both complete with no duplicate version or matrix row."""
     sh, env = services
     client, _ = mlflow_runs(env, "")
     versions_before = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
@@ -291,36 +298,16 @@ def test_a_killed_flow_run_process_ends_crashed_and_a_rerun_completes(services):
     # Prefect: the worker reports the parent Crashed; the heartbeat automation crashes the subflow
     wait_for("parent flow run Crashed", lambda: flow_run(env, fid)["state"]["type"] == "CRASHED", 120)
     state = wait_for("round subflow Crashed", lambda: (s := flow_run(env, sub["id"])["state"])["type"] == "CRASHED"
-                     and s, 300, every=5)
+                     and s, 300, every=2)
     print(f"subflow Crashed {time.time() - t_kill:.0f} s after the kill: {state['message']}")
 
-    # the next run reconciles MLflow and completes the round, with no duplicate version or matrix row
-    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", *NO_VIDEOS, "--watch")
-    assert "Completed" in r.stdout + r.stderr
-    client, everything = mlflow_runs(env, "")
-    killed = [run for run in everything if run.data.tags.get("prefect.flow_run_id") in (fid, sub["id"])]
-    assert {run.data.tags["secl.kind"] for run in killed} == {"loop", "round"}
-    for run in killed:
-        assert run.info.status == "FAILED", (run.data.tags, run.info.status)
-        assert run.data.tags["secl.error"].startswith("reconciled: Prefect flow run")
-    _, running = mlflow_runs(env, "attributes.status = 'RUNNING'")
-    assert running == []
-    versions = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
-    assert versions == versions_before + [versions_before[-1] + 1]
-    mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
-    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
-    assert list(matrix.index) == list(range(len(versions)))
-
-
-def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
-    sh, env = services
+    # two reruns, back to back: whichever the worker picks first runs, the other waits for the slot
     first, second = start_loop(sh), start_loop(sh)
     seen_waiting, seen = [], set()
 
     def both_final():
         a, b = flow_run(env, first)["state"], flow_run(env, second)["state"]
         seen.add((a["name"], b["name"]))
-        # the worker may pick either run first (both are scheduled for now): whichever runs, the other waits
         for running, other in ((a, b), (b, a)):
             if running["type"] == "RUNNING" and other["name"] == "AwaitingConcurrencySlot":
                 seen_waiting.append(True)
@@ -329,6 +316,18 @@ def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
     a, b = wait_for("both loop runs final", both_final, 900, every=1)
     assert a["type"] == b["type"] == "COMPLETED", (a, b)
     assert seen_waiting, f"neither run waited for the other; state names seen: {sorted(seen)}"
+
+    # the killed runs were reconciled: FAILED with the reason, nothing left RUNNING
+    client, everything = mlflow_runs(env, "")
+    killed = [run for run in everything if run.data.tags.get("prefect.flow_run_id") in (fid, sub["id"])]
+    assert {run.data.tags["secl.kind"] for run in killed} == {"loop", "round"}
+    for run in killed:
+        assert run.info.status == "FAILED", (run.data.tags, run.info.status)
+        assert run.data.tags["secl.error"].startswith("reconciled: Prefect flow run")
+    _, running = mlflow_runs(env, "attributes.status = 'RUNNING'")
+    assert running == []
+
+    # the two rounds ran one after the other, each from the version the previous one registered
     _, rounds = mlflow_runs(env, "tags.`secl.kind` = 'round'")
     parents = {p.info.run_id: p.data.tags["prefect.flow_run_id"]
                for p in mlflow_runs(env, "tags.`secl.kind` = 'loop'")[1]}
@@ -339,8 +338,12 @@ def test_two_loop_runs_back_to_back_queue_and_never_interleave(services):
     assert int(r2.data.tags["secl.round"]) == int(r1.data.tags["secl.round"]) + 1
     assert r2.data.tags["secl.deployed_version"] == r1.data.tags["secl.registered_version"]
 
-
-FINAL = {"COMPLETED", "FAILED", "CRASHED", "CANCELLED"}
+    # no duplicate version or matrix row: two new versions, one matrix row per version
+    versions = sorted(int(v.version) for v in client.search_model_versions("name = 'secl-policy-smoke'"))
+    assert versions == versions_before + [versions_before[-1] + 1, versions_before[-1] + 2]
+    mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
+    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    assert list(matrix.index) == list(range(len(versions)))
 
 
 def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_the_main_alias(services):

@@ -39,50 +39,121 @@ def after(m_lost: int, b_gained: int = 5):
             result("m1", [0] * m_lost + [1] * (18 - m_lost) + [0] * 2), result("m2", [1] * 20), result("low", [0] * 20)]
 
 
-def test_a_drop_on_mastered_settings_beyond_max_drop_is_rejected(run):
+def mastered_after(outcomes_before, lost: int, won: int = 0):
+    """The candidate's outcomes on a mastered setting: `lost` of the deployed successes flipped to
+    failures, `won` of its failures to successes."""
+    out, left_l, left_w = [], lost, won
+    for o in outcomes_before:
+        if o and left_l:
+            out.append(0)
+            left_l -= 1
+        elif not o and left_w:
+            out.append(1)
+            left_w -= 1
+        else:
+            out.append(o)
+    return out
+
+
+def big(name, n, sr, lost=0, won=0):
+    """A mastered setting with n episodes at SR sr, before and after."""
+    before = [1] * round(n * sr) + [0] * (n - round(n * sr))
+    return result(name, before), result(name, mastered_after(before, lost, won))
+
+
+def test_a_clear_loss_on_mastered_settings_is_rejected_by_the_sequential_test(run):
     client, rnd, log = run
-    j = gate.judge(BEFORE, after(m_lost=2), ["b1"], LoopConfig(), log)
-    assert not j.promote and "lost 0.050 pooled" in j.reason and "gate.max_drop 0.02" in j.reason
+    (m1b, m1a), (m2b, m2a) = big("m1", 60, 0.9, lost=8), big("m2", 60, 0.95, lost=6)
+    before = [result("b1", [0] * 10 + [1] * 10), m1b, m2b]
+    after_ = [result("b1", [1] * 5 + [0] * 5 + [1] * 10), m1a, m2a]
+    j = gate.judge(before, after_, ["b1"], LoopConfig(), log)
+    assert not j.promote and j.test.outcome == "reject" and not j.test.capped
+    assert j.reason.startswith("rejected by the non-inferiority test on the mastered settings")
+    assert "0 won, 14 lost of 120 pairs" in j.reason and "paired 95% CI of the change [-0." in j.reason
     m = client.get_run(rnd.run_id).data.metrics
     assert m["verdict/boundary/diff"] == pytest.approx(0.25) and m["verdict/boundary/n"] == 20
-    assert m["verdict/mastered/diff"] == pytest.approx(-0.05) and m["verdict/mastered/n"] == 40  # m1 and m2
-    assert "verdict/low/diff" not in m and m["verdict/diff/low"] == 0       # below the band: neither group
+    assert m["verdict/mastered/n"] == 120 and m["gate/pairs"] == 120 and m["gate/promote"] == 0
+    assert client.get_run(rnd.run_id).data.tags["secl.gate_reason"] == j.reason
     arts = {a.path for a in client.list_artifacts(rnd.run_id, "evaluation")}
     assert {"evaluation/episodes.json", "evaluation/verdict.json"} <= arts
-    assert rnd.info["verdict"]["mastered"]["n"] == 40
+    assert rnd.info["verdict"]["mastered"]["n"] == 120 and rnd.info["gate"]["test"]["losses"] == 14
 
 
-def test_a_drop_within_max_drop_or_a_disabled_gate_promotes(run):
+def test_an_open_question_asks_for_more_pairs_and_the_extension_decides(run):
+    """The fresh-machine round: 2 of 90 mastered pairs lost. The first look is open; the gate asks
+    `extend` for gate.batch more episodes per mastered setting until the test decides."""
     _, _, log = run
-    assert gate.judge(BEFORE, after(m_lost=0), ["b1"], LoopConfig(), log).promote
-    cfg = LoopConfig(gate=GateConfig(max_drop=0.05))
-    assert gate.judge(BEFORE, after(m_lost=2), ["b1"], cfg, log).promote   # exactly at the limit
+    state = {}
+    (m1b, m1a), (m2b, m2a), (m3b, m3a) = (big(f"m{i}", 30, 0.9) for i in (1, 2, 3))
+    m1a = result("m1", mastered_after([1] * 27 + [0] * 3, lost=2))
+    before = [result("b1", [0] * 10 + [1] * 10), m1b, m2b, m3b]
+    after_ = [result("b1", [1] * 5 + [0] * 5 + [1] * 10), m1a, m2a, m3a]
+    calls = []
+
+    def extend(names, episodes):  # both models succeed on every further seed: no change
+        calls.append((list(names), episodes))
+        nonlocal before, after_
+        more = {}
+        for side, res in (("before", before), ("after", after_)):
+            out = []
+            for r in res:
+                if r.setting in names:
+                    start = r.episodes
+                    eps = [Episode(seed=start + i, success=True, steps=5) for i in range(episodes)]
+                    r = r.merged(SettingResult(setting=r.setting, successes=episodes, episodes=episodes, outcomes=eps))
+                out.append(r)
+            more[side] = out
+        before, after_ = more["before"], more["after"]
+        state["n"] = sum(r.episodes for r in before if r.setting in names)
+        return before, after_
+
+    assert LoopConfig().gate.min_pairs == 90
+    j = gate.judge(before, after_, ["b1"], LoopConfig(), log, extend=extend)
+    assert calls and all(c == (["m1", "m2", "m3"], 8) for c in calls)   # gate.batch episodes per setting
+    assert j.promote and j.test.outcome == "promote" and j.test.n == state["n"] == 90 + 24 * len(calls)
+    assert j.test.losses == 2 and j.test.wins == 0
+    assert [r.episodes for r in j.after if r.setting.startswith("m")] == [30 + 8 * len(calls)] * 3
+    # without an extension the pairs at hand are final: the point estimate (-2.2 points) promotes
+    j = gate.judge(before[:1] + [m1b, m2b, m3b], after_[:1] + [m1a, m2a, m3a], ["b1"], LoopConfig(), log)
+    assert j.promote and j.test.capped and j.test.n == 90
+
+
+def test_a_disabled_gate_or_no_mastered_setting_promotes(run):
+    _, _, log = run
+    (m1b, m1a) = big("m1", 60, 0.9, lost=20)
     cfg = LoopConfig(gate=GateConfig(enabled=False))
-    j = gate.judge(BEFORE, after(m_lost=10), ["b1"], cfg, log)
-    assert j.promote and j.reason == "gate disabled"
+    j = gate.judge([m1b], [m1a], [], cfg, log)
+    assert j.promote and j.reason == "gate disabled" and j.test is None
+    low = result("low", [0] * 20)
+    j = gate.judge([BEFORE[0], low], [after(0)[0], low], ["b1"], LoopConfig(), log)
+    assert j.promote and j.reason == "promoted: mastered settings no mastered setting to keep"
 
 
-def pooled(diff: float, n: int = 40) -> dict[str, dict]:
-    return {"boundary": {"diff": 0.25, "n": 20, "ci_low": 0.1, "ci_high": 0.4},
-            "mastered": {"diff": diff, "n": n, "ci_low": diff - 0.03, "ci_high": diff + 0.03}}
+def pooled(boundary_low: float) -> dict[str, dict]:
+    return {"boundary": {"diff": 0.05, "n": 60, "ci_low": boundary_low, "ci_high": 0.1}}
 
 
-def test_the_gate_rule_is_a_pure_function_of_the_pooled_rows():
-    on = GateConfig()  # max_drop 0.02
-    assert gate.decide(pooled(-0.5), GateConfig(enabled=False)) == gate.Decision(True, "gate disabled")
-    # no mastered settings: no drop, whatever the boundary did
-    no_mastered = {"boundary": pooled(0.0)["boundary"]}
-    assert gate.decide(no_mastered, on).promote and gate.decide({}, on).promote
-    assert gate.decide(no_mastered, on).reason == "mastered settings changed by -0.000 pooled (gate.max_drop 0.02)"
-    # within max_drop (and exactly at it) promotes; a gain promotes
-    assert gate.decide(pooled(-0.01), on) == gate.Decision(True, "mastered settings changed by -0.010 pooled "
-                                                                 "(gate.max_drop 0.02)")
-    assert gate.decide(pooled(-0.02), on).promote and gate.decide(pooled(0.1), on).promote
-    # beyond it is rejected, with the pooled drop, pairs and interval in the reason
-    d = gate.decide(pooled(-0.05), on)
-    assert d == gate.Decision(False, "mastered settings lost 0.050 pooled (paired, 40 episodes, 95% CI of the change "
-                                     "[-0.080, -0.020]) > gate.max_drop 0.02")
-    assert gate.decide(pooled(-0.05), GateConfig(max_drop=0.05)).promote
+def test_the_gate_rule_is_a_pure_function_of_the_test_and_the_pooled_rows():
+    from sentinel.noninferiority import NonInferiorityRule
+
+    on = GateConfig()
+    rule = NonInferiorityRule()
+    keep, lose, open_ = rule.decide(1, 1, 120), rule.decide(0, 14, 120), rule.decide(0, 2, 90)
+    assert keep.outcome == "promote" and lose.outcome == "reject" and open_.outcome is None
+    assert gate.decide(lose, pooled(0.0), GateConfig(enabled=False)) == gate.Decision(True, "gate disabled", lose)
+    assert gate.decide(keep, pooled(0.0), on).promote and gate.decide(None, {}, on).promote
+    d = gate.decide(lose, pooled(0.0), on)
+    assert not d.promote and "0 won, 14 lost of 120 pairs" in d.reason and "SPRT llr" in d.reason
+    with pytest.raises(ValueError, match="undecided"):
+        gate.decide(open_, pooled(0.0), on)
+    # the boundary: noninferior (default) needs its interval's lower end above -delta ...
+    assert gate.decide(keep, pooled(-0.04), on).promote
+    d = gate.decide(keep, pooled(-0.06), on)
+    assert not d.promote and "is not noninferior" in d.reason and "[-0.060, +0.100]" in d.reason
+    # ... superior above 0, none never looks
+    assert not gate.decide(keep, pooled(0.0), GateConfig(boundary="superior")).promote
+    assert gate.decide(keep, pooled(0.01), GateConfig(boundary="superior")).promote
+    assert gate.decide(keep, pooled(-0.9), GateConfig(boundary="none")).promote
 
 
 def test_mastered_settings_are_the_deployed_models_outside_the_boundary():
@@ -91,5 +162,9 @@ def test_mastered_settings_are_the_deployed_models_outside_the_boundary():
 
 
 def test_gate_config_errors_name_the_field():
-    with pytest.raises(ValueError, match="max_drop"):
-        GateConfig(max_drop=-0.1)
+    with pytest.raises(ValueError, match="delta"):
+        GateConfig(delta=0)
+    with pytest.raises(ValueError, match="max_pairs"):
+        GateConfig(min_pairs=100, max_pairs=50)
+    with pytest.raises(ValueError, match="boundary"):
+        GateConfig(boundary="better")

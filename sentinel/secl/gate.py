@@ -3,11 +3,16 @@
 `judge`: the candidate paired with the deployed model on identical held-out starts (setting,
 seed): exact McNemar and a stratified paired bootstrap per setting, pooled over the boundary
 settings and over the settings the deployed model had mastered (sentinel/verdict.py).
-`decide`: the gate, a pure rule on those pooled rows: promote unless the pooled paired SR of the
-mastered settings dropped by more than `gate.max_drop`.
+The gate, on the mastered settings: a sequential non-inferiority test
+(sentinel/noninferiority.py) whose first look is the evaluation's pairs; while it is undecided
+`extend` adds `gate.batch` more episodes of each mastered setting for both models, on the seeds
+right after the evaluation's, until it decides or reaches `gate.max_pairs`. On the boundary:
+`gate.boundary` on the pooled interval. `decide` is the pure rule on the counts and the pooled rows.
 """
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import pandas as pd
@@ -15,13 +20,20 @@ import pandas as pd
 from sentinel import verdict
 from sentinel.boundary import SettingResult
 from sentinel.config import GateConfig, LoopConfig
+from sentinel.noninferiority import Decision as TestDecision
+from sentinel.noninferiority import NonInferiorityRule
 from sentinel.secl.log import RoundLog
+
+# extend(names, episodes) -> (before, after): `episodes` more of each named setting for both models,
+# merged into the results so far
+Extend = Callable[[list[str], int], tuple[list[SettingResult], list[SettingResult]]]
 
 
 @dataclass(frozen=True)
 class Decision:
     promote: bool
     reason: str
+    test: TestDecision | None = None   # the mastered settings' test (None: no mastered setting)
 
 
 @dataclass
@@ -29,6 +41,14 @@ class Judgement:
     promote: bool
     reason: str
     table: pd.DataFrame
+    test: TestDecision | None = None
+    before: list[SettingResult] | None = None   # the results the verdict rests on, extensions included
+    after: list[SettingResult] | None = None
+
+
+def rule(gate: GateConfig) -> NonInferiorityRule:
+    return NonInferiorityRule(delta=gate.delta, alpha=gate.alpha, beta=gate.beta, min_pairs=gate.min_pairs,
+                              max_pairs=gate.max_pairs, cap_split=gate.cap_split)
 
 
 def mastered_settings(before: list[SettingResult], boundary: list[str], gate: GateConfig) -> list[str]:
@@ -36,26 +56,59 @@ def mastered_settings(before: list[SettingResult], boundary: list[str], gate: Ga
     return [r.setting for r in before if r.sr >= gate.mastered and r.setting not in boundary]
 
 
-def decide(pooled: dict[str, dict], gate: GateConfig) -> Decision:
-    """The promotion gate on the pooled verdict rows (`verdict.pooled`: by group, each with diff,
-    n, ci_low, ci_high): no mastered settings count as no drop."""
-    drop = -pooled["mastered"]["diff"] if "mastered" in pooled else 0.0
+def counts(pairs: pd.DataFrame) -> tuple[int, int, int]:
+    """(wins, losses, n) of paired outcomes: candidate succeeded where deployed failed, and the reverse."""
+    d = (pairs["after"] - pairs["before"]).to_numpy()
+    return int((d > 0).sum()), int((d < 0).sum()), len(d)
+
+
+def decide(test: TestDecision | None, pooled: dict[str, dict], gate: GateConfig) -> Decision:
+    """The promotion gate: the mastered settings' test (`test`, None when none is mastered) and the
+    boundary's requirement on its pooled row (`verdict.pooled`)."""
     if not gate.enabled:
-        return Decision(True, "gate disabled")
-    if drop > gate.max_drop + 1e-12:
-        m = pooled["mastered"]
-        return Decision(False, f"mastered settings lost {drop:.3f} pooled (paired, {m['n']} episodes, 95% CI of the "
-                        f"change [{m['ci_low']:+.3f}, {m['ci_high']:+.3f}]) > gate.max_drop {gate.max_drop}")
-    return Decision(True, f"mastered settings changed by {-drop:+.3f} pooled (gate.max_drop {gate.max_drop})")
+        return Decision(True, "gate disabled", test)
+    rule_ = rule(gate)
+    if test is not None and test.outcome is None:
+        raise ValueError("gate.decide: the mastered settings' test is still undecided")
+    if test is not None and test.outcome == "reject":
+        m = pooled.get("mastered")
+        ci = f"; paired 95% CI of the change [{m['ci_low']:+.3f}, {m['ci_high']:+.3f}]" if m else ""
+        return Decision(False, f"rejected by the {rule_.describe(test)}{ci}", test)
+    b = pooled.get("boundary")
+    need = {"none": None, "noninferior": -gate.delta, "superior": 0.0}[gate.boundary]
+    if need is not None and b is not None and not b["ci_low"] > need:
+        return Decision(False, f"the boundary's change {b['diff']:+.3f} (paired, {b['n']} episodes, 95% CI "
+                        f"[{b['ci_low']:+.3f}, {b['ci_high']:+.3f}]) is not {gate.boundary} (lower end must be "
+                        f"above {need:+.3f}, gate.boundary)", test)
+    kept = f"kept by the {rule_.describe(test)}" if test is not None else "no mastered setting to keep"
+    return Decision(True, f"promoted: mastered settings {kept}", test)
 
 
 def judge(before: list[SettingResult], after: list[SettingResult], boundary: list[str], cfg: LoopConfig,
-          log: RoundLog, model_uri: str | None = None) -> Judgement:
-    """The paired verdict table, given to `log`, and the gate's decision on it."""
+          log: RoundLog, model_uri: str | None = None, extend: Extend | None = None) -> Judgement:
+    """The mastered settings' sequential test (extending both models' results through `extend`
+    while it is undecided; without `extend` the pairs at hand are final), the paired verdict table
+    on everything evaluated, given to `log`, and the gate's decision."""
     mastered = mastered_settings(before, boundary, cfg.gate)
+    test, rule_ = None, rule(cfg.gate)
+    while mastered and cfg.gate.enabled:
+        wins, losses, n = counts(verdict.pair(before, after, mastered))
+        test = rule_.decide(wins, losses, n)
+        if test.outcome is not None:
+            break
+        if extend is None:  # no more episodes to be had: the point estimate decides, as at the cap
+            test = rule_.decide(wins, losses, n, final=True)
+            break
+        need = max(rule_.min_pairs - n, len(mastered) * cfg.gate.batch)
+        per = min(math.ceil(need / len(mastered)), (rule_.max_pairs - n) // len(mastered))
+        if per < 1:
+            test = rule_.decide(wins, losses, n, final=True)
+            break
+        before, after = extend(mastered, per)
     table = verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary, "mastered": mastered},
                                   cfg.verdict.bootstrap)
     pooled = verdict.pooled(table)
     log.verdict(before, after, table, pooled, model_uri)
-    d = decide(pooled, cfg.gate)
-    return Judgement(d.promote, d.reason, table)
+    d = decide(test, pooled, cfg.gate)
+    log.gate(d.promote, d.reason, test and test.as_dict())
+    return Judgement(d.promote, d.reason, table, test, before, after)

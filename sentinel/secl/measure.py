@@ -77,6 +77,22 @@ def evaluate(executor: Executor, model: Model, settings: list[Setting], names: l
     return merge_extensions(done[: len(jobs)], done[len(jobs):])
 
 
+def extend_pairs(executor: Executor, models: list[Model], results: list[list[SettingResult]],
+                 settings: list[Setting], names: list[str], episodes: int, timeout_s: float,
+                 rollout: RolloutConfig | None = None) -> list[list[SettingResult]]:
+    """`episodes` more of each setting in `names` for every model, on the same seeds for all (right
+    after the ones each has; they must agree), all submitted at once: the gate's next look."""
+    have = {r.setting: r.episodes for r in results[0]}
+    for model, res in zip(models[1:], results[1:], strict=True):
+        other = {r.setting: r.episodes for r in res}
+        if any(other[n] != have[n] for n in names):
+            raise ValueError(f"extend_pairs: {model.checkpoint} has other episode counts than {models[0].checkpoint} "
+                             f"on {names}: {[other[n] for n in names]} vs {[have[n] for n in names]}")
+    jobs = [(s.model_copy(update={"episodes": episodes}), have[s.name]) for s in settings if s.name in names]
+    futures = [submit(executor, model, jobs, rollout) for model in models]
+    return [merge_extensions(res, gather(f, timeout_s)) for res, f in zip(results, futures, strict=True)]
+
+
 def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting], budget: dict[str, int],
                    rollout: RolloutConfig, seed_offset: int = 0, rule: dict | None = None,
                    cache: str | Path | None = None, repeat: int = 0, timeout_s: float = 24 * 3600) -> list:

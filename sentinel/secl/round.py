@@ -89,7 +89,14 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     if pending_videos is not None:
         with clock("videos"):  # what is left of them once the evaluation is in
             videos.finish(pending_videos, chosen, timeout_s, log)
-    with clock("verdict"):
-        judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri)
-    return end("judged", judgement.reason, before=before, boundary=boundary, dataset=dataset, candidate=candidate,
-               after=after, online=online, judgement=judgement)
+    with clock("verdict"):  # the gate's test may ask for more episodes of the mastered settings
+
+        def extend(names: list[str], episodes: int) -> tuple[list[SettingResult], list[SettingResult]]:
+            nonlocal before, after
+            before, after = measure.extend_pairs(executor, [deployed, candidate.model], [before, after], settings,
+                                                 names, episodes, timeout_s, rollout)
+            return before, after
+
+        judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri, extend)
+    return end("judged", judgement.reason, before=judgement.before, boundary=boundary, dataset=dataset,
+               candidate=candidate, after=judgement.after, online=online, judgement=judgement)
