@@ -59,8 +59,8 @@ def services(tmp_path_factory):
                PREFECT_HOME=str(state / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(state / "prefect" / "storage"),
                PREFECT_API_URL=f"http://127.0.0.1:{pp}/api", MLFLOW_TRACKING_URI=f"http://127.0.0.1:{mp}",
                SECL_CACHE=str(state / "cache"), SECL_WORK_DIR=str(state / "work"), PREFECT_WORKER_QUERY_SECONDS="2",
-               # a killed run is crashed 45 s after its last heartbeat, not 90 (docs/operations.md)
-               SECL_ZOMBIE_AFTER_S="45", PREFECT_FLOWS_HEARTBEAT_FREQUENCY="15")
+               # a killed run is crashed 60 s after its last heartbeat, not 90: two at Prefect's fastest (30 s)
+               SECL_ZOMBIE_AFTER_S="60", PREFECT_FLOWS_HEARTBEAT_FREQUENCY="30")
     env.pop("SECL_PROJECT_DIR", None)
     env.pop("SECL_PG_DATA", None)
 
