@@ -5,7 +5,7 @@
 The registered version gets round 0 and the alias the loop deploys. If the lineage already
 has a version, the flow does nothing unless `force=True`: pretraining never resets a lineage's
 history by accident (an MLflow error while checking is an error, not "absent"). Registration
-and the alias move hold the lineage's writer lock (`flows/lineage.py`). EC-Gen shards already on disk
+and the alias move hold the lineage's writer lock (`flows/lock.py`). EC-Gen shards already on disk
 (same setting, config and size) are reused, so a crashed run resumes its data generation.
 """
 from __future__ import annotations
@@ -19,7 +19,7 @@ from prefect import flow
 from envs.ecgen import check_spec
 from envs.settings import Setting, load_grid
 from envs.thoughts import STATUSES
-from flows import lineage, recovery, runs
+from flows import lock, recovery, runs
 from flows.executor import PrefectExecutor
 from flows.runner import dask_address, task_runner
 from flows.tasks import bounded, ecgen_shard
@@ -111,7 +111,7 @@ def pretrain_stages(cfg: PretrainConfig, settings: list[Setting], run_id: str, f
 
     tags = tracking.versions_tags(0, digest) | {"matrix_run_id": run_id, "checkpoint_digest": digest_ckpt}
     name = cfg.tracking.model_name
-    with lineage.writer(name, cfg.timeouts.lock_s):
+    with lock.writer(name, cfg.timeouts.lock_s):
         if not force and tracking.has_versions(client, name):
             raise tracking.TrackingError(
                 f"lineage '{name}' got a version from another writer while this pretraining ran; not registering "

@@ -1,6 +1,6 @@
 """The registry side of the loop: what is deployed, a lineage's start, and a round's registration.
 
-Every write to a lineage's versions and alias holds its writer lock (flows/lineage.py).
+Every write to a lineage's versions and alias holds its writer lock (flows/lock.py).
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pandas as pd
 from mlflow.tracking import MlflowClient
 
 from envs.settings import Setting
-from flows import lineage
+from flows import lock
 from flows.runs import Round
 from reports import figures
 from sentinel import forgetting, lineagelog, tracking
@@ -60,7 +60,7 @@ def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
                                      f"'{t.model_name}' from (run the pretrain flow first)")
     tags = {k: v for k, v in src.tags.items() if k != "secl.key"} | {
         "forked_from": f"{t.base_model}/v{src.version}", "secl.variant": cfg.variant}
-    with lineage.writer(t.model_name, cfg.timeouts.lock_s):
+    with lock.writer(t.model_name, cfg.timeouts.lock_s):
         mv = tracking.register(client, t.model_name, src.source, f"{t.model_name}:fork:{t.base_model}:v{src.version}",
                                tags, src.run_id)
         tracking.move_alias(client, t.model_name, t.alias, mv.version)
@@ -94,7 +94,7 @@ def open_lineage(client: MlflowClient, cfg: LoopConfig) -> str:
     found = lineagelog.find(client, exp, cfg.tracking.model_name)
     if found is not None:
         return found
-    with lineage.writer(cfg.tracking.model_name, cfg.timeouts.lock_s):
+    with lock.writer(cfg.tracking.model_name, cfg.timeouts.lock_s):
         mv = tracking.resolve_alias(client, cfg.tracking)
         matrix, history = tracking.load_matrix(client, mv.tags["matrix_run_id"])
         rid, _ = lineagelog.ensure(client, exp, cfg.tracking.model_name, cfg.variant, matrix, history,
@@ -116,7 +116,7 @@ def register(client: MlflowClient, rnd: Round, cfg: LoopConfig, deployed: Deploy
         tags |= {"secl.rejected": "true", "secl.rejected_reason": judgement.reason}
     key = f"{cfg.tracking.model_name}:v{deployed.version}:round-{rnd.round}:{candidate.digest}"
     name, alias = cfg.tracking.model_name, cfg.tracking.alias
-    with lineage.writer(name, cfg.timeouts.lock_s):
+    with lock.writer(name, cfg.timeouts.lock_s):
         now = tracking.alias_version(client, name, alias)
         if str(now) != str(deployed.version):
             raise tracking.TrackingError(

@@ -143,10 +143,10 @@ def test_a_second_writer_moving_the_alias_mid_round_stops_the_round(store, monke
 def test_registration_waits_for_the_lineage_lock(store):
     from prefect.concurrency.sync import concurrency
 
-    from flows import lineage
+    from flows import lock
     from flows.secl import secl
 
-    name = lineage.ensure_lock(store.model_name)
+    name = lock.ensure_lock(store.model_name)
     held, released = threading.Event(), []
 
     def other_writer():

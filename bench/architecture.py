@@ -1,7 +1,7 @@
 """Architecture ablation on a settings grid, logged to MLflow: full Sentinel vs w/o SM, nominal
 and under the paper's disturbed setting.
 
-    python -m bench.ablation --full DIR --wo-sm DIR [--grid default] [--episodes 10] [--workers 2]
+    python -m bench.architecture --full DIR --wo-sm DIR [--grid default] [--episodes 10] [--workers 2]
 
 * full: the Sentinel policy with its status monitor E_sm (`monitor='expert'`);
 * w/o SM: the same model trained on the same EC-Gen data, with the status predicted as a token
@@ -57,7 +57,7 @@ def markdown(table: pd.DataFrame) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m bench.ablation", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.architecture", description=__doc__.split("\n\n")[0])
     ap.add_argument("--full", required=True, help="checkpoint of the full model (monitor='expert')")
     ap.add_argument("--wo-sm", required=True, help="checkpoint of the w/o SM model (monitor='token')")
     ap.add_argument("--grid", default="default")
