@@ -164,57 +164,6 @@ def test_pretrain_then_loop_through_the_worker(services):
     assert "Paired verdict, boundary (3 settings, 24 held-out episode pairs)" in art
 
 
-def test_a_second_loop_draws_lines_and_the_report_renders_in_a_browser(services, tmp_path):
-    """Issue 10's check: after pretrain + two secl/loop runs (smoke), the lineage run holds sr/<setting>
-    at steps 0, 1, 2 and MLflow's chart view draws them as lines; the HTML report (attached to the
-    newest parent run, and from `python -m reports`) renders every section with no broken image."""
-    from tests import browser
-
-    sh, env = services
-    r = sh(str(BIN / "prefect"), "deployment", "run", "secl/loop", "-p", "profile=smoke", "--watch")
-    assert "Completed" in r.stdout + r.stderr
-    uri = env["MLFLOW_TRACKING_URI"]
-    client = MlflowClient(uri, uri)
-    exp = client.get_experiment_by_name("secl-smoke")
-    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
-    lineage = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'lineage'")
-    assert [run.info.run_name for run in lineage] == ["lineage-secl-policy-smoke"]
-    lid = lineage[0].info.run_id
-    assert sorted(m.step for m in client.get_metric_history(lid, "sr/pick_nominal")) == [0, 1, 2]
-    assert sorted(m.step for m in client.get_metric_history(lid, "bwt")) == [0, 1, 2]
-    assert lineage[0].data.params["variant"] == "main"
-    rnd = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'round'", order_by=["start_time DESC"])[0]
-    assert rnd.data.tags["mlflow.source.git.commit"] and rnd.data.params["round"] == "2"
-    mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
-    from sentinel.roundlog import model_id
-
-    model = client.get_logged_model(model_id(mv.source))  # the version's source is its LoggedModel
-    assert model.params["secl.fusion"] == "ema" and model.params["round"] == "2"
-    assert any(m.key.startswith("sr/") for m in model.metrics) and any(m.key == "verdict/boundary/diff"
-                                                                       for m in model.metrics)
-
-    parent = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'loop'", order_by=["start_time DESC"])[0]
-    attached = Path(client.download_artifacts(parent.info.run_id, "report/secl_report.html", str(tmp_path)))
-    link = json.loads(sh(str(BIN / "prefect"), "artifact", "inspect", "secl-report", "-o", "json").stdout)[0]
-    assert parent.info.run_id in link["data"] and "workflowType=machine_learning" in link["data"]
-    out = tmp_path / "report"
-    sh(str(BIN / "python"), "-m", "reports", "--experiment", "secl-smoke", "--out", str(out))
-    from reports.html import SECTIONS
-
-    for path, shot in ((attached, "report_attached.png"), (out / "secl_report.html", "report_cli.png")):
-        page = browser.open_report(path, shot)
-        assert page["broken_images"] == 0 and page["images"] >= 2, page
-        assert set(SECTIONS) <= set(page["headings"]), page["headings"]
-        assert "Lineage secl-policy-smoke (variant main, deployed v3)" in page["headings"]
-        assert "round-2 finished" in page["headings"]
-        assert len(page["videos"]) >= 2 and min(page["videos"]) > 0, page["videos"]  # before and after, playable
-
-    chart = browser.mlflow_metric_chart(tracking.ui_url(uri, exp.experiment_id, lid, "model-metrics"),
-                                        "sr/pick_nominal", "mlflow_lineage_sr.png")
-    assert "lineage-secl-policy-smoke" in chart["title"] + chart["text"]
-    assert chart["line_points"] and max(chart["line_points"]) >= 2, chart["line_points"]  # a line, not a bar
-
-
 # ---------------------------------------------------------------- faults, through the real worker
 
 def api(env: dict, path: str, body: dict | None = None):
@@ -301,8 +250,9 @@ def test_a_killed_flow_run_ends_crashed_and_two_reruns_queue_reconcile_and_compl
                      and s, 300, every=2)
     print(f"subflow Crashed {time.time() - t_kill:.0f} s after the kill: {state['message']}")
 
-    # two reruns, back to back: whichever the worker picks first runs, the other waits for the slot
-    first, second = start_loop(sh), start_loop(sh)
+    # two reruns, back to back: whichever the worker picks first runs, the other waits for the slot;
+    # one records videos, for the report test below
+    first, second = start_loop(sh, {"videos": True}), start_loop(sh)
     seen_waiting, seen = [], set()
 
     def both_final():
@@ -344,6 +294,58 @@ def test_a_killed_flow_run_ends_crashed_and_two_reruns_queue_reconcile_and_compl
     mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
     matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
     assert list(matrix.index) == list(range(len(versions)))
+
+
+def test_the_lineage_draws_lines_and_the_report_renders_in_a_browser(services, tmp_path):
+    """Issue 10's check, after pretrain and three secl/loop rounds (the tests above; the last
+    rerun recorded videos): the lineage run holds sr/<setting> at every round's step and MLflow's
+    chart view draws them as lines; the HTML report (attached to the newest parent run, and from
+    `python -m reports`) renders every section with no broken image and plays the videos."""
+    from tests import browser
+
+    sh, env = services
+    uri = env["MLFLOW_TRACKING_URI"]
+    client = MlflowClient(uri, uri)
+    exp = client.get_experiment_by_name("secl-smoke")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"
+    lineage = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'lineage'")
+    assert [run.info.run_name for run in lineage] == ["lineage-secl-policy-smoke"]
+    lid = lineage[0].info.run_id
+    mv = client.get_model_version_by_alias("secl-policy-smoke", "deployed")
+    last = int(mv.tags["round"])
+    assert last >= 2, mv.tags  # pretrain's round 0 and at least two deployed rounds: lines, not points
+    assert sorted(m.step for m in client.get_metric_history(lid, "sr/pick_nominal")) == list(range(last + 1))
+    assert sorted(m.step for m in client.get_metric_history(lid, "bwt")) == list(range(last + 1))
+    assert lineage[0].data.params["variant"] == "main"
+    rnd = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'round'", order_by=["start_time DESC"])[0]
+    assert rnd.data.tags["mlflow.source.git.commit"] and rnd.data.params["round"] == str(last)
+    from sentinel.roundlog import model_id
+
+    model = client.get_logged_model(model_id(mv.source))  # the version's source is its LoggedModel
+    assert model.params["secl.fusion"] == "ema" and model.params["round"] == str(last)
+    assert any(m.key.startswith("sr/") for m in model.metrics) and any(m.key == "verdict/boundary/diff"
+                                                                       for m in model.metrics)
+
+    parent = client.search_runs([exp.experiment_id], "tags.`secl.kind` = 'loop'", order_by=["start_time DESC"])[0]
+    attached = Path(client.download_artifacts(parent.info.run_id, "report/secl_report.html", str(tmp_path)))
+    link = json.loads(sh(str(BIN / "prefect"), "artifact", "inspect", "secl-report", "-o", "json").stdout)[0]
+    assert parent.info.run_id in link["data"] and "workflowType=machine_learning" in link["data"]
+    out = tmp_path / "report"
+    sh(str(BIN / "python"), "-m", "reports", "--experiment", "secl-smoke", "--out", str(out))
+    from reports.html import SECTIONS
+
+    for path, shot in ((attached, "report_attached.png"), (out / "secl_report.html", "report_cli.png")):
+        page = browser.open_report(path, shot)
+        assert page["broken_images"] == 0 and page["images"] >= 2, page
+        assert set(SECTIONS) <= set(page["headings"]), page["headings"]
+        assert f"Lineage secl-policy-smoke (variant main, deployed v{mv.version})" in page["headings"]
+        assert f"round-{last} finished" in page["headings"]
+        assert len(page["videos"]) >= 2 and min(page["videos"]) > 0, page["videos"]  # before and after, playable
+
+    chart = browser.mlflow_metric_chart(tracking.ui_url(uri, exp.experiment_id, lid, "model-metrics"),
+                                        "sr/pick_nominal", "mlflow_lineage_sr.png")
+    assert "lineage-secl-policy-smoke" in chart["title"] + chart["text"]
+    assert chart["line_points"] and max(chart["line_points"]) >= 2, chart["line_points"]  # a line, not a bar
 
 
 def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_the_main_alias(services):
