@@ -26,9 +26,10 @@ the time, and one that truly loses 5 points pooled is rejected at least 80% of t
 asserts them in `make test`. Wald's bounds alone do not give these rates (the variance is
 estimated and the test is truncated), hence the nominal alpha below 5% and the simulation.
 Beyond Q_MAX the cap binds more often and the promotion rate drops below 95% (0.94 at q = 0.25, 0.92 at 0.3);
-the decision says when the cap decided (`Decision.capped`). Mean pairs used with no true change:
-about 120 at q = 0.05, 165 at 0.1, 255 at 0.2; the pipeline adds them only when the first look
-(the round's evaluation) leaves the question open. Pairs are pooled over the mastered settings
+the decision says when the cap decided (`Decision.capped`). Mean pairs used with no true change
+(steps 3 to 96): 117-155 at q = 0.05, 159-221 at 0.1, 250-331 at 0.2; the pipeline adds them only
+when the first look (the round's evaluation) leaves the question open. The full table:
+`python -m bench.gate` (docs/benchmarks.md). Pairs are pooled over the mastered settings
 in equal numbers per setting; the simulation draws them i.i.d. at the pooled rates, which
 stratification only makes less variable.
 """
