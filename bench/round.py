@@ -78,18 +78,23 @@ def cpu_used(before: dict[str, float], after: dict[str, float]) -> dict[str, flo
     return {k: round(after[k] - before[k], 1) for k in before}
 
 
-def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None) -> dict[str, float]:
+def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None):
     """The flow's round as plain calls: `sentinel.secl.round.run_round`, the function the flow
     wraps, on the Dask `client` (the same jobs, submitted in the same order) with the no-op logger
-    (no Prefect, no MLflow); its seconds by stage. `before`: the deployed model's measure, already
-    run (the steady state); None: run it."""
+    (no Prefect, no MLflow); its `RoundResult` (seconds by stage, the gate's judgement).
+    `before`: the deployed model's measure, already run (the steady state); None: run it."""
     from sentinel.checkpoint import checkpoint_digest
     from sentinel.secl.executor import DaskClient, Model
     from sentinel.secl.log import NullLog
     from sentinel.secl.round import run_round
 
     deployed = Model(checkpoint, checkpoint_digest(checkpoint))
-    return run_round(cfg, settings, deployed, 1, work / "bare", DaskClient(client), NullLog(), before=before).seconds
+    return run_round(cfg, settings, deployed, 1, work / "bare", DaskClient(client), NullLog(), before=before)
+
+
+def gate_summary(promote: bool, reason: str, test: dict | None) -> dict:
+    """The gate's decision in the benchmark's JSON line: promoted, the pairs its test used, why."""
+    return {"promote": promote, "pairs": test and test["n"], "capped": test and test["capped"], "reason": reason}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -148,6 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
                      for w in dask.scheduler_info()["workers"]])
 
     roles: dict[str, dict[str, float]] = {}  # "bare" / "flow" -> `cpu_used` by process role
+    gates: dict[str, dict | None] = {}       # "bare" / "flow" -> the gate's decision
 
     def run_bare() -> tuple[dict[str, float], float | None, float | None]:
         with cluster() as c, Client(c) as dask:
@@ -159,9 +165,11 @@ def main(argv: list[str] | None = None) -> dict:
                 measure_s = time.perf_counter() - t0
             cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
             proc0 = process_cpu(pids)
-            stages_s = bare_round(dask, loop, checkpoint, settings, tmp, before)
+            done = bare_round(dask, loop, checkpoint, settings, tmp, before)
             roles["bare"] = cpu_used(proc0, process_cpu(pids))
-            return stages_s, measure_s, steal_fraction(cpu0, cpu_times())
+            j = done.judgement
+            gates["bare"] = j and gate_summary(j.promote, j.reason, j.test and j.test.as_dict())
+            return done.seconds, measure_s, steal_fraction(cpu0, cpu_times())
 
     def run_flow() -> tuple[dict, float | None]:
         with prefect_test_harness(server_startup_timeout=120):
@@ -175,6 +183,8 @@ def main(argv: list[str] | None = None) -> dict:
                 result = secl(profile=args.profile,
                               overrides={**changes, "runner.address": c.scheduler_address})["rounds"][0]
                 roles["flow"] = cpu_used(proc0, process_cpu(pids))
+                g = result.get("gate")
+                gates["flow"] = g and gate_summary(g["promote"], g["reason"], g["test"])
                 return result, steal_fraction(cpu0, cpu_times())
 
     if args.flow_first:
@@ -193,6 +203,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'total':16s} {bare_s:8.2f} {round_s:8.2f}   (flow round status: {out['status']})")
     for name, used in roles.items():
         print(f"CPU seconds of the {name} round: " + ", ".join(f"{k} {v:.1f}" for k, v in used.items()))
+    for name, g in gates.items():
+        print(f"gate of the {name} round: {g['reason'] if g else 'not judged'}")
     if measure_s is not None:
         print(f"W_base's measure (run beforehand, reused by both rounds): {measure_s:.1f} s")
         # a cached measure still costs its task runs (about 6 s for 19 settings): only a measure long
@@ -208,7 +220,8 @@ def main(argv: list[str] | None = None) -> dict:
               "steal_bare": bare_steal, "steal_flow": flow_steal,
               "cpu_s_bare": roles.get("bare"), "cpu_s_flow": roles.get("flow"),
               "stages_flow_s": {k: round(v, 2) for k, v in flow_stages.items()},
-              "stages_bare_s": {k: round(v, 2) for k, v in bare.items()}, "profile": args.profile}
+              "stages_bare_s": {k: round(v, 2) for k, v in bare.items()}, "profile": args.profile,
+              "gate_bare": gates.get("bare"), "gate_flow": gates.get("flow")}
     print(json.dumps(result))
     return result
 
