@@ -131,3 +131,28 @@ def test_in_process_and_process_pool_executors_give_identical_results():
         there = run(Pool(pool))
     assert here == there
     assert [r["episodes"] for r in here[0]][:4] == [2, 2, 2, 2] and here[0][3]["outcomes"][0]["seed"] == 2
+
+
+def test_the_gates_extension_runs_the_next_seeds_for_both_models_and_merges_them():
+    """`measure.extend_pairs` (the gate's next look): the named settings get `episodes` more, on
+    the seeds right after the ones both models have, for each model; the others are left alone."""
+    def answer(kind, args):
+        s, off, n = args["setting"], args["seed_offset"], args["episodes"]
+        eps = [Episode(seed=s.seed + off + i, success=bool(i % 2), steps=3) for i in range(n)]
+        return SettingResult(setting=s.name, successes=sum(e.success for e in eps), episodes=n, outcomes=eps)
+
+    grid = {s.name: s.model_copy(update={"episodes": 4}) for s in load_grid("default").settings}
+    settings = [grid["pick_nominal"], grid["push_nominal"]]
+    first = [answer("measure", {"setting": s, "seed_offset": 0, "episodes": 4}) for s in settings]
+    ex = Recorder(answer)
+    before, after = measure.extend_pairs(ex, [Model("deployed"), Model("candidate")], [first, list(first)], settings,
+                                         ["pick_nominal"], 3, 60)
+    assert ex.submitted == [("measure", "pick_nominal", 3)] * 2
+    pick = grid["pick_nominal"].seed
+    for res in (before, after):
+        by = {r.setting: r for r in res}
+        assert [e.seed for e in by["pick_nominal"].outcomes] == [pick + i for i in range(7)]
+        assert by["push_nominal"].episodes == 4
+    with pytest.raises(ValueError, match="other episode counts"):
+        measure.extend_pairs(ex, [Model("deployed"), Model("candidate")], [before, first], settings,
+                             ["pick_nominal"], 3, 60)
