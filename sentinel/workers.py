@@ -277,7 +277,6 @@ def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | 
     host or a shared disk; checked by content digest), else downloaded once from MLflow
     (`artifact_uri`: a model URI or an artifact URI) into a per-digest cache."""
     from sentinel.checkpoint import checkpoint_digest
-    from sentinel.tracking import cache_dir, fetch_checkpoint
 
     p = Path(checkpoint)
     if (p / "policy.json").exists() and (artifact_uri is None or checkpoint_digest(p) == digest):
@@ -285,4 +284,6 @@ def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | 
     if artifact_uri is None:
         raise FileNotFoundError(f"checkpoint '{checkpoint}' is not on this machine ({os.uname().nodename}, "
                                 f"cwd {os.getcwd()}) and no MLflow URI was given to fetch it from")
+    from sentinel.tracking import cache_dir, fetch_checkpoint  # MLflow only where a fetch is needed
+
     return fetch_checkpoint(artifact_uri, cache_dir() / "checkpoints" / digest)
