@@ -146,3 +146,18 @@ def test_bench_temperature_pairs_every_model_and_temperature_against_the_referen
     ref = rows[(temperature.SMOKE_CHECKPOINT, 1.0)]
     assert ref["diff"] == 0 and ref["gained"] == ref["lost"] == 0     # the reference against itself
     assert all(0 <= r["sr"] <= 1 and r["ci_low"] <= r["diff"] <= r["ci_high"] for r in rows.values())
+
+
+@pytest.mark.xfail(strict=True, reason="known defect: a reused PushCube scene (rollout.fresh_scene false, the "
+                   "default) gives another episode for the same seed than a fresh one; the paired verdicts assume "
+                   "it does not. Strict: fixing it makes this test pass, and then the mark must go")
+def test_a_pooled_env_gives_the_same_episode_for_a_seed_whatever_it_ran_before(smoke_checkpoint, monkeypatch):
+    from collections import OrderedDict
+
+    monkeypatch.setattr(workers, "_POOLS", OrderedDict())  # fresh envs, whatever earlier tests left in the pool
+    push = load_grid("default")["push_nominal"]
+    first = workers.measure_setting(smoke_checkpoint, push, 8, seed_offset=100_000)
+    workers.measure_setting(smoke_checkpoint, push, 8)  # other episodes on the same pooled envs
+    again = workers.measure_setting(smoke_checkpoint, push, 8, seed_offset=100_000)
+    assert [(e.seed, e.success, e.steps) for e in again.outcomes] == \
+        [(e.seed, e.success, e.steps) for e in first.outcomes]
