@@ -93,6 +93,12 @@ def pair(before: list[SettingResult], after: list[SettingResult], settings: list
     return pd.DataFrame(rows, columns=["setting", "seed", "before", "after"])
 
 
+def discordant(pairs: pd.DataFrame) -> tuple[int, int, int]:
+    """(gained, lost, n) of `pairs` (from `pair`): pairs 0 -> 1, pairs 1 -> 0, and all pairs."""
+    d = (pairs["after"] - pairs["before"]).to_numpy()
+    return int((d > 0).sum()), int((d < 0).sum()), len(d)
+
+
 def compare(pairs: pd.DataFrame, scope: str = "pooled", boot: int = 10_000, level: float = 0.95,
             seed: int = 0) -> Verdict:
     """Paired verdict over `pairs` (from `pair`): diff, exact McNemar, stratified bootstrap CI."""
@@ -101,8 +107,7 @@ def compare(pairs: pd.DataFrame, scope: str = "pooled", boot: int = 10_000, leve
     if pairs.empty:
         return Verdict(scope, 0, 0, float("nan"), float("nan"), float("nan"), float("nan"), float("nan"), 0, 0, 1.0)
     d = (pairs["after"] - pairs["before"]).to_numpy()
-    gained, lost = int((d > 0).sum()), int((d < 0).sum())
-    n = len(d)
+    gained, lost, n = discordant(pairs)
     rng = np.random.default_rng(seed)
     total = np.zeros(boot)
     for _, g in pairs.groupby("setting", sort=True):

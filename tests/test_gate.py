@@ -90,11 +90,10 @@ def test_an_open_question_asks_for_more_pairs_and_the_extension_decides(run):
     after_ = [result("b1", [1] * 5 + [0] * 5 + [1] * 10), m1a, m2a, m3a]
     calls = []
 
-    def extend(names, episodes):  # both models succeed on every further seed: no change
+    def extend(done, names, episodes):  # both models succeed on every further seed: no change
         calls.append((list(names), episodes))
-        nonlocal before, after_
-        more = {}
-        for side, res in (("before", before), ("after", after_)):
+        more = []
+        for res in done:
             out = []
             for r in res:
                 if r.setting in names:
@@ -102,10 +101,9 @@ def test_an_open_question_asks_for_more_pairs_and_the_extension_decides(run):
                     eps = [Episode(seed=start + i, success=True, steps=5) for i in range(episodes)]
                     r = r.merged(SettingResult(setting=r.setting, successes=episodes, episodes=episodes, outcomes=eps))
                 out.append(r)
-            more[side] = out
-        before, after_ = more["before"], more["after"]
-        state["n"] = sum(r.episodes for r in before if r.setting in names)
-        return before, after_
+            more.append(out)
+        state["n"] = sum(r.episodes for r in more[0] if r.setting in names)
+        return more
 
     assert LoopConfig().gate.min_pairs == 90
     j = gate.judge(before, after_, ["b1"], LoopConfig(), log, extend=extend)

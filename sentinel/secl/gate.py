@@ -24,9 +24,9 @@ from sentinel.noninferiority import Decision as TestDecision
 from sentinel.noninferiority import NonInferiorityRule
 from sentinel.secl.log import RoundLog
 
-# extend(names, episodes) -> (before, after): `episodes` more of each named setting for both models,
-# merged into the results so far
-Extend = Callable[[list[str], int], tuple[list[SettingResult], list[SettingResult]]]
+# extend([before, after], names, episodes) -> [before, after]: `episodes` more of each named setting
+# for both models, merged into the results so far
+Extend = Callable[[list[list[SettingResult]], list[str], int], list[list[SettingResult]]]
 
 
 @dataclass(frozen=True)
@@ -54,12 +54,6 @@ def rule(gate: GateConfig) -> NonInferiorityRule:
 def mastered_settings(before: list[SettingResult], boundary: list[str], gate: GateConfig) -> list[str]:
     """The settings, outside the boundary, whose deployed held-out SR is at least `gate.mastered`."""
     return [r.setting for r in before if r.sr >= gate.mastered and r.setting not in boundary]
-
-
-def counts(pairs: pd.DataFrame) -> tuple[int, int, int]:
-    """(wins, losses, n) of paired outcomes: candidate succeeded where deployed failed, and the reverse."""
-    d = (pairs["after"] - pairs["before"]).to_numpy()
-    return int((d > 0).sum()), int((d < 0).sum()), len(d)
 
 
 def decide(test: TestDecision | None, pooled: dict[str, dict], gate: GateConfig) -> Decision:
@@ -92,19 +86,14 @@ def judge(before: list[SettingResult], after: list[SettingResult], boundary: lis
     mastered = mastered_settings(before, boundary, cfg.gate)
     test, rule_ = None, rule(cfg.gate)
     while mastered and cfg.gate.enabled:
-        wins, losses, n = counts(verdict.pair(before, after, mastered))
-        test = rule_.decide(wins, losses, n)
-        if test.outcome is not None:
-            break
-        if extend is None:  # no more episodes to be had: the point estimate decides, as at the cap
-            test = rule_.decide(wins, losses, n, final=True)
-            break
+        wins, losses, n = verdict.discordant(verdict.pair(before, after, mastered))
         need = max(rule_.min_pairs - n, len(mastered) * cfg.gate.batch)
         per = min(math.ceil(need / len(mastered)), (rule_.max_pairs - n) // len(mastered))
-        if per < 1:
-            test = rule_.decide(wins, losses, n, final=True)
+        # no more episodes to be had (no `extend`, or the cap): the point estimate settles what is open
+        test = rule_.decide(wins, losses, n, final=extend is None or per < 1)
+        if test.outcome is not None:
             break
-        before, after = extend(mastered, per)
+        before, after = extend([before, after], mastered, per)
     table = verdict.verdict_table(verdict.pair(before, after), {"boundary": boundary, "mastered": mastered},
                                   cfg.verdict.bootstrap)
     pooled = verdict.pooled(table)

@@ -91,11 +91,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             videos.finish(pending_videos, chosen, timeout_s, log)
     with clock("verdict"):  # the gate's test may ask for more episodes of the mastered settings
 
-        def extend(names: list[str], episodes: int) -> tuple[list[SettingResult], list[SettingResult]]:
-            nonlocal before, after
-            before, after = measure.extend_pairs(executor, [deployed, candidate.model], [before, after], settings,
-                                                 names, episodes, timeout_s, rollout)
-            return before, after
+        def extend(done: list[list[SettingResult]], names: list[str], episodes: int) -> list[list[SettingResult]]:
+            return measure.extend_pairs(executor, [deployed, candidate.model], done, settings, names, episodes,
+                                        timeout_s, rollout)
 
         judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri, extend)
     return end("judged", judgement.reason, before=judgement.before, boundary=boundary, dataset=dataset,
