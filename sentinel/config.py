@@ -210,10 +210,11 @@ class RolloutConfig(_Cfg):
         "float64", description="Inference precision. float64 keeps a row's actions independent of the batch it is "
         "in (float32 products differ in the last bits with the batch size); the policy is small enough that it "
         "costs little on a CPU.")
-    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.1 s "
-                              "an episode on 2 CPU cores): episodes become bit-identical whatever ran before in the "
-                              "env. Off, CPU "
-                              "PhysX keeps some solver state across resets (rare 1e-5 drifts at first contact).")
+    fresh_scene: bool = Field(False, description="Rebuild the simulated scene at every reset (about 0.05 s "
+                              "an episode on 2 CPU cores): each episode depends on its seed and the model only. Off, "
+                              "a task's CPU envs are rebuilt at its first reset and then reused, so an episode also "
+                              "depends on the task's earlier episodes on its env (CPU PhysX keeps solver state "
+                              "across resets: about 1e-4 at the first contact, sometimes another outcome).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
 

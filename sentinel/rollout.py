@@ -9,11 +9,15 @@ each row's state apart, so the same model in the same setting sees the same star
 flow noise whatever K is (`tests/test_rollout_sim.py` checks K = 1 against K = 8): evaluations
 are reproducible and comparable across rounds.
 
-CPU PhysX keeps some solver state across resets (measured: after other episodes, 1 of 12
-PickCube episodes drifted by 1e-5 at its first contact), so an episode can depend on what its
-env ran before. `fresh_scene=True` rebuilds the scene at every reset (ManiSkill's reconfigure,
-about 0.1 s an episode on a CPU) and makes every episode independent of its history; the
-default reuses the scene.
+CPU PhysX keeps solver state that a reset does not clear (contact and constraint bookkeeping inside
+the engine; moving every body apart and stepping once before the reset does not clear it either):
+on a reused PushCube scene the same seed's episode drifts by about 1e-4 at the first gripper-cube
+contact and sometimes ends differently. So a task starts from a freshly built scene: a pooled
+CPU env is rebuilt (ManiSkill's reconfigure, about 0.05 s) at its first reset in a task
+(`EnvBatch(rebuild_first=...)`), and an episode depends only on its seed, the model, K and the
+earlier episodes of the same task on the same env, never on what another task or stage ran
+before it in that process (`tests/test_rollout_sim.py`). `fresh_scene=True` rebuilds at every
+reset and makes each episode independent of the task too.
 """
 from __future__ import annotations
 
@@ -54,19 +58,26 @@ def sampler_seed(env_seed: int, attempt: int = 0) -> int:
 class EnvBatch:
     """K episodes side by side: a list of single CPU envs, or one env with num_envs = K (GPU)."""
 
-    def __init__(self, envs, fresh_scene: bool = False):
+    def __init__(self, envs, fresh_scene: bool = False, rebuild_first: Sequence[bool] = ()):
+        """`rebuild_first[j]`: rebuild CPU env j's scene at its first reset here (a pooled env that ran
+        episodes before this batch; see the module docstring)."""
         self.envs = list(envs) if isinstance(envs, (list, tuple)) else [envs]
         self.vector = len(self.envs) == 1 and getattr(self.envs[0].unwrapped, "num_envs", 1) > 1
         self.size = self.envs[0].unwrapped.num_envs if self.vector else len(self.envs)
         self.fresh_scene = fresh_scene
+        self._rebuild = [bool(r) for r in rebuild_first] + [False] * (len(self.envs) - len(rebuild_first))
 
     def reset(self, seeds: Sequence[int]) -> torch.Tensor:
         opts = {"reconfigure": True} if self.fresh_scene else None
         if self.vector:
             obs, _ = self.envs[0].reset(seed=list(seeds) + [seeds[0]] * (self.size - len(seeds)), options=opts)
             return torch.as_tensor(obs)[: len(seeds)].cpu()
-        return torch.cat([torch.as_tensor(self.envs[j].reset(seed=int(s), options=opts)[0]).cpu()
-                          for j, s in enumerate(seeds)])
+        out = []
+        for j, s in enumerate(seeds):
+            rebuild, self._rebuild[j] = self._rebuild[j], False
+            out.append(torch.as_tensor(self.envs[j].reset(
+                seed=int(s), options={"reconfigure": True} if rebuild else opts)[0]).cpu())
+        return torch.cat(out)
 
     def step(self, actions: torch.Tensor, rows: torch.Tensor):
         """Step the episodes `rows` with `actions` (len(rows), 4) -> obs, success, done of those rows."""

@@ -46,7 +46,8 @@ def deployed_policy(checkpoint: str | Path) -> SentinelPolicy:
 
 # Envs are kept per worker process and setting, across tasks: building K envs costs 1.7-2.2 s
 # (and closing them 1.3 s), as much as the episodes of a small task; 152 kept envs (19 settings
-# x 8) hold about 1 GB. With `fresh_scene` every episode is also independent of what ran before.
+# x 8) hold about 1 GB. A reused env's scene is rebuilt at its first reset in the task (0.05 s; see
+# `sentinel.rollout`), so what a task measures never depends on what ran before it in the process.
 _POOLS: OrderedDict[str, list] = OrderedDict()
 MAX_POOLS = int(os.environ.get("SECL_ENV_POOLS", "32"))
 _POOL_LOCK = threading.Lock()
@@ -71,9 +72,11 @@ def env_batch(setting: Setting, rollout: RolloutConfig, episodes: int):
         pool = _POOLS.pop(key, [])
     if gpu and not pool:
         pool = [make_env(setting, backend="gpu", num_envs=k)]
+    used = len(pool)
     while not gpu and len(pool) < k:
         pool.append(make_env(setting, backend="cpu"))
-    yield EnvBatch(pool if gpu else pool[:k], rollout.fresh_scene)
+    yield EnvBatch(pool if gpu else pool[:k], rollout.fresh_scene,
+                   rebuild_first=() if gpu else [j < used for j in range(k)])
     with _POOL_LOCK:
         spare = _POOLS.pop(key, [])
         _POOLS[key] = pool

@@ -148,10 +148,9 @@ def test_bench_temperature_pairs_every_model_and_temperature_against_the_referen
     assert all(0 <= r["sr"] <= 1 and r["ci_low"] <= r["diff"] <= r["ci_high"] for r in rows.values())
 
 
-@pytest.mark.xfail(strict=True, reason="known defect: a reused PushCube scene (rollout.fresh_scene false, the "
-                   "default) gives another episode for the same seed than a fresh one; the paired verdicts assume "
-                   "it does not. Strict: fixing it makes this test pass, and then the mark must go")
 def test_a_pooled_env_gives_the_same_episode_for_a_seed_whatever_it_ran_before(smoke_checkpoint, monkeypatch):
+    """CPU PhysX keeps solver state across resets (PushCube: seed 100001 took 24 steps on a new env and
+    12 after other episodes): a task must rebuild a pooled env's scene before its first episode."""
     from collections import OrderedDict
 
     monkeypatch.setattr(workers, "_POOLS", OrderedDict())  # fresh envs, whatever earlier tests left in the pool
