@@ -17,6 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from envs import seeds
 from envs.experts import make_expert
 from envs.factory import CONTROL_MODE, make_env
 from envs.observation import LAYOUT, STATE_DIM
@@ -27,9 +28,9 @@ __all__ = ["Episode", "load_demos", "record_demos"]
 
 log = logging.getLogger(__name__)
 SOURCE = "secl_scripted_expert"
-DEMO_SEED_OFFSET = 1_000_000
-"""Demos default to seeds setting.seed + DEMO_SEED_OFFSET + k, disjoint from the evaluation
-episodes (setting.seed + i), so a policy is never evaluated on the scenes it was shown."""
+DEMO_SEED_OFFSET = seeds.DEMOS.start
+"""Demos default to seeds in the `demos` namespace (`envs.seeds`), disjoint from the
+evaluation's, so a policy is never evaluated on the scenes it was shown."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +58,8 @@ def record_demos(
     """
     if n_episodes <= 0:
         raise ValueError(f"n_episodes must be > 0, got {n_episodes}")
-    base_seed = setting.seed + DEMO_SEED_OFFSET if seed is None else seed
     max_attempts = 2 * n_episodes + 10 if max_attempts is None else max_attempts
+    base_seed = setting.seed + seeds.DEMOS.offset(0, max_attempts) if seed is None else seed
     expert = make_expert(setting.family)
     env = make_env(setting, backend="cpu", record_dir=str(out_dir))
     kept, attempts, failed_seeds = 0, 0, []

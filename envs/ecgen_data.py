@@ -62,6 +62,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from envs import seeds
 from envs.ecgen import (
     ERROR_SITES,
     TASK_OBJECTS,
@@ -89,10 +90,9 @@ from envs.settings import Setting
 __all__ = ["ECGEN_SEED_OFFSET", "LabelledEpisode", "ShardStats", "completed_shard", "ecgen_seed", "generate",
            "generate_shard", "load_ecgen", "shard_paths", "shard_plan", "summary"]
 
-ECGEN_SEED_OFFSET = 2_000_000
-"""EC-Gen scenes use seeds setting.seed + ECGEN_SEED_OFFSET + ..., apart from the evaluation
-episodes (setting.seed + i) and the demos (setting.seed + DEMO_SEED_OFFSET + k)."""
-SEED_STRIDE = 100_000
+ECGEN_SEED_OFFSET = seeds.ECGEN.start
+"""EC-Gen scenes use seeds in the `ecgen` namespace (`envs.seeds`), apart from every other stage's."""
+SEED_STRIDE = seeds.ECGEN_STRIDE
 """Seeds per ECGenConfig.seed value: at most this many attempts per setting and config seed."""
 
 
@@ -139,7 +139,7 @@ class LabelledEpisode:
 
 def ecgen_seed(setting: Setting, cfg: ECGenConfig, index: int) -> int:
     """Scene seed of attempt `index` (over all shards) of `setting`."""
-    return setting.seed + ECGEN_SEED_OFFSET + cfg.seed * SEED_STRIDE + index
+    return setting.seed + seeds.ecgen_offset(cfg.seed, index)
 
 
 def _choose_error(setting: Setting, cfg: ECGenConfig, rng: np.random.Generator) -> tuple[str, int] | None:
@@ -222,9 +222,9 @@ def _run_attempt(env, expert, setting: Setting, cfg: ECGenConfig, seed: int, rng
     return label, reason, len(segments), meta, arrays
 
 
-def _spec(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig) -> dict:
+def _spec(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig, first_seed: int | None = None) -> dict:
     return {"setting": setting.model_dump(mode="json"), "shard": shard, "n_episodes": n_episodes,
-            "config": cfg.model_dump(mode="json")}
+            "config": cfg.model_dump(mode="json")} | ({} if first_seed is None else {"first_seed": first_seed})
 
 
 def shard_paths(out_dir: str | Path, setting: Setting, shard: int) -> dict[str, Path]:
@@ -234,7 +234,7 @@ def shard_paths(out_dir: str | Path, setting: Setting, shard: int) -> dict[str, 
 
 
 def completed_shard(out_dir: str | Path, setting: Setting, shard: int, n_episodes: int,
-                    cfg: ECGenConfig) -> ShardStats | None:
+                    cfg: ECGenConfig, first_seed: int | None = None) -> ShardStats | None:
     """The stats of a finished shard (skipped=True), or None if it is not complete.
 
     ValueError if the shard on disk was made with another setting, config or episode count."""
@@ -242,14 +242,17 @@ def completed_shard(out_dir: str | Path, setting: Setting, shard: int, n_episode
     if not done.exists():
         return None
     data = json.loads(done.read_text())
-    if data["spec"] != _spec(setting, shard, n_episodes, cfg):
+    if data["spec"] != _spec(setting, shard, n_episodes, cfg, first_seed):
         raise ValueError(f"{done}: shard was generated with a different setting, config or episode "
                          "count; use another out_dir or delete it")
     return ShardStats(**{**data["stats"], "skipped": True})
 
 
-def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig, out_dir: str | Path) -> ShardStats:
-    """Run `n_episodes` EC-Gen attempts of `setting` into shard `shard` (skipped if already complete)."""
+def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConfig, out_dir: str | Path,
+                   first_seed: int | None = None) -> ShardStats:
+    """Run `n_episodes` EC-Gen attempts of `setting` into shard `shard` (skipped if already complete).
+    Attempt `index` (over all shards) resets with `ecgen_seed`, or with `first_seed + index` when given
+    (the expert control collects in the collection namespace)."""
     from envs.experts import make_expert
     from envs.factory import CONTROL_MODE, make_env
 
@@ -257,9 +260,9 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
         raise ValueError(f"n_episodes must be in [1, episodes_per_shard={cfg.episodes_per_shard}] "
                          f"(shards own disjoint seeds), got {n_episodes}")
     check_spec(cfg, [setting])
-    if (stats := completed_shard(out_dir, setting, shard, n_episodes, cfg)) is not None:
+    if (stats := completed_shard(out_dir, setting, shard, n_episodes, cfg, first_seed)) is not None:
         return stats
-    paths, spec = shard_paths(out_dir, setting, shard), _spec(setting, shard, n_episodes, cfg)
+    paths, spec = shard_paths(out_dir, setting, shard), _spec(setting, shard, n_episodes, cfg, first_seed)
     tmp = paths["done"].parent / f".shard_{shard}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -271,7 +274,8 @@ def generate_shard(setting: Setting, shard: int, n_episodes: int, cfg: ECGenConf
             index = shard * cfg.episodes_per_shard + k
             rng = np.random.default_rng([cfg.seed, setting.seed, zlib.crc32(setting.name.encode()), shard, k])
             label, reason, steps, meta, arrays = _run_attempt(env, expert, setting, cfg,
-                                                              ecgen_seed(setting, cfg, index), rng)
+                                                              ecgen_seed(setting, cfg, index) if first_seed is None
+                                                              else first_seed + index, rng)
             env.flush_trajectory(save=reason is None)
             counts = stats.by_type.setdefault(label, {"attempts": 0, "kept": 0})
             counts["attempts"] += 1

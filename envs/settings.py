@@ -28,12 +28,15 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from envs.families import INSTRUCTIONS, SECL_ENV_IDS, Family
+from envs.seeds import SETTING_SEED_LIMIT
 from envs.wrappers import WRAPPER_PARAMS
 
 __all__ = ["GRIDS_DIR", "GridDefaults", "Setting", "SettingsError", "SettingsGrid", "WrapperSpec",
            "available_grids", "load_grid"]
 
 GRIDS_DIR = Path(__file__).parent / "grids"
+MAX_EPISODES = 10_000
+"""Most evaluation episodes of a setting (the dev seed namespace, `envs.seeds`, holds 50,000)."""
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 RESERVED_ENV_KWARGS = frozenset(
     {"obs_mode", "reward_mode", "control_mode", "sim_backend", "num_envs", "render_mode", "max_episode_steps"}
@@ -107,8 +110,11 @@ class Setting(BaseModel):
                                        "distractor, robot_init_qpos_noise).")
     wrappers: list[WrapperSpec] = Field(default_factory=list, description="Wrappers applied, in order, on top of the "
                                         "state observation.")
-    episodes: int = Field(20, description="Number of evaluation episodes.")
-    seed: int = Field(0, description="Seed of episode 0; episode i uses seed + i.")
+    episodes: int = Field(20, description="Number of evaluation episodes (at most 10,000: the dev seed namespace "
+                          "holds every evaluation, its top-ups and the gate's extensions).")
+    seed: int = Field(0, description="The setting's base seed: every env seed of the setting is this plus an offset "
+                      "in a stage's seed namespace (`envs.seeds`; the dev evaluation's episode i: seed + i). "
+                      "Below 2**20.")
     max_episode_steps: int = Field(50, description="Time limit (control steps at 20 Hz).")
 
     @field_validator("name")
@@ -131,8 +137,10 @@ class Setting(BaseModel):
         for field in ("episodes", "max_episode_steps"):
             if getattr(self, field) <= 0:
                 raise ValueError(f"{field} must be > 0, got {getattr(self, field)} {who}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed} {who}")
+        if not 0 <= self.seed < SETTING_SEED_LIMIT:
+            raise ValueError(f"seed must be in [0, {SETTING_SEED_LIMIT}), got {self.seed} {who}")
+        if self.episodes > MAX_EPISODES:
+            raise ValueError(f"episodes must be <= {MAX_EPISODES}, got {self.episodes} {who}")
         registry = _registry()
         if self.env_id not in registry:
             raise ValueError(

@@ -31,7 +31,7 @@ class PrefectExecutor:
             m = a["model"]
             task_ = tasks.bounded(tasks.collect, self.timeout_s)
             return submit_in_order(lambda: task_.submit(m.checkpoint, m.digest, a["setting"], a["cfg"], code,
-                                                        m.artifact_uri, a.get("rollout")))
+                                                        m.artifact_uri, a.get("rollout"), a.get("seed_offset", 0)))
         if kind == "video":
             ms: list[Model] = a["models"]
             task_ = tasks.bounded(tasks.video, self.timeout_s)

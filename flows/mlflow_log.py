@@ -23,7 +23,7 @@ from reports import summary
 from sentinel import forgetting, roundlog, tracking
 from sentinel import verdict as verdict_
 from sentinel.config import LoopConfig
-from sentinel.secl.collect import Dataset, features
+from sentinel.secl.collect import Dataset, episodes_table, features
 from sentinel.secl.measure import describe
 
 POOLED = ("diff", "ci_low", "ci_high", "p_value", "n", "discordance", "sr_before", "sr_after")
@@ -53,6 +53,8 @@ class MlflowRoundLog:
         describe(results)
         used = sum(r.episodes for r in results)
         roundlog.log_results(self.client, [self.run_id], results, step=self.step, prefix="select/sr")
+        self.client.log_table(self.run_id, data=verdict_.outcomes_table(results, f"v{self.deployed.version}"),
+                              artifact_file="select/episodes.json")
         self._metrics({f"select/episodes/{r.setting}": r.episodes for r in results}
                       | {"select/episode_fraction": used / budget})
         print(f"sequential selection: {used} of {budget} episodes ({used / budget:.0%} of the fixed budget)")
@@ -84,6 +86,8 @@ class MlflowRoundLog:
             print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled} of {st.successes} "
                   f"successes{fails} from {st.starts} starts; outcome varies across attempts on {vary} of starts")
         self._metrics(per_setting | {"collect/kept": dataset.episodes})
+        self.client.log_table(self.run_id, data=episodes_table(stats),
+                              artifact_file="collect/episodes.json")
         self.rnd.info["collect"] = {st.setting: {"kept": st.kept, "varying": st.varying_start_fraction} for st in stats}
         if dataset.episodes == 0:
             return

@@ -50,8 +50,9 @@ def measure(checkpoint: str, digest: str, setting: Setting, episodes: int, code:
 
 @task(name="collect", task_run_name="collect-{setting.name}", retries=1, **CACHED)
 def collect(checkpoint: str, digest: str, setting: Setting, cfg: CollectConfig, code: str,
-            artifact_uri: str | None = None, rollout: RolloutConfig | None = None) -> workers.CollectStats:
-    return jobs.collect(Model(checkpoint, digest, artifact_uri), setting, cfg, rollout)
+            artifact_uri: str | None = None, rollout: RolloutConfig | None = None,
+            seed_offset: int = 0) -> workers.CollectStats:
+    return jobs.collect(Model(checkpoint, digest, artifact_uri), setting, cfg, rollout, seed_offset)
 
 
 @task(name="video", task_run_name="video-{setting.name}", retries=1, **CACHED)

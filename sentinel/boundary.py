@@ -34,6 +34,8 @@ class Episode(BaseModel):
     steps: int = Field(ge=0, description="Steps the episode ran.")
     reasoning: float = Field(0.0, ge=0, le=1, description="Share of the episode's policy calls with a non-Normal "
                              "status (on which the policy thought).")
+    namespace: str = Field("", description="Seed namespace of the episode's env seed (`envs.seeds`: dev, "
+                           "selection, test, ...); empty where not recorded.")
 
 
 class SettingResult(BaseModel):

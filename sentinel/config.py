@@ -23,6 +23,7 @@ from typing import Any, Literal, TypeVar, get_args
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from envs import seeds
 from envs.ecgen import ECGenConfig
 from sentinel import overrides as ov
 
@@ -151,14 +152,14 @@ class CollectConfig(_Cfg):
     attempts: int = Field(4, gt=0, description="Attempts per initial state ('multi_attempt').")
     temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
     budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
-    seed_offset: int = Field(100_000, ge=0, description="Collection seeds start here, apart from evaluation seeds.")
     clip: float = Field(0.2, gt=0, lt=1, description="'advantage': PPO clip range of the ratio "
                         "exp(L_old - L_new) of each row's flow-matching loss (FPO).")
     draws: int = Field(4, gt=0, le=64, description="'advantage': (noise, time) draws per row, fixed for the whole "
                        "training, that estimate a row's flow-matching loss under the old and the new model.")
     fresh_starts: bool = Field(True, description="Each round collects on its own block of initial states "
-                               "(`collect_block`), so round k+1 learns from states round k never saw. False: every "
-                               "round collects on the same starts (only a retry after a rejected candidate moves on).")
+                               "(`envs.seeds.collection_block`), so round k+1 learns from states round k "
+                               "never saw. False: every round collects on the same starts (only a retry after a "
+                               "rejected candidate moves on).")
     hindsight: int = Field(24, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
                            "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the "
                            "air "
@@ -177,23 +178,11 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
                              f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
                              f"hindsight={self.hindsight} (set collect.hindsight to 0 for {self.strategy!r})")
-        if self.starts * self.attempts > COLLECT_BLOCK:
-            raise ValueError(f"collect.starts x collect.attempts must be <= {COLLECT_BLOCK} (one block of collection "
-                             f"seeds), got starts={self.starts}, attempts={self.attempts}")
+        if self.starts * self.attempts > seeds.COLLECT_BLOCK:
+            raise ValueError(f"collect.starts x collect.attempts must be <= {seeds.COLLECT_BLOCK} (one block of "
+                             f"collection seeds), got starts={self.starts}, attempts={self.attempts}")
         return self
 
-
-COLLECT_BLOCK = 10_000   # seeds of one collection block
-ATTEMPT_SLOTS = 100      # blocks a round reserves for retries after rejected candidates
-
-
-def collect_block(round_: int, attempt: int, fresh_starts: bool) -> int:
-    """Index of the block of collection seeds for attempt `attempt` (0: the first) of round `round_`:
-    seeds `collect.seed_offset + block * COLLECT_BLOCK + i`. Fresh starts give every round its own
-    blocks; otherwise only retries move on."""
-    if not 0 <= attempt < ATTEMPT_SLOTS:
-        raise ValueError(f"collection attempt must be in [0, {ATTEMPT_SLOTS}), got {attempt}")
-    return (max(round_, 1) - 1) * ATTEMPT_SLOTS + attempt if fresh_starts else attempt
 
 
 class RolloutConfig(_Cfg):
@@ -223,14 +212,12 @@ class SelectionConfig(_Cfg):
     """How boundary settings are chosen from the deployed policy's success rates."""
 
     rule: Literal["fixed", "sequential"] = Field(
-        "sequential", description="'sequential': its own episodes on the selection seed block, stopped per setting "
+        "sequential", description="'sequential': its own episodes on the selection seed namespace, stopped per setting "
         "as soon as an SPRT decides below / inside / above the band (sentinel/sequential.py), so the verdict's "
         "held-out seeds never choose the boundary. 'fixed': from the round's fixed-budget measurement on the "
         "evaluation seeds (no new episodes, but the verdict then judges on the seeds that chose the boundary).")
     delta: float = Field(0.15, gt=0, lt=0.5, description="Half-width of the SPRT's indifference zone at each edge.")
     alpha: float = Field(0.05, gt=0, lt=0.5, description="Error rate of each one-sided SPRT.")
-    seed_offset: int = Field(50_000, ge=0, description="Selection seeds start here, apart from evaluation and "
-                             "collection seeds.")
 
 
 class VerdictConfig(_Cfg):
@@ -238,8 +225,8 @@ class VerdictConfig(_Cfg):
 
     boundary_episodes: int = Field(60, gt=0, description="Evaluation episodes of each boundary setting, before and "
                                    "after (the others keep the grid's count): the episodes go where the round "
-                                   "decides something. Seeds 0.. of the evaluation block, which neither "
-                                   "selection (`selection.seed_offset`) nor collection (`collect.seed_offset`) use.")
+                                   "decides something. Seeds 0.. of the dev namespace (`envs.seeds`), which "
+                                   "neither selection nor collection use.", le=10_000)
     bootstrap: int = Field(10_000, gt=0, description="Resamples of the paired bootstrap interval.")
 
 
@@ -261,8 +248,8 @@ class GateConfig(_Cfg):
                         "`delta`.")
     min_pairs: int = Field(90, ge=1, description="Pooled mastered pairs before the test's first look (the "
                            "evaluation's, topped up if fewer).")
-    max_pairs: int = Field(720, ge=1, description="Cap on pooled mastered pairs; at it the point estimate decides "
-                           "(reject below -cap_split x delta).")
+    max_pairs: int = Field(720, ge=1, le=10_000, description="Cap on pooled mastered pairs; at it the point "
+                           "estimate decides (reject below -cap_split x delta).")
     cap_split: float = Field(0.55, gt=0, lt=1, description="At the cap, reject iff the pooled change is below "
                              "-cap_split x delta.")
     batch: int = Field(8, ge=1, description="Episodes per mastered setting and model added at each look while the "
@@ -332,7 +319,7 @@ class PretrainConfig(_Cfg):
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
-    eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
+    eval_episodes: int | None = Field(None, gt=0, le=10_000, description="Override every setting's episode count.")
     timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
     work_dir: str = Field(default_factory=_work_dir, description="Where EC-Gen data and the base checkpoint are kept.")
     checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
@@ -347,7 +334,10 @@ class LoopConfig(_Cfg):
                          "run and version): one registered model per variant, so arms compare side by side.")
     grid: str = Field("default", description="Settings grid (name or YAML path).")
     rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
-    eval_episodes: int | None = Field(None, gt=0, description="Override every setting's episode count.")
+    replicate: int = Field(0, ge=0, lt=seeds.REPLICATES, description="Replicate of the arm: its own collection seed "
+                           "blocks and adapter training seed (`envs.seeds`), from the same W_base; 0 is the "
+                           "arm as it always ran.")
+    eval_episodes: int | None = Field(None, gt=0, le=10_000, description="Override every setting's episode count.")
     # The default learning step (adapters on the action expert, one row per policy call, residual fusion
     # with alpha 0.5, relabelled failures) was chosen by `python -m bench.strategies` and `bench.secl`
     # (docs/results.md); the paper's values are the `paper` profile.

@@ -182,7 +182,8 @@ def evaluate(envs, controller, setting, episodes: int, seed_offset: int = 0, fre
         reasoning_fraction=reasoning / max(calls, 1),
         thoughts=list(rolls[0].thoughts) if rolls else [],
         outcomes=[Episode(seed=r.env_seed, success=r.success, steps=r.steps,
-                          reasoning=decision_reasoning(r.status, controller.cfg.execute)) for r in rolls],
+                          reasoning=decision_reasoning(r.status, controller.cfg.execute),
+                          namespace=seeds.namespace_of(r.env_seed - setting.seed)) for r in rolls],
     )
 
 

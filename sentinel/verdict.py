@@ -64,10 +64,12 @@ def mcnemar_exact(gained: int, lost: int) -> float:
 
 
 def outcomes_table(results: list[SettingResult], model: str = "") -> pd.DataFrame:
-    """One row per episode: model, setting, seed, success, steps, reasoning (the MLflow table)."""
-    rows = [{"model": model, "setting": r.setting, "seed": e.seed, "success": bool(e.success), "steps": e.steps,
-             "reasoning": e.reasoning} for r in results for e in r.outcomes]
-    return pd.DataFrame(rows, columns=["model", "setting", "seed", "success", "steps", "reasoning"])
+    """One row per episode: model, setting, seed, its seed namespace, success, steps, reasoning (the
+    MLflow table)."""
+    cols = ["model", "setting", "seed", "namespace", "success", "steps", "reasoning"]
+    rows = [{"model": model, "setting": r.setting, "seed": e.seed, "namespace": e.namespace, "success": bool(e.success),
+             "steps": e.steps, "reasoning": e.reasoning} for r in results for e in r.outcomes]
+    return pd.DataFrame(rows, columns=cols)
 
 
 def pair(before: list[SettingResult], after: list[SettingResult], settings: list[str] | None = None) -> pd.DataFrame:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from envs import seeds
 from envs.factory import make_env
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
@@ -118,6 +119,8 @@ class CollectStats:
     seconds: float
     rollouts: list[Rollout] = field(default_factory=list, repr=False)  # the kept rollouts
     kept_failures: int = 0  # 'advantage': failures among the kept rollouts
+    # (env seed, its seed namespace, success) of every attempt
+    episodes: list[tuple[int, str, bool]] = field(default_factory=list, repr=False)
 
     @property
     def relabelled(self) -> int:
@@ -126,16 +129,17 @@ class CollectStats:
 
 
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
-                    rollout: RolloutConfig | None = None) -> CollectStats:
-    """Successful rollouts of the deployed policy in a boundary setting (returned, not written:
-    the worker may be on another machine)."""
+                    rollout: RolloutConfig | None = None, seed_offset: int = 0) -> CollectStats:
+    """Successful rollouts of the deployed policy in a boundary setting, on env seeds from
+    `setting.seed + seed_offset` (a collection block, `envs.seeds.collection_offset`); returned,
+    not written: the worker may be on another machine."""
     t0 = time.perf_counter()
     if cfg.strategy == "expert":
-        return collect_expert(setting, cfg, t0)
+        return collect_expert(setting, cfg, t0, seed_offset)
     rollout = rollout or RolloutConfig()
     policy = deployed_policy(checkpoint)
     ctl = controller(policy, setting, rollout, cfg.temperature)
-    base = setting.seed + cfg.seed_offset
+    base = setting.seed + seed_offset
     if cfg.strategy == "successes":
         seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
         with env_batch(setting, rollout, len(seeds)) as envs:
@@ -167,6 +171,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
+        episodes=[(r.env_seed, seeds.namespace_of(r.env_seed - setting.seed), r.success) for r in rolls],
     )
 
 
@@ -202,9 +207,11 @@ def advantage_rollouts(groups: list[list[Rollout]], budget: int) -> list[Rollout
     return out
 
 
-def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None) -> CollectStats:
-    """The positive control: `cfg.starts` EC-Gen attempts in `setting` (on the collection seed
-    block), kept when the task succeeded, as rollouts whose memory per step is EC-Gen's label
+def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None,
+                   seed_offset: int = 0) -> CollectStats:
+    """The positive control: `cfg.starts` EC-Gen attempts in `setting` (on env seeds from
+    `setting.seed + seed_offset`, the round's collection block), kept when the task succeeded, as
+    rollouts whose memory per step is EC-Gen's label
     (what W_base was pretrained on) and whose actions are the expert's, the injected erroneous
     segment masked out as in pretraining (the recovery after it is imitated)."""
     import tempfile
@@ -215,14 +222,13 @@ def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None
 
     t0 = time.perf_counter() if t0 is None else t0
     ecgen = ECGenConfig()
-    moved = setting.model_copy(update={"seed": setting.seed + cfg.seed_offset})
     episodes = []
     with tempfile.TemporaryDirectory() as tmp:
         for shard in range(-(-cfg.starts // ecgen.episodes_per_shard)):
             n = min(ecgen.episodes_per_shard, cfg.starts - shard * ecgen.episodes_per_shard)
-            generate_shard(moved, shard, n, ecgen, tmp)
+            generate_shard(setting, shard, n, ecgen, tmp, first_seed=setting.seed + seed_offset)
         episodes = load_ecgen(tmp)
-    kept = []
+    kept, succeeded = [], {int(ep.seed) for ep in episodes if ep.seed is not None}
     for ep in episodes[: cfg.budget]:
         status, _, _, after, _ = step_labels(ep)
         T = len(ep.actions)
@@ -231,7 +237,9 @@ def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None
     return CollectStats(setting=setting.name, strategy="expert", starts=cfg.starts, attempts=1,
                         successes=len(episodes), kept=len(kept), varying_start_fraction=None,
                         always_success_starts=len(episodes), never_success_starts=cfg.starts - len(episodes),
-                        seconds=time.perf_counter() - t0, rollouts=kept)
+                        seconds=time.perf_counter() - t0, rollouts=kept,
+                        episodes=[(setting.seed + seed_offset + i, seeds.namespace_of(seed_offset + i),
+                                   setting.seed + seed_offset + i in succeeded) for i in range(cfg.starts)])
 
 
 def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:

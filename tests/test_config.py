@@ -12,6 +12,7 @@ from pydantic import BaseModel, ValidationError
 from sentinel import overrides as ov
 from sentinel.config import (
     PROFILES,
+    CollectConfig,
     LoopConfig,
     PolicyConfig,
     PretrainConfig,
@@ -196,18 +197,6 @@ def test_config_round_trips_through_json():
     assert LoopConfig.model_validate_json(c.model_dump_json()) == c
 
 
-def test_every_round_and_every_retry_collects_on_its_own_block_of_starts():
-    from sentinel.config import ATTEMPT_SLOTS, COLLECT_BLOCK, CollectConfig, collect_block
-
-    blocks = {(k, a): collect_block(k, a, fresh_starts=True) for k in range(1, 6) for a in range(3)}
-    assert len(set(blocks.values())) == len(blocks)              # no two (round, attempt) share starts
-    assert collect_block(1, 0, True) == 0                         # round 1 keeps the seeds it always had
-    assert {collect_block(k, 0, fresh_starts=False) for k in range(1, 6)} == {0}  # the old rule: same starts
-    assert collect_block(3, 2, fresh_starts=False) == 2
-    cfg = CollectConfig()
-    top = cfg.seed_offset + (collect_block(1000, ATTEMPT_SLOTS - 1, True) + 1) * COLLECT_BLOCK
-    assert top < 2**32                                            # still a valid simulator seed after 1000 rounds
-    with pytest.raises(ValueError, match="attempt must be in"):
-        collect_block(2, ATTEMPT_SLOTS, True)
+def test_a_collection_block_must_hold_every_start_and_attempt():
     with pytest.raises(ValidationError, match="starts=5000, attempts=4"):
         CollectConfig(starts=5000, attempts=4)

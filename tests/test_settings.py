@@ -74,7 +74,7 @@ def test_non_positive_counts_are_rejected(field, value):
 
 
 def test_negative_seed_is_rejected():
-    with pytest.raises(ValidationError, match="seed must be >= 0, got -1"):
+    with pytest.raises(ValidationError, match="seed must be in \\[0, 1048576\\), got -1"):
         Setting(**_setting(seed=-1))
 
 

@@ -75,4 +75,5 @@ def test_merged_results_keep_every_episode_and_refuse_overlaps():
     assert (m.successes, m.episodes, [e.seed for e in m.outcomes]) == (3, 5, [0, 1, 2, 3, 4])
     with pytest.raises(ValueError, match="share seeds"):
         result("s", [1, 0]).merged(result("s", [1]))
-    assert list(outcomes_table([m], "v1").columns) == ["model", "setting", "seed", "success", "steps", "reasoning"]
+    assert list(outcomes_table([m], "v1").columns) == ["model", "setting", "seed", "namespace", "success", "steps",
+                                                     "reasoning"]

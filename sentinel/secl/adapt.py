@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from envs import seeds
 from sentinel.checkpoint import checkpoint_digest
 from sentinel.config import LoopConfig
 from sentinel.secl.collect import Dataset
@@ -40,7 +41,8 @@ def train(executor: Executor, model: Model, dataset: Dataset, cfg: LoopConfig, w
     """The online adapter's directory (under `work/<dataset digest>/`)."""
     out_dir = Path(work) / dataset.digest
     out_dir.mkdir(parents=True, exist_ok=True)
-    out = executor.train(model, dataset.path, dataset.digest, cfg.lora.model_dump(), cfg.train.model_dump(),
+    train_cfg = cfg.train.model_dump() | {"seed": seeds.train_seed(cfg.train.seed, cfg.replicate)}
+    out = executor.train(model, dataset.path, dataset.digest, cfg.lora.model_dump(), train_cfg,
                          cfg.secl.beta, str(out_dir), cfg.collect.rows, training_objective(cfg))
     log.trained(out["history"])
     return out["online_dir"]

@@ -1,21 +1,26 @@
 """Collection: the deployed model's rollouts in the boundary settings, and the round's dataset.
 
-Each round (with `collect.fresh_starts`) and each retry after a rejected candidate collects on its
-own block of collection seeds (`config.collect_block`). The dataset is the kept rollouts of every
-setting in one file; its digest is of every element of every array in that file
+Each round (with `collect.fresh_starts`), each retry after a rejected candidate and each replicate
+collects on its own block of the collection seed namespace (`envs.seeds.collection_block`). The
+dataset is the kept rollouts of every setting in one file; its digest is of every element of every array in that file
 (`sentinel.data.arrays_digest`), the cache key of the adapter training that reads it.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from envs import seeds
 from envs.settings import Setting
-from sentinel.config import COLLECT_BLOCK, LoopConfig, collect_block
+from sentinel.config import LoopConfig
 from sentinel.secl.executor import Executor, Model, gather, submit_all
 from sentinel.secl.log import RoundLog
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 @dataclass
@@ -29,11 +34,11 @@ class Dataset:
 def submit(executor: Executor, model: Model, settings: list[Setting], cfg: LoopConfig, round_: int, attempt: int,
            log: RoundLog) -> list:
     """One `collect` job per boundary setting, on the round's block of collection seeds."""
-    block = collect_block(round_, attempt, cfg.collect.fresh_starts)
-    collect_cfg = cfg.collect.model_copy(update={"seed_offset": cfg.collect.seed_offset + block * COLLECT_BLOCK})
+    block = seeds.collection_block(cfg.replicate, round_, attempt, cfg.collect.fresh_starts)
+    offset = seeds.collection_offset(cfg.replicate, round_, attempt, cfg.collect.fresh_starts)
     log.collect_block(block)
-    return submit_all(executor, "collect", [dict(model=model, setting=s, cfg=collect_cfg, rollout=cfg.rollout)
-                                            for s in settings])
+    return submit_all(executor, "collect", [dict(model=model, setting=s, cfg=cfg.collect, rollout=cfg.rollout,
+                                                 seed_offset=offset) for s in settings])
 
 
 def finish(futures: list, path: Path, timeout_s: float, log: RoundLog) -> Dataset:
@@ -52,6 +57,16 @@ def finish(futures: list, path: Path, timeout_s: float, log: RoundLog) -> Datase
         dataset = Dataset(str(saved), digest, len(rollouts), int(sum(r.steps for r in rollouts)))
     log.collected(stats, dataset)
     return dataset
+
+
+def episodes_table(stats: list) -> pd.DataFrame:
+    """One row per collection attempt: setting, seed, its seed namespace, success (the MLflow table
+    `collect/episodes.json`)."""
+    import pandas as pd
+
+    return pd.DataFrame([{"setting": st.setting, "seed": seed, "namespace": ns, "success": bool(ok)}
+                         for st in stats for seed, ns, ok in st.episodes],
+                        columns=["setting", "seed", "namespace", "success"])
 
 
 def features(rollouts: list) -> dict[str, np.ndarray]:

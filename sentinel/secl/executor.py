@@ -56,11 +56,13 @@ def measure(model: Model, setting: Setting, episodes: int, seed_offset: int = 0,
                                    setting, episodes, seed_offset=seed_offset, rollout=rollout, rule=seq)
 
 
-def collect(model: Model, setting: Setting, cfg: CollectConfig, rollout: RolloutConfig | None = None):
+def collect(model: Model, setting: Setting, cfg: CollectConfig, rollout: RolloutConfig | None = None,
+            seed_offset: int = 0):
+    """The kept rollouts of one boundary setting, on env seeds from `setting.seed + seed_offset`."""
     from sentinel import workers
 
     return workers.collect_setting(workers.resolve_checkpoint(model.checkpoint, model.digest, model.artifact_uri),
-                                   setting, cfg, rollout=rollout)
+                                   setting, cfg, rollout=rollout, seed_offset=seed_offset)
 
 
 def video(models: list[Model], setting: Setting, seed: int, rollout: RolloutConfig | None = None) -> list:

@@ -1,11 +1,12 @@
 """Boundary selection: the settings the round learns in, those whose SR lies in [tau_low, tau_high].
 
-`selection.rule = sequential` (default): each setting measured on its own selection seed block
-(`selection.seed_offset`), stopped by an SPRT once its class is decided (sentinel/sequential.py),
+`selection.rule = sequential` (default): each setting measured on the selection seed namespace
+(`envs.seeds.SELECTION`), stopped by an SPRT once its class is decided (sentinel/sequential.py),
 so the verdict's held-out seeds never choose the boundary. `fixed`: the SR of the round's measure.
 """
 from __future__ import annotations
 
+from envs import seeds
 from envs.settings import Setting
 from sentinel.boundary import SettingResult, select_boundary
 from sentinel.config import LoopConfig
@@ -29,7 +30,7 @@ def select(executor: Executor, model: Model, before: list[SettingResult], settin
         boundary = select_boundary(before, lo, hi)
     else:
         results = measure.measure(executor, model, settings, cfg.timeouts.task_s, cfg.rollout, sequential_rule(cfg),
-                                  cfg.selection.seed_offset)
+                                  seeds.SELECTION.offset(0, max(s.episodes for s in settings)))
         log.selection_measured(results, sum(s.episodes for s in settings))
         # the class its SPRT decided; the point estimate's only at the cap
         boundary = sequential_boundary(results, lo, hi, cfg.selection.delta, cfg.selection.alpha,
