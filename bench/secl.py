@@ -1,7 +1,8 @@
 """Arms x rounds of the SECL loop through the real flows, judged paired on held-out seeds.
 
-    python -m bench.secl [--arms default] [--rounds 3] [--checkpoint tests/data/smoke_policy]
-                         [--profile default] [--set KEY=VALUE ...] [--work DIR] [--workers 2]
+    python -m bench.secl [--arms default] [--rounds 3] [--replicates 1] [--final dev|test]
+                         [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
+                         [--work DIR] [--workers 2]
 
 The `ablation` flow (`flows/ablation.py`, which lists the arms) in a Prefect test server and an
 MLflow SQLite store under `--work` (default: a new temporary directory; pass the same one to
@@ -9,9 +10,16 @@ resume: an arm's finished rounds are not run again, and a model already judged b
 evaluation is not simulated again). W_base is `--checkpoint`, registered once through the
 pretrain flow as `bench-base`; arm lineages are `bench-<arm>`.
 
-Prints the arms' table and Table 4 and, last, one JSON object: `boundary_gain`,
-`boundary_gain_ci_low`, `mastered_drop` (positive = worse) of the first arm, `control_gain`
-(when run), `arms` (all of them), `rounds`, `minutes`.
+The final evaluation reads the dev seed block (`--final dev`, the default: the seeds every default
+was chosen on) or the sealed test block (`--final test`: read by nothing else, `envs/seeds.py`);
+run it once, for the final table. `--replicates R` runs each arm R times from the same W_base,
+each replicate with its own collection seeds and training seed and its own lineage.
+
+Prints the table of every deployed model and Table 4 and, last, one JSON object: `boundary_gain`,
+`boundary_gain_ci_low`, `mastered_drop` (positive = worse) of the first arm's replicate 0,
+`replicate_gain` and `replicate_gain_ci` (its mean over replicates with the hierarchical
+interval), `control_gain` (when run), `arms` (every deployed model), `pooled` (per arm over its
+replicates), `final`, `replicates`, `rounds`, `minutes`.
 """
 from __future__ import annotations
 
@@ -31,6 +39,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.secl", description=__doc__.split("\n\n")[0])
     ap.add_argument("--arms", default="default", help=f"comma-separated, of {', '.join(ARMS)}")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--replicates", type=int, default=1, help="replicates of each arm (own seeds and lineage)")
+    ap.add_argument("--final", choices=["dev", "test"], default="dev",
+                    help="seed block of the final evaluation; 'test' is the sealed block, read once")
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
     ov.add_arguments(ap, ["default", "smoke"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")
@@ -38,7 +49,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
-        check_arms(arms, args.rounds)
+        check_arms(arms, args.rounds, args.replicates, args.final)
         loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
         ap.error(str(e))
@@ -64,7 +75,7 @@ def main(argv: list[str] | None = None) -> dict:
         pretrain(profile=args.profile, overrides={"tracking": base, "checkpoint": args.checkpoint})
         out = ablation(arms=arms, rounds=args.rounds, profile=args.profile,
                        overrides={**ov.as_mapping(args.overrides), "tracking": base}, prefix="bench",
-                       workers=args.workers)
+                       workers=args.workers, replicates=args.replicates, final=args.final)
     out |= {"minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
     print(json.dumps(out))
     return out

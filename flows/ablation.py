@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from prefect import flow
 
+from envs import seeds
 from envs.settings import load_grid
 from sentinel import tracking
 from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
@@ -57,8 +58,9 @@ SMOKE_PAPER = {"collect.starts": 8, "collect.budget": 8}  # the paper arm's coll
 DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]
 
 
-def check_arms(arms: list[str], rounds: int) -> None:
-    """Bad arms or rounds: an error naming the field and the value, before anything runs."""
+def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "dev") -> None:
+    """Bad arms, rounds, replicates or final block: an error naming the field and the value, before
+    anything runs."""
     if not arms:
         raise ValueError("ablation.arms: empty; name at least one of " + ", ".join(ARMS))
     if bad := [a for a in arms if a not in ARMS]:
@@ -67,21 +69,33 @@ def check_arms(arms: list[str], rounds: int) -> None:
         raise ValueError(f"ablation.arms: an arm is named twice in {arms}")
     if rounds < 1:
         raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
+    if not 1 <= replicates <= seeds.REPLICATES:
+        raise ValueError(f"ablation.replicates must be in [1, {seeds.REPLICATES}], got {replicates}")
+    if final not in seeds.BLOCKS:
+        raise ValueError(f"ablation.final must be one of {', '.join(seeds.BLOCKS)}, got {final!r}")
 
 
-def arm_overrides(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None
-                  ) -> dict[str, Any]:
-    """The fields one arm changes on `profile`: its algorithm (`ARM_CHANGES`) and its own lineage
-    `<prefix>-<arm>`, forked from `base.model_name`."""
+def replicate_name(arm: str, replicate: int) -> str:
+    """An arm's replicate as a variant and lineage suffix: the arm itself for replicate 0, `<arm>-r<k>`."""
+    return arm if replicate == 0 else f"{arm}-r{replicate}"
+
+
+def arm_overrides(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None,
+                  replicate: int = 0) -> dict[str, Any]:
+    """The fields one replicate of an arm changes on `profile`: its algorithm (`ARM_CHANGES`), its
+    replicate (own collection seeds and training seed) and its own lineage `<prefix>-<name>`, forked
+    from `base.model_name` (`name`: `replicate_name`)."""
     changes = {**ARM_CHANGES[arm], **(SMOKE_PAPER if arm == "paper" and profile == "smoke" else {})}
-    lineage = base.model_dump() | {"model_name": f"{prefix or base.model_name}-{arm}", "base_model": base.model_name}
-    return {**changes, "variant": arm, "rounds": rounds, "tracking": lineage}
+    name = replicate_name(arm, replicate)
+    lineage = base.model_dump() | {"model_name": f"{prefix or base.model_name}-{name}", "base_model": base.model_name}
+    return {**changes, "variant": name, "replicate": replicate, "rounds": rounds, "tracking": lineage}
 
 
 def arm_config(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None,
-               overrides: dict[str, Any] | None = None) -> LoopConfig:
-    """The loop config of one arm: the profile, the ablation's `overrides`, then the arm's own changes."""
-    return loop_config(profile, {**(overrides or {}), **arm_overrides(arm, profile, base, rounds, prefix)})
+               overrides: dict[str, Any] | None = None, replicate: int = 0) -> LoopConfig:
+    """The loop config of one replicate of an arm: the profile, the ablation's `overrides`, then the
+    arm's own changes."""
+    return loop_config(profile, {**(overrides or {}), **arm_overrides(arm, profile, base, rounds, prefix, replicate)})
 
 
 def rounds_done(client, experiment: str, variant: str) -> int:
@@ -99,29 +113,51 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
     return [] if tag == "(empty)" else tag.split(",")
 
 
-def judge_arms(results: dict[str, list], arms: list[str], boundary: list[str], mastered: list[str],
+def judge_arms(results: dict[str, list], names: list[str], boundary: list[str], mastered: list[str],
                minutes: dict[str, float]) -> dict[str, dict]:
-    """Each arm's final evaluation paired with W_base's: pooled change on the round-0 boundary and
-    on the settings W_base had mastered."""
+    """Each deployed model's final evaluation (an arm's replicate, `replicate_name`) paired with
+    W_base's: pooled change on the round-0 boundary and on the settings W_base had mastered."""
     from sentinel import verdict
 
     table = {}
-    for arm in arms:
-        t = verdict.verdict_table(verdict.pair(results["W_base"], results[arm]),
+    for name in names:
+        t = verdict.verdict_table(verdict.pair(results["W_base"], results[name]),
                                   {"boundary": boundary, "mastered": mastered})
-        table[arm] = verdict.gain_and_drop(t) | {"minutes": minutes.get(arm, 0.0)}
+        table[name] = verdict.gain_and_drop(t) | {"minutes": minutes.get(name, 0.0)}
     return table
 
 
+def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, boundary: list[str],
+                    mastered: list[str]) -> dict[str, dict]:
+    """Per arm with several replicates: the mean change over its replicates on the boundary and the
+    mastered settings, each with the hierarchical interval (`verdict.replicate_interval`)."""
+    from sentinel import verdict
+
+    out: dict[str, dict] = {}
+    for arm in arms:
+        names = [replicate_name(arm, r) for r in range(replicates if arm != "none" else 1)]
+        row: dict[str, Any] = {"replicates": len(names)}
+        for scope, settings in (("boundary", boundary), ("mastered", mastered)):
+            if settings:
+                row[scope] = verdict.replicate_interval([verdict.pair(results["W_base"], results[n], settings)
+                                                         for n in names])
+        out[arm] = row
+    return out
+
+
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
-                 mastered: float, final: dict, rounds: int, source: str) -> pd.DataFrame:
+                 mastered: float, table: dict, rounds: int, source: str, final: str = "dev",
+                 results: dict[str, list] | None = None, pooled: dict[str, dict] | None = None,
+                 replicates: int = 1) -> pd.DataFrame:
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
-    reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per arm as
-    `ablation/final.json` and metrics `<arm>/boundary_gain`, `<arm>/mastered_drop`."""
+    reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per deployed
+    model as `ablation/final.json`, its every episode (seed and seed namespace) as
+    `ablation/episodes.json`, the replicate means as `ablation/replicates.json`, metrics
+    `<name>/boundary_gain`, `<name>/mastered_drop`; param `final` names the seed block."""
     import pandas as pd
 
     from reports import gather, table4
-    from sentinel import codeversion, roundlog
+    from sentinel import codeversion, roundlog, verdict
 
     lineages = [lin for lin in gather.gather(client, experiment, videos=False).lineages
                 if lin.model_name in set(names.values())]
@@ -131,14 +167,23 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
         "secl.kind": "ablation", "mlflow.note.content": f"ablation: arms {arms}, {rounds} round(s) from {source}; "
         f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
     rid = run.info.run_id
-    params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary)}
+    params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary),
+              "final": final, "replicates": replicates}
     for k, v in params.items():
         client.log_param(rid, k, str(v))
     client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
-    final_rows = [{"arm": a, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
-                  for a, r in final.items()]
+    final_rows = [{"arm": a, "block": final, **{k: (v if not isinstance(v, list) else str(v)) for k, v in r.items()}}
+                  for a, r in table.items()]
     client.log_table(rid, data=pd.DataFrame(final_rows), artifact_file="ablation/final.json")
-    roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in final.items()
+    if results:
+        client.log_table(rid, data=pd.concat([verdict.outcomes_table(res, name) for name, res in results.items()],
+                                             ignore_index=True), artifact_file="ablation/episodes.json")
+    if pooled:
+        rows = [{"arm": arm, "scope": scope, "block": final, **{k: (str(v) if isinstance(v, list) else v)
+                                                                 for k, v in row[scope].items()}}
+                for arm, row in pooled.items() for scope in ("boundary", "mastered") if scope in row]
+        client.log_table(rid, data=pd.DataFrame(rows), artifact_file="ablation/replicates.json")
+    roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in table.items()
                                             for k in ("boundary_gain", "mastered_drop", "minutes")
                                             if r.get(k) is not None}, rounds)
     client.set_terminated(rid, "FINISHED")
@@ -147,18 +192,22 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 
 @flow(name="ablation", log_prints=True)
 def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
-             overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2) -> dict:
-    """Run `rounds` rounds of every arm (resuming), then the paired final evaluation and Table 4. `overrides`
-    (dotted keys) change the profile for every arm; each arm's own changes come on top (`ARM_CHANGES`)."""
+             overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2,
+             replicates: int = 1, final: Literal["dev", "test"] = "dev") -> dict:
+    """Run `rounds` rounds of every replicate of every arm (resuming), then the paired final
+    evaluation on the `final` seed block (dev, or the sealed test block: `envs.seeds`) and Table 4.
+    `overrides` (dotted keys) change the profile for every arm; each arm's own changes come on top
+    (`ARM_CHANGES`); replicate k > 0 of an arm is the lineage `<prefix>-<arm>-r<k>`."""
     from flows.secl import secl
 
-    check_arms(arms, rounds)
+    check_arms(arms, rounds, replicates, final)
     t0 = time.perf_counter()
     overrides = dict(overrides or {})
     loop = loop_config(profile, overrides)
     base = loop.tracking
-    configs = {a: arm_config(a, profile, base, rounds, prefix, overrides)
-               for a in arms if a != "none"}  # bad config fails here
+    which = {replicate_name(a, r): (a, r) for a in arms if a != "none" for r in range(replicates)}
+    configs = {name: arm_config(a, profile, base, rounds, prefix, overrides, r)
+               for name, (a, r) in which.items()}  # bad config fails here
     settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
     client = tracking.connect(base)
     w_base = tracking.round0_version(client, base.model_name)  # not whatever is deployed now
@@ -166,51 +215,65 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
         raise tracking.TrackingError(f"tracking.model_name: '{base.model_name}' has no round-0 version (run the "
                                      f"pretrain flow first)")
     minutes: dict[str, float] = {}
-    for arm in configs:
-        left = rounds - rounds_done(client, base.experiment, arm)
+    for name, (arm, r) in which.items():
+        left = rounds - rounds_done(client, base.experiment, name)
         t_arm = time.perf_counter()
         if left > 0:
-            secl(profile=profile, overrides={**overrides, **arm_overrides(arm, profile, base, left, prefix)})
-        minutes[arm] = round((time.perf_counter() - t_arm) / 60, 1)
-        print(f"arm {arm}: {rounds} round(s) done ({minutes[arm]} min this run)", flush=True)
+            secl(profile=profile, overrides={**overrides, **arm_overrides(arm, profile, base, left, prefix, r)})
+        minutes[name] = round((time.perf_counter() - t_arm) / 60, 1)
+        print(f"{name}: {rounds} round(s) done ({minutes[name]} min this run)", flush=True)
 
     ref = next(iter(configs), None)
     boundary = first_boundary(client, base.experiment, ref) if ref else []
     ckpts = {"W_base": str(tracking.download_checkpoint(client, w_base))}
-    for arm, cfg in configs.items():
+    for name, cfg in configs.items():
         mv = client.get_model_version_by_alias(cfg.tracking.model_name, cfg.tracking.alias)
-        ckpts[arm] = str(tracking.download_checkpoint(client, mv))
+        ckpts[name] = str(tracking.download_checkpoint(client, mv))
     budget = {s.name: max(loop.verdict.boundary_episodes, s.episodes) if s.name in boundary else s.episodes
               for s in settings}
+    offset = seeds.block(final).offset(0, max(budget.values()))
     cache = Path(loop.work_dir) / "ablation-final"
     results: dict[str, list] = {}
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
         executor = Pool(pool)
         for name, ck in ckpts.items():
-            print(f"final evaluation: {name} ({sum(budget.values())} episodes)", flush=True)
-            results[name] = measure_budget(executor, ck, settings, budget, loop.rollout, cache=cache)
+            print(f"final evaluation on the {final} block: {name} ({sum(budget.values())} episodes)", flush=True)
+            results[name] = measure_budget(executor, ck, settings, budget, loop.rollout, seed_offset=offset,
+                                           cache=cache)
         if "none" in arms:
-            results["none"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout, cache=cache,
-                                             repeat=1)
+            results["none"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout,
+                                             seed_offset=offset, cache=cache, repeat=1)
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
-    table = judge_arms(results, arms, boundary, mastered, minutes)
-    print(f"round-0 boundary: {boundary}; mastered: {mastered}")
-    print(f"{'arm':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s}")
-    for arm, r in table.items():
+    names = [*configs, *(["none"] if "none" in arms else [])]
+    table = judge_arms(results, names, boundary, mastered, minutes)
+    pooled = pool_replicates(results, arms, replicates, boundary, mastered)
+    print(f"final block: {final}; round-0 boundary: {boundary}; mastered: {mastered}")
+    print(f"{'model':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s}")
+    for name, r in table.items():
         ci = r["boundary_ci"] or [float("nan")] * 2
-        print(f"{arm:14s} {r['boundary_gain'] or 0:+14.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}] "
+        print(f"{name:14s} {r['boundary_gain'] or 0:+14.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}] "
               f"{r['mastered_drop'] or 0:+14.3f} {r['minutes']:8.1f}")
-    names = {a: c.tracking.model_name for a, c in configs.items()}
-    t4 = log_ablation(client, base.experiment, arms, names, boundary, loop.gate.mastered, table, rounds,
-                      f"{w_base.name} v{w_base.version}")
+    if replicates > 1:
+        print("mean over replicates, hierarchical 95% interval (replicates, then pairs within settings):")
+        for arm, row in pooled.items():
+            b = row.get("boundary")
+            if b:
+                print(f"{arm:14s} {b['diff']:+14.3f} [{b['ci_low']:+.3f}, {b['ci_high']:+.3f}]  "
+                      f"{row['replicates']} replicate(s): {', '.join(f'{d:+.3f}' for d in b['per_replicate'])}")
+    lineages = {n: c.tracking.model_name for n, c in configs.items()}
+    t4 = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
+                      f"{w_base.name} v{w_base.version}", final=final, results=results, pooled=pooled,
+                      replicates=replicates)
     print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
     if len(t4):
         print(t4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
               .round(3).to_string(index=False))
-    main_arm = table[arms[0]]
+    main_arm, main_pooled = table[names[0]], pooled.get(arms[0], {}).get("boundary")
     return {"boundary_gain": main_arm["boundary_gain"],
             "boundary_gain_ci_low": main_arm["boundary_ci"] and main_arm["boundary_ci"][0],
             "mastered_drop": main_arm["mastered_drop"],
             "control_gain": table["control"]["boundary_gain"] if "control" in table else None,
-            "arms": table, "boundary": boundary, "mastered": mastered, "rounds": rounds,
-            "minutes": round((time.perf_counter() - t0) / 60, 1)}
+            "replicate_gain": main_pooled and main_pooled["diff"],
+            "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
+            "arms": table, "pooled": pooled, "boundary": boundary, "mastered": mastered, "rounds": rounds,
+            "replicates": replicates, "final": final, "minutes": round((time.perf_counter() - t0) / 60, 1)}

@@ -35,6 +35,7 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 from prefect.runtime import flow_run
 
+from envs import seeds
 from envs.settings import Setting, load_grid
 from flows import recovery, registry, report, runs
 from flows.executor import PrefectExecutor
@@ -60,6 +61,10 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
     clock = Clock(mlog)
     try:
         clock.record("deploy", Clock.now() - t_deploy)
+        if rnd.info["attempt"] >= seeds.ATTEMPTS:  # every collection block of this round is spent
+            return runs.end_round(client, rnd, "attempts-exhausted", f"the gate rejected {rnd.info['attempt']} "
+                                  f"candidates of v{deployed.version}; a round has {seeds.ATTEMPTS} collection "
+                                  "blocks (envs/seeds.py)")
         runs.record_grid_change(client, rnd, grid_change)
         out = run_round(cfg, settings, deployed.model, rnd.round, runs.work_dir(cfg, f"from-v{deployed.version}"),
                         PrefectExecutor(cfg.timeouts.task_s, rnd.run_id, client.tracking_uri), mlog,

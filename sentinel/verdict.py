@@ -156,3 +156,29 @@ def gain_and_drop(table: pd.DataFrame) -> dict:
 def setting_diffs(table: pd.DataFrame, names: list[str]) -> dict[str, float]:
     """The per-setting paired change of each setting in `names` (3 decimals)."""
     return {r["scope"]: round(r["diff"], 3) for r in table[~table.pooled].to_dict("records") if r["scope"] in names}
+
+
+def replicate_interval(replicates: list[pd.DataFrame], boot: int = 10_000, level: float = 0.95,
+                       seed: int = 0) -> dict:
+    """The mean paired change over replicates of one arm (each a `pair` table on the same seeds),
+    with a hierarchical bootstrap interval: each resample draws replicates with replacement, then
+    each drawn replicate's pairs within each setting (as `compare` does), so the interval holds the
+    replicate-to-replicate variance as well as the evaluation starts'. With one replicate it is
+    `compare`'s stratified interval. {"diff", "ci_low", "ci_high", "replicates", "per_replicate", "n"}."""
+    if not replicates or any(p.empty for p in replicates):
+        raise ValueError("replicate_interval: every replicate needs paired episodes")
+    rng = np.random.default_rng(seed)
+    R = len(replicates)
+    means = np.zeros((R, boot * R))  # means[r, k]: replicate r's pairs, resampled the k-th time
+    for r, pairs in enumerate(replicates):
+        n = len(pairs)
+        for _, g in pairs.groupby("setting", sort=True):
+            ds = (g["after"] - g["before"]).to_numpy()
+            means[r] += ds[rng.integers(0, len(ds), size=(boot * R, len(ds)))].sum(1) / n
+    drawn = rng.integers(0, R, size=(boot, R))
+    slot = np.arange(boot * R).reshape(boot, R)
+    total = means[drawn, slot].mean(1)
+    lo, hi = np.quantile(total, [(1 - level) / 2, 1 - (1 - level) / 2])
+    per = [float((p["after"] - p["before"]).mean()) for p in replicates]
+    return {"diff": float(np.mean(per)), "ci_low": float(lo), "ci_high": float(hi), "replicates": R,
+            "per_replicate": per, "n": int(sum(len(p) for p in replicates))}

@@ -72,3 +72,30 @@ def test_ablation_refuses_bad_arms_and_rounds_before_any_compute():
     cfg = ablation.arm_config("plain_lora", "default", loop_config("default").tracking, 3)
     assert (cfg.secl.beta == 0 and cfg.variant == "plain_lora" and cfg.tracking.base_model == "secl-policy"
             and cfg.tracking.model_name == "secl-policy-plain_lora")
+
+
+def test_a_replicate_is_its_own_lineage_with_its_own_seeds_and_bad_replicates_or_blocks_are_refused():
+    import pytest
+
+    base = loop_config("default").tracking
+    r0 = ablation.arm_config("default", "default", base, 3)
+    r2 = ablation.arm_config("default", "default", base, 3, replicate=2)
+    assert (r0.replicate, r0.variant, r0.tracking.model_name) == (0, "default", "secl-policy-default")
+    assert (r2.replicate, r2.variant, r2.tracking.model_name) == (2, "default-r2", "secl-policy-default-r2")
+    assert r2.tracking.base_model == "secl-policy" and r2.train.seed == r0.train.seed  # the seed moves in envs.seeds
+    for kw, needle in [({"replicates": 0}, "replicates must be in"), ({"replicates": 99}, "replicates must be in"),
+                       ({"final": "collection"}, "final must be one of dev, test")]:
+        with pytest.raises(ValueError, match=needle):
+            ablation.check_arms(["default"], 3, **kw)
+
+
+def test_the_final_evaluation_cache_tells_the_dev_block_from_the_test_block(tmp_path):
+    from envs import seeds
+
+    settings = grid_settings(load_grid("smoke"), None)
+    budget = {s.name: 4 for s in settings}
+    pool = CountingPool()
+    dev = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), cache=tmp_path)
+    test = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), seed_offset=seeds.TEST.start,
+                          cache=tmp_path)
+    assert len(pool.calls) == 2 * len(settings) and test != dev

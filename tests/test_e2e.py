@@ -349,28 +349,74 @@ def test_the_lineage_draws_lines_and_the_report_renders_in_a_browser(services, t
 
 
 def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_the_main_alias(services):
-    """`prefect deployment run ablation/arms`: the plain-LoRA arm's round forks its own lineage from
-    W_base; the ablation run holds Table 4 and the final verdict; a second run resumes (no new
-    round) and the main lineage's alias never moves."""
+    """`prefect deployment run ablation/arms`: each of the plain-LoRA arm's two replicates forks its
+    own lineage from W_base; the final evaluation reads the sealed test block; the ablation run holds
+    Table 4, the final verdict and every final episode; a second run resumes (no new round) and the
+    main lineage's alias never moves."""
     sh, env = services
     client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
     main_before = client.get_model_version_by_alias("secl-policy-smoke", "deployed").version
-    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1,
-                         "overrides": {"videos": False}})
+    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1, "replicates": 2,
+                         "final": "test", "overrides": {"videos": False}})
     for attempt in (1, 2):
         r = sh(str(BIN / "prefect"), "deployment", "run", "ablation/arms", "--params", params, "--watch")
         assert "Completed" in r.stdout + r.stderr, (attempt, r.stdout[-2000:], r.stderr[-2000:])
     _, rounds = mlflow_runs(env, "tags.`secl.variant` = 'plain_lora' and tags.`secl.kind` = 'round'")
     assert len(rounds) == 1 and rounds[0].data.tags["secl.model_name"] == "secl-policy-smoke-plain_lora"
+    _, second = mlflow_runs(env, "tags.`secl.variant` = 'plain_lora-r1' and tags.`secl.kind` = 'round'")
+    assert len(second) == 1 and second[0].data.tags["secl.model_name"] == "secl-policy-smoke-plain_lora-r1"
+    assert second[0].data.params["collect.seed_block"] != rounds[0].data.params["collect.seed_block"]
     v1 = client.get_model_version("secl-policy-smoke-plain_lora", "1")
     assert v1.tags["forked_from"] == "secl-policy-smoke/v1"
     assert client.get_model_version_by_alias("secl-policy-smoke", "deployed").version == main_before
     _, runs = mlflow_runs(env, "tags.`secl.kind` = 'ablation'")
     assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
+    assert runs[-1].data.params["final"] == "test"
     exp = runs[-1].info.experiment_id
     t4 = client.load_table(exp, "ablation/table4.json", run_ids=[runs[-1].info.run_id])
     promoted = rounds[0].data.tags["secl.status"] == "finished"
-    assert set(t4["variant"]) == {"plain_lora"} and set(t4["round"]) == ({0, 1} if promoted else {0})
+    assert set(t4["variant"]) >= {"plain_lora"} and set(t4[t4.variant == "plain_lora"]["round"]) == (
+        {0, 1} if promoted else {0})
     final = client.load_table(exp, "ablation/final.json", run_ids=[runs[-1].info.run_id])
-    assert list(final["arm"]) == ["plain_lora", "none"]
+    assert list(final["arm"]) == ["plain_lora", "plain_lora-r1", "none"] and set(final["block"]) == {"test"}
     assert "plain_lora/boundary_gain" in runs[-1].data.metrics
+    pooled = client.load_table(exp, "ablation/replicates.json", run_ids=[runs[-1].info.run_id])
+    assert set(pooled[pooled.scope == "boundary"]["arm"]) == {"plain_lora", "none"}
+    assert_seed_namespaces_never_meet(client, exp)
+
+
+def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
+    """From every episode the module's flow runs logged (pretrain, the loop's rounds and reruns,
+    the ablation's replicates and final evaluation): each stage's seeds lie in its own namespace
+    (envs/seeds.py), the sealed test block is read by the final evaluation only, and no two rounds,
+    attempts or replicates collected on the same starts."""
+    import pandas as pd
+
+    from envs import seeds
+    from envs.settings import load_grid
+
+    base = {s.name: s.seed for s in load_grid("smoke").settings}
+    ended = {r.info.run_id for r in client.search_runs([exp], "tags.`secl.kind` = 'round'")
+             if r.data.tags.get("secl.status") in ("finished", "rejected")}
+    stage_ns = {"select/episodes.json": "selection", "collect/episodes.json": "collection",
+                "evaluation/episodes.json": "dev", "ablation/episodes.json": "test"}
+    seen = []
+    for artifact, ns in stage_ns.items():
+        t = client.load_table(exp, artifact, extra_columns=["run_id"])
+        assert len(t), artifact
+        t = t.assign(stage=artifact, expected=ns)
+        t["derived"] = [seeds.namespace_of(int(seed) - base[name]) for name, seed in zip(t.setting, t.seed)]
+        assert (t.namespace == t.derived).all(), t[t.namespace != t.derived].head()  # the logged tag is the truth
+        assert (t.namespace == ns).all(), (artifact, t[t.namespace != ns].head())
+        seen.append(t)
+    every = pd.concat(seen, ignore_index=True)
+    per_ns = every.groupby(["setting", "namespace"])["seed"].apply(set)
+    for name in every.setting.unique():
+        spans = [per_ns[(name, ns)] for ns in stage_ns.values() if (name, ns) in per_ns]
+        assert all(not (a & b) for i, a in enumerate(spans) for b in spans[i + 1:]), name
+    collect = every[(every.stage == "collect/episodes.json") & every.run_id.isin(ended)]
+    blocks = collect.groupby(["setting", "run_id"])["seed"].apply(set)
+    for name in collect.setting.unique():
+        sets = list(blocks[name])
+        assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), name
+    assert collect.run_id.nunique() >= 3  # the loop's rounds, the reruns' and both replicates'

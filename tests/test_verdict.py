@@ -77,3 +77,29 @@ def test_merged_results_keep_every_episode_and_refuse_overlaps():
         result("s", [1, 0]).merged(result("s", [1]))
     assert list(outcomes_table([m], "v1").columns) == ["model", "setting", "seed", "namespace", "success", "steps",
                                                      "reasoning"]
+
+
+def test_the_replicate_interval_is_the_stratified_one_for_one_replicate_and_widens_with_replicate_spread():
+    import numpy as np
+    import pandas as pd
+
+    from sentinel.verdict import replicate_interval
+
+    def pairs(p_after: float, seed: int) -> pd.DataFrame:
+        rng = np.random.default_rng(seed)
+        return pd.DataFrame({"setting": np.repeat(["a", "b"], 100), "seed": np.tile(np.arange(100), 2),
+                             "before": rng.random(200) < 0.5, "after": rng.random(200) < p_after}).astype(
+                                 {"before": int, "after": int})
+
+    one = pairs(0.6, 1)
+    single, ref = replicate_interval([one], boot=4000), compare(one, boot=4000)
+    assert single["diff"] == pytest.approx(ref.diff)
+    assert single["ci_low"] == pytest.approx(ref.ci_low, abs=0.02) and single["ci_high"] == pytest.approx(
+        ref.ci_high, abs=0.02)
+    alike = replicate_interval([pairs(0.6, s) for s in (1, 2, 3)], boot=4000)
+    spread = replicate_interval([pairs(p, s) for p, s in ((0.4, 1), (0.6, 2), (0.8, 3))], boot=4000)
+    assert alike["replicates"] == spread["replicates"] == 3 and len(spread["per_replicate"]) == 3
+    assert spread["ci_low"] <= spread["diff"] <= spread["ci_high"]
+    assert spread["ci_high"] - spread["ci_low"] > 1.5 * (alike["ci_high"] - alike["ci_low"])
+    with pytest.raises(ValueError, match="paired episodes"):
+        replicate_interval([])

@@ -98,7 +98,7 @@ def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting],
                    cache: str | Path | None = None, repeat: int = 0, timeout_s: float = 24 * 3600) -> list:
     """`budget[name]` episodes of each setting from `seed_offset` (the evaluation block by default),
     in `settings` order: bench.strategies' measurements, bench.frontier's and the ablation's final
-    evaluation. With `cache`, the results are kept in that directory by checkpoint digest, budget,
+    evaluation. With `cache`, the results are kept in that directory by checkpoint digest, budget, seed offset,
     rollout config and code version; `repeat` > 0 is another run of the same model (the A/A arm),
     never served from the first one's cache."""
     path = None
@@ -108,7 +108,7 @@ def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting],
 
         key = hashlib.sha256(json.dumps([checkpoint_digest(checkpoint), sorted(budget.items()),
                                          rollout.model_dump(mode="json"), codeversion.current()[0],
-                                         repeat]).encode()).hexdigest()[:16]
+                                         repeat, seed_offset]).encode()).hexdigest()[:16]
         path = Path(cache) / f"{key}.pkl"
         if path.exists():
             print(f"final evaluation of {checkpoint}: cached ({path.name})", flush=True)
