@@ -4,8 +4,11 @@ A failed attempt still shows how to reach the place where the policy left the cu
 with that place as its goal, and cut at the first step from which the cube stays there, it is a
 successful episode of the same task for another goal: the policy's own experience, failures
 included, without a critic. The goal sits in the state vector (`envs.observation.LAYOUT`:
-`target_pos`, `target_minus_object`), so relabelling rewrites those two fields at every step;
-statuses and thought memories stay what the policy produced.
+`target_pos`, `target_minus_object`), so relabelling moves those two fields at every step by the
+same shift, the new goal minus the episode's own (the median of its readings: constant without
+noise). Each step's observation noise on them (`observation_noise` settings add i.i.d. noise to
+every entry) is kept, so a relabelled row reads like a real one. Statuses and thought memories stay
+what the policy produced.
 
 Which failures qualify, per family:
 - pick_cube: the cube is held and lifted clear of the table at the last step (a goal in the air,
@@ -55,8 +58,9 @@ def relabel(roll, family: str, *, inside: float = 0.5, min_move: float = 0.05, l
     if t < min_steps:
         return None
     new = obs[: t + 1].copy()
-    new[:, TARGET] = goal
-    new[:, TARGET_REL] = goal - new[:, OBJ]
+    shift = goal - np.median(obs[:, TARGET], axis=0)  # the goal is constant within an episode
+    new[:, TARGET] += shift
+    new[:, TARGET_REL] += shift
     cut = lambda x: None if x is None else x[:t]  # noqa: E731
     return dataclasses.replace(
         roll, success=True, steps=t, obs=new, actions=np.asarray(roll.actions)[:t], status=cut(roll.status),

@@ -78,3 +78,23 @@ def test_hindsight_needs_the_policys_own_successes_strategy():
         CollectConfig(strategy="advantage", hindsight=4)
     with pytest.raises(ValidationError, match="collect.hindsight"):
         CollectConfig(strategy="expert", hindsight=4)
+
+
+def test_relabelled_goal_fields_keep_the_observation_noise_of_the_episode():
+    """In an observation-noise setting every state entry carries i.i.d. noise; a relabelled goal
+    must carry the same noise, not read as a noise-free constant."""
+    rng = np.random.default_rng(0)
+    clean = failed(lift_then_hold())
+    noisy_obs = clean.obs.copy()
+    noise = rng.normal(0, 0.005, noisy_obs[:, 10:16].shape).astype(np.float32)
+    noisy_obs[:, 10:16] += noise
+    r = relabel(Rollout(**{**clean.__dict__, "obs": noisy_obs}), "pick_cube")
+    assert r is not None
+    tgt, rel = LAYOUT["target_pos"], LAYOUT["target_minus_object"]
+    goal = np.array([0.05, 0.0, 0.15], np.float32)
+    shift = goal - np.median(noisy_obs[:, tgt], axis=0)
+    np.testing.assert_allclose(r.obs[:, tgt] - noisy_obs[:13, tgt], np.broadcast_to(shift, (13, 3)), atol=1e-6)
+    assert r.obs[:, tgt].std(0).min() > 0.002          # still noisy, like the real goal readings
+    true_rel = goal - clean.obs[:13, LAYOUT["object_pos"]]
+    err = 0.3 - np.median(noisy_obs[:, tgt], axis=0)  # the median's error on the episode's own goal (0.3)
+    np.testing.assert_allclose(r.obs[:, rel] - true_rel, noise[:13, 3:6] + err, atol=1e-5)  # the step's noise
