@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from envs.seeds import namespace_of
 from sentinel.boundary import Episode, SettingResult
 from sentinel.controller import SentinelController
 
@@ -183,7 +184,7 @@ def evaluate(envs, controller, setting, episodes: int, seed_offset: int = 0, fre
         thoughts=list(rolls[0].thoughts) if rolls else [],
         outcomes=[Episode(seed=r.env_seed, success=r.success, steps=r.steps,
                           reasoning=decision_reasoning(r.status, controller.cfg.execute),
-                          namespace=seeds.namespace_of(r.env_seed - setting.seed)) for r in rolls],
+                          namespace=namespace_of(r.env_seed - setting.seed)) for r in rolls],
     )
 
 

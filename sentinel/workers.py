@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from envs import seeds
 from envs.factory import make_env
+from envs.seeds import namespace_of
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.checkpoint import load_deployed
@@ -171,7 +171,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
-        episodes=[(r.env_seed, seeds.namespace_of(r.env_seed - setting.seed), r.success) for r in rolls],
+        episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls],
     )
 
 
@@ -238,7 +238,7 @@ def collect_expert(setting: Setting, cfg: CollectConfig, t0: float | None = None
                         successes=len(episodes), kept=len(kept), varying_start_fraction=None,
                         always_success_starts=len(episodes), never_success_starts=cfg.starts - len(episodes),
                         seconds=time.perf_counter() - t0, rollouts=kept,
-                        episodes=[(setting.seed + seed_offset + i, seeds.namespace_of(seed_offset + i),
+                        episodes=[(setting.seed + seed_offset + i, namespace_of(seed_offset + i),
                                    setting.seed + seed_offset + i in succeeded) for i in range(cfg.starts)])
 
 
