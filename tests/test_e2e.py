@@ -396,8 +396,8 @@ def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
     from envs.settings import load_grid
 
     base = {s.name: s.seed for s in load_grid("smoke").settings}
-    ended = {r.info.run_id for r in client.search_runs([exp], "tags.`secl.kind` = 'round'")
-             if r.data.tags.get("secl.status") in ("finished", "rejected")}
+    ended = {r.info.run_id: r.data.tags.get("secl.model_name") for r in client.search_runs(
+        [exp], "tags.`secl.kind` = 'round'") if r.data.tags.get("secl.status") in ("finished", "rejected")}
     stage_ns = {"select/episodes.json": "selection", "collect/episodes.json": "collection",
                 "evaluation/episodes.json": "dev", "ablation/episodes.json": "test"}
     seen = []
@@ -414,9 +414,12 @@ def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
     for name in every.setting.unique():
         spans = [per_ns[(name, ns)] for ns in stage_ns.values() if (name, ns) in per_ns]
         assert all(not (a & b) for i, a in enumerate(spans) for b in spans[i + 1:]), name
-    collect = every[(every.stage == "collect/episodes.json") & every.run_id.isin(ended)]
-    blocks = collect.groupby(["setting", "run_id"])["seed"].apply(set)
-    for name in collect.setting.unique():
-        sets = list(blocks[name])
-        assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), name
+    # arms share W_base's starts on purpose (compared like for like); within a lineage no two rounds
+    # or attempts, and across an arm's replicates no two lineages, collect on the same starts
+    collect = every[(every.stage == "collect/episodes.json") & every.run_id.isin(list(ended))]
+    collect = collect.assign(lineage=collect.run_id.map(ended))
+    blocks = collect.groupby(["setting", "lineage", "run_id"])["seed"].apply(set)
+    for (name, lineage), sets in blocks.groupby(level=[0, 1]):
+        sets = list(sets)
+        assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), (name, lineage)
     assert collect.run_id.nunique() >= 3  # the loop's rounds, the reruns' and both replicates'
