@@ -27,11 +27,17 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-__all__ = ["ATTEMPTS", "COLLECT_BLOCK", "LAYOUT", "REPLICATES", "ROUNDS", "SETTING_SEED_LIMIT", "Namespace",
-           "SeedRangeError", "collection_block", "collection_offset", "ecgen_offset", "namespace_of"]
+__all__ = ["ATTEMPTS", "BLOCKS", "COLLECTION", "COLLECT_BLOCK", "DEMOS", "DEV", "ECGEN", "FRONTIER", "LAYOUT",
+           "MAX_EPISODES", "REPLICATES", "ROUNDS", "SELECTION", "SETTING_SEED_LIMIT", "TEST", "Namespace",
+           "SeedRangeError", "block", "block_offset", "check_layout", "collection_block", "collection_offset",
+           "ecgen_offset", "namespace_of", "train_seed"]
 
 SETTING_SEED_LIMIT = 2**20
 """A setting's own `seed` is below this (envs/settings.py validates it)."""
+MAX_EPISODES = 10_000
+"""Most episodes one setting may ask of a namespace in one evaluation: a setting's `episodes`,
+`eval_episodes`, `verdict.boundary_episodes` and `gate.max_pairs` are capped by it, so the dev
+namespace holds an evaluation plus the gate's extensions, and selection its SPRT's episodes."""
 COLLECT_BLOCK = 10_000
 """Seeds of one collection block: collect.starts x collect.attempts must fit."""
 ATTEMPTS = 10
@@ -122,10 +128,14 @@ def collection_block(replicate: int, round_: int, attempt: int, fresh_starts: bo
     return (replicate * ROUNDS + round_slot) * ATTEMPTS + attempt
 
 
+def block_offset(block: int) -> int:
+    """First offset of collection block `block` (`COLLECT_BLOCK` seeds)."""
+    return COLLECTION.offset(block * COLLECT_BLOCK, COLLECT_BLOCK)
+
+
 def collection_offset(replicate: int, round_: int, attempt: int, fresh_starts: bool = True) -> int:
-    """First offset of that collection block (`COLLECT_BLOCK` seeds)."""
-    return COLLECTION.offset(collection_block(replicate, round_, attempt, fresh_starts) * COLLECT_BLOCK,
-                             COLLECT_BLOCK)
+    """First offset of the collection block of (replicate, round, attempt)."""
+    return block_offset(collection_block(replicate, round_, attempt, fresh_starts))
 
 
 def ecgen_offset(ecgen_seed: int, index: int) -> int:

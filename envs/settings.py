@@ -28,15 +28,13 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from envs.families import INSTRUCTIONS, SECL_ENV_IDS, Family
-from envs.seeds import SETTING_SEED_LIMIT
+from envs.seeds import MAX_EPISODES, SETTING_SEED_LIMIT
 from envs.wrappers import WRAPPER_PARAMS
 
 __all__ = ["GRIDS_DIR", "GridDefaults", "Setting", "SettingsError", "SettingsGrid", "WrapperSpec",
            "available_grids", "load_grid"]
 
 GRIDS_DIR = Path(__file__).parent / "grids"
-MAX_EPISODES = 10_000
-"""Most evaluation episodes of a setting (the dev seed namespace, `envs.seeds`, holds 50,000)."""
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 RESERVED_ENV_KWARGS = frozenset(
     {"obs_mode", "reward_mode", "control_mode", "sim_backend", "num_envs", "render_mode", "max_episode_steps"}

@@ -16,10 +16,9 @@ The verdict compares the candidate with the deployed model on identical held-out
 (evaluation seeds, which selection and collection never use), paired. The alias moves only
 after a round has finished and everything it produced is logged, under the lineage's writer
 lock, only if it still names the version the round started from, and only if the promotion
-gate passes (a sequential non-inferiority test on the mastered settings, sentinel/noninferiority.py);
-a rejected candidate is registered
-with its reason, and the next round starts again from the deployed version on new
-collection seeds.
+gate passes (a sequential non-inferiority test on the mastered settings,
+sentinel/noninferiority.py); a rejected candidate is registered with its reason, and the next
+round starts again from the deployed version on new collection seeds.
 
 Before any compute: the config and grid are validated, the tracking server must answer, what
 an earlier crashed run left in Running is reconciled (`flows/recovery.py`), and a grid that

@@ -226,7 +226,7 @@ class VerdictConfig(_Cfg):
     boundary_episodes: int = Field(60, gt=0, description="Evaluation episodes of each boundary setting, before and "
                                    "after (the others keep the grid's count): the episodes go where the round "
                                    "decides something. Seeds 0.. of the dev namespace (`envs.seeds`), which "
-                                   "neither selection nor collection use.", le=10_000)
+                                   "neither selection nor collection use.", le=seeds.MAX_EPISODES)
     bootstrap: int = Field(10_000, gt=0, description="Resamples of the paired bootstrap interval.")
 
 
@@ -248,8 +248,8 @@ class GateConfig(_Cfg):
                         "`delta`.")
     min_pairs: int = Field(90, ge=1, description="Pooled mastered pairs before the test's first look (the "
                            "evaluation's, topped up if fewer).")
-    max_pairs: int = Field(720, ge=1, le=10_000, description="Cap on pooled mastered pairs; at it the point "
-                           "estimate decides (reject below -cap_split x delta).")
+    max_pairs: int = Field(720, ge=1, le=seeds.MAX_EPISODES, description="Cap on pooled mastered pairs; at it "
+                           "the point estimate decides (reject below -cap_split x delta).")
     cap_split: float = Field(0.55, gt=0, lt=1, description="At the cap, reject iff the pooled change is below "
                              "-cap_split x delta.")
     batch: int = Field(8, ge=1, description="Episodes per mastered setting and model added at each look while the "
@@ -319,7 +319,8 @@ class PretrainConfig(_Cfg):
     runner: RunnerConfig = Field(default_factory=RunnerConfig, description="Fan-out of generation and evaluation.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="MLflow names.")
-    eval_episodes: int | None = Field(None, gt=0, le=10_000, description="Override every setting's episode count.")
+    eval_episodes: int | None = Field(None, gt=0, le=seeds.MAX_EPISODES,
+                                      description="Override every setting's episode count.")
     timeouts: TimeoutConfig = Field(default_factory=TimeoutConfig, description="Bounds on hung work.")
     work_dir: str = Field(default_factory=_work_dir, description="Where EC-Gen data and the base checkpoint are kept.")
     checkpoint: str | None = Field(None, description="Register this existing checkpoint directory (relative to the "
@@ -337,7 +338,8 @@ class LoopConfig(_Cfg):
     replicate: int = Field(0, ge=0, lt=seeds.REPLICATES, description="Replicate of the arm: its own collection seed "
                            "blocks and adapter training seed (`envs.seeds`), from the same W_base; 0 is the "
                            "arm as it always ran.")
-    eval_episodes: int | None = Field(None, gt=0, le=10_000, description="Override every setting's episode count.")
+    eval_episodes: int | None = Field(None, gt=0, le=seeds.MAX_EPISODES,
+                                      description="Override every setting's episode count.")
     # The default learning step (adapters on the action expert, one row per policy call, residual fusion
     # with alpha 0.5, relabelled failures) was chosen by `python -m bench.strategies` and `bench.secl`
     # (docs/results.md); the paper's values are the `paper` profile.

@@ -35,7 +35,7 @@ def submit(executor: Executor, model: Model, settings: list[Setting], cfg: LoopC
            log: RoundLog) -> list:
     """One `collect` job per boundary setting, on the round's block of collection seeds."""
     block = seeds.collection_block(cfg.replicate, round_, attempt, cfg.collect.fresh_starts)
-    offset = seeds.collection_offset(cfg.replicate, round_, attempt, cfg.collect.fresh_starts)
+    offset = seeds.block_offset(block)
     log.collect_block(block)
     return submit_all(executor, "collect", [dict(model=model, setting=s, cfg=cfg.collect, rollout=cfg.rollout,
                                                  seed_offset=offset) for s in settings])
