@@ -11,6 +11,8 @@ lineage's alias is never moved. Arms:
 - `default`: the profile as it is (own successes plus failures relabelled with the goal they
   reached, `collect.hindsight`);
 - `successes_only`: the same without relabelled failures;
+- `placebo`: the same relabelled failures, cut at the same steps, each labelled with a goal it
+  did not reach (another relabelled episode's; `collect.hindsight_placebo`);
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
@@ -45,10 +47,11 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "plain_lora", "paper", "control", "advantage", "none")
+ARMS = ("default", "successes_only", "placebo", "plain_lora", "paper", "control", "advantage", "none")
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
     "default": {},
     "successes_only": {"collect.hindsight": 0},
+    "placebo": {"collect.hindsight_placebo": True},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
     "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure

@@ -162,9 +162,16 @@ class CollectConfig(_Cfg):
                                "rejected candidate moves on).")
     hindsight: int = Field(24, ge=0, description="Most failed attempts per boundary setting kept as successes for the "
                            "goal they reached (hindsight relabelling, `sentinel/hindsight.py`: the cube held in the "
-                           "air "
-                           "or moved on the table; the goal in the state vector rewritten, the episode cut where it "
-                           "first got there), on top of the kept successes. 0: off. Not with 'advantage' or 'expert'.")
+                           "air or moved on the table; the goal in the state vector rewritten, the episode cut at the "
+                           "first step the task's own success function holds there, checked on the recorded "
+                           "simulator state), on top of the kept successes. 0: off. Not with 'advantage' or "
+                           "'expert'.")
+    hindsight_support: bool = Field(True, description="Relabel only to goals inside the setting's goal support "
+                                    "(`envs/goals.py`: the box its goals are drawn from). False: any place the cube "
+                                    "came to rest.")
+    hindsight_placebo: bool = Field(False, description="A control: the relabelled failures keep their cut but get "
+                                    "another relabelled episode's goal, one the task confirms they did not reach "
+                                    "(same count, lengths and goal distribution; the goal unrelated to the actions).")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -178,6 +185,9 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
                              f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
                              f"hindsight={self.hindsight} (set collect.hindsight to 0 for {self.strategy!r})")
+        if self.hindsight_placebo and not self.hindsight:
+            raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
+                             "it needs collect.hindsight > 0, got hindsight=0")
         if self.starts * self.attempts > seeds.COLLECT_BLOCK:
             raise ValueError(f"collect.starts x collect.attempts must be <= {seeds.COLLECT_BLOCK} (one block of "
                              f"collection seeds), got starts={self.starts}, attempts={self.attempts}")

@@ -49,6 +49,7 @@ class Rollout:
     action_mask: np.ndarray | None = field(default=None, repr=False)  # (steps,) 0: not imitated (None: all 1)
     advantage: float | None = None  # 'advantage' collection: success minus its start's success rate
     relabelled: bool = False  # a failure relabelled with the goal it reached (`sentinel.hindsight`)
+    states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, D) env.get_state() (`states=True`)
     self_labelled = True  # statuses and memories are the policy's own, not labels
 
 
@@ -80,6 +81,12 @@ class EnvBatch:
                 seed=int(s), options={"reconfigure": True} if rebuild else opts)[0]).cpu())
         return torch.cat(out)
 
+    def states(self, rows: torch.Tensor) -> np.ndarray:
+        """(len(rows), D) simulator states (ManiSkill `get_state`) of the episodes `rows`."""
+        if self.vector:
+            return self.envs[0].unwrapped.get_state()[rows].cpu().numpy()
+        return np.concatenate([self.envs[int(r)].unwrapped.get_state().cpu().numpy() for r in rows])
+
     def step(self, actions: torch.Tensor, rows: torch.Tensor):
         """Step the episodes `rows` with `actions` (len(rows), 4) -> obs, success, done of those rows."""
         if self.vector:
@@ -105,20 +112,24 @@ def run_episodes(
     attempts: list[int] | None = None,
     record: bool = False,
     fresh_scene: bool = False,
+    states: bool = False,
 ) -> list[Rollout]:
-    """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed order."""
+    """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed order;
+    `record`: keep observations and actions; `states`: also every step's simulator state (ManiSkill's
+    `get_state`), for checking a relabelled goal with the task's own success function."""
     attempts = attempts if attempts is not None else [0] * len(env_seeds)
     batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
     out: list[Rollout] = []
     for start in range(0, len(env_seeds), batch.size):
         seeds, atts = env_seeds[start:start + batch.size], attempts[start:start + batch.size]
-        out += _run_group(batch, controller, setting, seeds, atts, record)
+        out += _run_group(batch, controller, setting, seeds, atts, record, states)
     return out
 
 
-def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record) -> list[Rollout]:
+def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states=False) -> list[Rollout]:
     n = len(seeds)
     obs = batch.reset(seeds)
+    state_hist: list[list[np.ndarray]] = [[x] for x in batch.states(torch.arange(n))] if states else [[]] * n
     controller.reset([sampler_seed(s, a) for s, a in zip(seeds, attempts)])
     active = torch.arange(n)
     success = torch.zeros(n, dtype=torch.bool)
@@ -139,6 +150,9 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record) ->
             for i, r in enumerate(active.tolist()):
                 obs_hist[r].append(o[i].numpy())
                 act_hist[r].append(action[i].numpy())
+        if states:
+            for r, x in zip(active.tolist(), batch.states(active)):
+                state_hist[r].append(x)
         obs = obs.clone()
         obs[active] = o
         active = active[~d]
@@ -152,7 +166,8 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record) ->
         log = tuple(r.line() for r in controller.log if r.env == i and r.step < T)
         res.append(Rollout(setting.name, setting.instruction, seeds[i], sampler_seed(seeds[i], attempts[i]),
                            bool(success[i]), T, o.astype(np.float32), a.astype(np.float32),
-                           np.array(status_hist[i][:T], np.int8), tuple(mem_hist[i][:T]), log))
+                           np.array(status_hist[i][:T], np.int8), tuple(mem_hist[i][:T]), log,
+                           states=np.stack(state_hist[i][: T + 1]).astype(np.float32) if states else None))
     return res
 
 

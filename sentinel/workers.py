@@ -143,14 +143,16 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     if cfg.strategy == "successes":
         seeds = [base + i for i in range(cfg.starts * cfg.attempts)]
         with env_batch(setting, rollout, len(seeds)) as envs:
-            rolls = run_episodes(envs, ctl, setting, seeds, record=True)
+            rolls = run_episodes(envs, ctl, setting, seeds, record=True, states=bool(cfg.hindsight))
+            relabelled = hindsight(envs, setting, rolls, cfg)
         kept = [r for r in rolls if r.success]
         per_start = [[r.success] for r in rolls]
     else:
         seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
         atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
         with env_batch(setting, rollout, len(seeds)) as envs:
-            rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True)
+            rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True, states=bool(cfg.hindsight))
+            relabelled = hindsight(envs, setting, rolls, cfg)
         groups = [rolls[i:i + cfg.attempts] for i in range(0, len(rolls), cfg.attempts)]
         per_start = [[r.success for r in g] for g in groups]
         varying_groups = [g for g in groups if 0 < sum(r.success for r in g) < len(g)]
@@ -160,8 +162,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
             kept = [r for g in varying_groups for r in g if r.success]
     if cfg.strategy != "advantage":
         kept = kept[: cfg.budget]
-    if cfg.hindsight:
-        kept += hindsight_rollouts(rolls, setting.family, cfg)
+    kept = [dataclasses.replace(r, states=None) for r in kept] + relabelled  # states stay in the worker
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -175,11 +176,43 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     )
 
 
-def hindsight_rollouts(rolls: list[Rollout], family: str, cfg: CollectConfig) -> list[Rollout]:
+class SimTask:
+    """`sentinel.hindsight.Task` on a CPU env of the setting (`envs.goals`): its goal support and
+    its own success function at a recorded state. It leaves the env in the last state it checked."""
+
+    def __init__(self, env, family: str):
+        from envs import goals
+
+        self.env, self.family, self._goals = env, family, goals
+
+    def inside(self, goal: np.ndarray) -> bool:
+        return self._goals.inside_support(self.env, self.family, goal)
+
+    def success(self, state: np.ndarray, goal: np.ndarray) -> bool:
+        return self._goals.success_at(self.env, self.family, state, goal)
+
+
+def hindsight(envs: EnvBatch, setting: Setting, rolls: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
+    """The relabelled failures of a collection task (`cfg.hindsight` of them at most), checked by
+    the task on a CPU env of the batch (a GPU batch gets one of its own); run after the task's
+    episodes, inside `env_batch`, since the check moves the env's state."""
+    if not cfg.hindsight or setting.family == "stack_cube":
+        return []
+    if envs.vector:
+        env = make_env(setting, backend="cpu")
+        try:
+            return hindsight_rollouts(rolls, setting.family, cfg, SimTask(env, setting.family))
+        finally:
+            env.close()
+    return hindsight_rollouts(rolls, setting.family, cfg, SimTask(envs.envs[0], setting.family))
+
+
+def hindsight_rollouts(rolls: list[Rollout], family: str, cfg: CollectConfig, task=None) -> list[Rollout]:
     """At most `cfg.hindsight` failures of `rolls` (start-major, `cfg.attempts` per start)
-    relabelled as successes for the goal they reached (`sentinel.hindsight`), taken attempt by
-    attempt across the starts, so they spread over as many starts as possible."""
-    from sentinel.hindsight import relabel
+    relabelled as successes for the goal they reached, confirmed by `task` (`sentinel.hindsight`),
+    taken attempt by attempt across the starts, so they spread over as many starts as possible;
+    `cfg.hindsight_placebo`: the same ones labelled with goals they did not reach."""
+    from sentinel import hindsight as her
 
     per = cfg.attempts if cfg.strategy != "successes" else 1
     order = sorted(range(len(rolls)), key=lambda i: (i % per, i))
@@ -187,9 +220,9 @@ def hindsight_rollouts(rolls: list[Rollout], family: str, cfg: CollectConfig) ->
     for i in order:
         if len(out) >= cfg.hindsight:
             break
-        if not rolls[i].success and (r := relabel(rolls[i], family)) is not None:
+        if not rolls[i].success and (r := her.relabel(rolls[i], family, task, support=cfg.hindsight_support)):
             out.append(r)
-    return out
+    return her.placebo(out, [r for r in rolls if not r.success], task) if cfg.hindsight_placebo else out
 
 
 def advantage_rollouts(groups: list[list[Rollout]], budget: int) -> list[Rollout]:

@@ -311,3 +311,48 @@ def test_lean_fast_paths_change_nothing(name, monkeypatch):
     monkeypatch.setattr(lean, "adopt", lambda agent: None)
     plain, _ = _expert_trace(setting, [0, 1])
     assert len(fast) == len(plain) and all(torch.equal(a, b) for a, b in zip(fast, plain))
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", ["pick_nominal", "push_nominal", "pull_nominal"])
+def test_the_goal_check_at_a_recorded_state_is_the_tasks_own_success(name):
+    """`envs.goals.success_at` on each recorded state of an expert episode gives the success the
+    env reported at that step; the same state with the goal moved away is no success."""
+    from envs import goals
+
+    setting = load_grid("default")[name]
+    env, expert = make_env(setting, backend="cpu"), make_expert(setting.family)
+    try:
+        obs, _ = env.reset(seed=setting.seed + 3)
+        expert.reset(env)
+        states, reported, done = [env.unwrapped.get_state()[0].numpy().copy()], [False], False
+        while not done:
+            obs, _, term, trunc, info = env.step(expert.act(env))
+            states.append(env.unwrapped.get_state()[0].numpy().copy())
+            reported.append(bool(info["success"][0]))
+            done = bool(term[0]) or bool(trunc[0])
+        goal = obs[0, LAYOUT["target_pos"]].numpy()
+        assert reported[-1], "the expert should solve this seed"
+        assert [goals.success_at(env, setting.family, s, goal) for s in states] == reported
+        assert not goals.success_at(env, setting.family, states[-1], goal + np.array([0.0, 0.15, 0.0]))
+    finally:
+        env.close()
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("name", ["pick_wide_spawn_heavy", "pick_large_cube_noisy", "push_tight_goal",
+                                  "push_wide_spawn_disturbed", "pull_nominal"])
+def test_every_goal_a_setting_draws_lies_in_its_goal_support(name):
+    from envs import goals
+
+    setting = load_grid("default")[name]
+    env = make_env(setting, backend="cpu")
+    try:
+        for i in range(12):
+            env.reset(seed=setting.seed + i)
+            truth = goals.task_goal(env, setting.family)
+            assert goals.inside_support(env, setting.family, truth)
+        lo, hi = goals.goal_support(env, setting.family)
+        assert not goals.inside_support(env, setting.family, hi + 0.02)
+    finally:
+        env.close()

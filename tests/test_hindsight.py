@@ -98,3 +98,62 @@ def test_relabelled_goal_fields_keep_the_observation_noise_of_the_episode():
     true_rel = goal - clean.obs[:13, LAYOUT["object_pos"]]
     err = 0.3 - np.median(noisy_obs[:, tgt], axis=0)  # the median's error on the episode's own goal (0.3)
     np.testing.assert_allclose(r.obs[:, rel] - true_rel, noise[:13, 3:6] + err, atol=1e-5)  # the step's noise
+
+
+class StepTask:
+    """A fake `hindsight.Task`: a recorded state is [step]; the task succeeds from step `from_step`
+    on at the goal the cube reached, never elsewhere; goals with x > `x_max` lie outside the support."""
+
+    def __init__(self, roll: Rollout, from_step: int, x_max: float = 1.0):
+        self.reached, self.from_step, self.x_max = roll.obs[-1, LAYOUT["object_pos"]], from_step, x_max
+        self.checked: list[int] = []
+
+    def inside(self, goal):
+        return goal[0] <= self.x_max
+
+    def success(self, state, goal):
+        self.checked.append(int(state[0]))
+        return int(state[0]) >= self.from_step and np.linalg.norm(goal - self.reached) < 1e-6
+
+
+def with_states(r: Rollout) -> Rollout:
+    return Rollout(**{**r.__dict__, "states": np.arange(r.steps + 1, dtype=np.float32)[:, None]})
+
+
+def test_the_tasks_own_check_decides_the_cut_and_a_goal_it_never_confirms_is_dropped():
+    roll = with_states(failed(lift_then_hold()))
+    r = relabel(roll, "pick_cube", StepTask(roll, from_step=15))     # e.g. the robot is static only from step 15
+    assert r is not None and r.steps == 15 and r.obs.shape == (16, 32) and r.states is None
+    assert relabel(roll, "pick_cube", StepTask(roll, from_step=99)) is None      # never a success there
+    task = StepTask(roll, from_step=2)
+    assert relabel(roll, "pick_cube", task).steps == 4 and min(task.checked) == 4  # no cut below min_steps
+    with pytest.raises(ValueError, match="simulator states"):
+        relabel(failed(lift_then_hold()), "pick_cube", task)
+
+
+def test_a_goal_outside_the_settings_support_is_relabelled_only_when_support_is_off():
+    roll = with_states(failed(lift_then_hold()))                  # ends at x = 0.05
+    task = StepTask(roll, from_step=12, x_max=0.0)
+    assert relabel(roll, "pick_cube", task) is None
+    assert relabel(roll, "pick_cube", task, support=False).steps == 12
+
+
+def test_the_placebo_keeps_count_and_cuts_but_labels_each_with_a_goal_it_did_not_reach():
+    paths = [lift_then_hold() + np.array([0.03 * s, 0.0, 0.0]) for s in range(4)]
+    rolls = [with_states(failed(p, seed=s)) for s, p in enumerate(paths)]
+    cfg = CollectConfig(starts=4, attempts=1, hindsight=4)
+    real = hindsight_rollouts(rolls, "pick_cube", cfg)
+    fake = hindsight_rollouts(rolls, "pick_cube", cfg.model_copy(update={"hindsight_placebo": True}))
+    assert len(fake) == len(real) == 4
+    tgt = LAYOUT["target_pos"]
+    for r, f in zip(real, fake):
+        assert (f.env_seed, f.steps, f.relabelled, f.success) == (r.env_seed, r.steps, True, True)
+        np.testing.assert_array_equal(f.actions, r.actions)
+        assert np.linalg.norm(f.obs[-1, tgt] - f.obs[-1, LAYOUT["object_pos"]]) > 0.01   # not where it ended
+    assert sorted(map(tuple, (f.obs[0, tgt].round(4) for f in fake))) == \
+        sorted(map(tuple, (r.obs[0, tgt].round(4) for r in real)))                      # the same goals, permuted
+
+
+def test_the_placebo_needs_relabelling_on():
+    with pytest.raises(ValidationError, match="hindsight_placebo"):
+        CollectConfig(hindsight=0, hindsight_placebo=True)

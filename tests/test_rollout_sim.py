@@ -66,6 +66,37 @@ def test_paper_strategy_keeps_every_success_up_to_budget(smoke_checkpoint, pick,
         assert np.array_equal(a.obs, b.obs) and np.array_equal(a.actions, b.actions)
 
 
+def test_relabelled_failures_are_task_confirmed_in_support_and_their_placebo_matches_them():
+    """Collection with hindsight on a setting where the smoke policy often lifts the cube but misses
+    the 1 cm goal: each relabelled episode is one of the failed attempts, cut no longer than it ran,
+    at a goal inside the setting's support; the placebo relabels the same attempts, cut at the same
+    steps, with other goals; no simulator state leaves the worker."""
+    from envs import goals
+    from envs.factory import make_env
+    from envs.observation import LAYOUT
+
+    setting = load_grid("default")["pick_tight_goal"]
+    cfg = CollectConfig(strategy="multi_attempt", starts=4, attempts=2, budget=100, hindsight=6)
+    st = workers.collect_setting("tests/data/smoke_policy", setting, cfg)
+    pl = workers.collect_setting("tests/data/smoke_policy", setting, cfg.model_copy(update={"hindsight_placebo": True}))
+    failed = {s for s, _, ok in st.episodes if not ok}
+    real = [r for r in st.rollouts if r.relabelled]
+    assert 1 <= len(real) <= 6 and st.relabelled == len(real)
+    assert all(r.states is None for r in st.rollouts + pl.rollouts)
+    env = make_env(setting, backend="cpu")
+    try:
+        for r in real:
+            assert r.env_seed in failed and r.success and 4 <= r.steps <= setting.max_episode_steps
+            assert goals.inside_support(env, "pick_cube", np.median(r.obs[:, LAYOUT["target_pos"]], axis=0))
+    finally:
+        env.close()
+    fake = [r for r in pl.rollouts if r.relabelled]
+    key = lambda r: (r.env_seed, r.sampler_seed, r.steps)  # noqa: E731
+    assert [key(r) for r in fake] == [key(r) for r in real]
+    tgt = LAYOUT["target_pos"]
+    assert all(np.linalg.norm(f.obs[0, tgt] - r.obs[0, tgt]) > 0.01 for f, r in zip(fake, real))
+
+
 @pytest.mark.parametrize("setting_name", ["pick_nominal", "stack_nominal"])
 def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoint, setting_name):
     """K = 1 (one env, episodes in turn) and K = 8 (eight envs, one batched policy call per step,
