@@ -1,6 +1,6 @@
 """Arms x rounds of the SECL loop through the real flows, judged paired on held-out seeds.
 
-    python -m bench.secl [--arms default] [--rounds 3] [--replicates 1] [--final dev|test]
+    python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--final dev|test]
                          [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
                          [--work DIR] [--workers 2]
 
@@ -13,7 +13,9 @@ pretrain flow as `bench-base`; arm lineages are `bench-<arm>`.
 The final evaluation reads the dev seed block (`--final dev`, the default: the seeds every default
 was chosen on) or the sealed test block (`--final test`: read by nothing else, `envs/seeds.py`);
 run it once, for the final table. `--replicates R` runs each arm R times from the same W_base,
-each replicate with its own collection seeds and training seed and its own lineage.
+each replicate with its own collection seeds and training seed and its own lineage. Arms compare
+at equal learning rounds: `--rounds` counts promoted rounds, a rejected one retried on fresh
+collection seeds up to `--retries` times (the table reports promoted and rejected per model).
 
 Prints the table of every deployed model and Table 4 and, last, one JSON object: `boundary_gain`,
 `boundary_gain_ci_low`, `mastered_drop` (positive = worse) of the first arm's replicate 0,
@@ -40,6 +42,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--arms", default="default", help=f"comma-separated, of {', '.join(ARMS)}")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--replicates", type=int, default=1, help="replicates of each arm (own seeds and lineage)")
+    ap.add_argument("--retries", type=int, default=2, help="a rejected round is retried up to this many times "
+                    "(arms compare at equal promoted rounds; 0: a rejected round counts)")
     ap.add_argument("--final", choices=["dev", "test"], default="dev",
                     help="seed block of the final evaluation; 'test' is the sealed block, read once")
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
-        check_arms(arms, args.rounds, args.replicates, args.final)
+        check_arms(arms, args.rounds, args.replicates, args.final, args.retries)
         loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
         ap.error(str(e))
@@ -75,7 +79,8 @@ def main(argv: list[str] | None = None) -> dict:
         pretrain(profile=args.profile, overrides={"tracking": base, "checkpoint": args.checkpoint})
         out = ablation(arms=arms, rounds=args.rounds, profile=args.profile,
                        overrides={**ov.as_mapping(args.overrides), "tracking": base}, prefix="bench",
-                       workers=args.workers, replicates=args.replicates, final=args.final)
+                       workers=args.workers, replicates=args.replicates, final=args.final,
+                       retries=args.retries)
     out |= {"minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
     print(json.dumps(out))
     return out

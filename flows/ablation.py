@@ -61,9 +61,9 @@ SMOKE_PAPER = {"collect.starts": 8, "collect.budget": 8}  # the paper arm's coll
 DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]
 
 
-def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "dev") -> None:
-    """Bad arms, rounds, replicates or final block: an error naming the field and the value, before
-    anything runs."""
+def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "dev", retries: int = 0) -> None:
+    """Bad arms, rounds, replicates, final block or retries: an error naming the field and the value,
+    before anything runs."""
     if not arms:
         raise ValueError("ablation.arms: empty; name at least one of " + ", ".join(ARMS))
     if bad := [a for a in arms if a not in ARMS]:
@@ -74,6 +74,8 @@ def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "
         raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
     if not 1 <= replicates <= seeds.REPLICATES:
         raise ValueError(f"ablation.replicates must be in [1, {seeds.REPLICATES}], got {replicates}")
+    if not 0 <= retries < seeds.ATTEMPTS:
+        raise ValueError(f"ablation.retries must be in [0, {seeds.ATTEMPTS - 1}], got {retries}")
     if final not in seeds.BLOCKS:
         raise ValueError(f"ablation.final must be one of {', '.join(seeds.BLOCKS)}, got {final!r}")
 
@@ -101,11 +103,23 @@ def arm_config(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix
     return loop_config(profile, {**(overrides or {}), **arm_overrides(arm, profile, base, rounds, prefix, replicate)})
 
 
-def rounds_done(client, experiment: str, variant: str) -> int:
-    """Rounds of the arm that ended (finished or rejected): what a resumed run does not repeat."""
+def round_counts(client, experiment: str, variant: str, retries: int = 0) -> dict[str, Any]:
+    """An arm's rounds so far: `promoted`, `rejected` (candidates the gate turned down) and
+    `gave_up` (a round rejected `retries` + 1 times; only with `retries` > 0)."""
     exp = client.get_experiment_by_name(experiment)
     runs = client.search_runs([exp.experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.variant` = '{variant}'")
-    return sum(r.data.tags.get("secl.status") in ("finished", "rejected") for r in runs)
+    status = [(r.data.tags.get("secl.status"), int(r.data.tags.get("secl.attempt", "0"))) for r in runs]
+    return {"promoted": sum(s == "finished" for s, _ in status), "rejected": sum(s == "rejected" for s, _ in status),
+            "gave_up": retries > 0 and any(s == "rejected" and a >= retries for s, a in status)}
+
+
+def rounds_left(client, experiment: str, variant: str, rounds: int, retries: int = 0) -> int:
+    """What a resumed run still has to run of an arm's `rounds`: with `retries` 0 rounds that ended
+    (finished or rejected) count; with retries, promoted ones, and a round given up ends the arm."""
+    c = round_counts(client, experiment, variant, retries)
+    if retries == 0:
+        return max(rounds - c["promoted"] - c["rejected"], 0)
+    return 0 if c["gave_up"] else max(rounds - c["promoted"], 0)
 
 
 def first_boundary(client, experiment: str, variant: str) -> list[str]:
@@ -117,16 +131,17 @@ def first_boundary(client, experiment: str, variant: str) -> list[str]:
 
 
 def judge_arms(results: dict[str, list], names: list[str], boundary: list[str], mastered: list[str],
-               minutes: dict[str, float]) -> dict[str, dict]:
+               minutes: dict[str, float], counts: dict[str, dict] | None = None) -> dict[str, dict]:
     """Each deployed model's final evaluation (an arm's replicate, `replicate_name`) paired with
-    W_base's: pooled change on the round-0 boundary and on the settings W_base had mastered."""
+    W_base's: pooled change on the round-0 boundary and on the settings W_base had mastered, with
+    the rounds behind it (`round_counts`)."""
     from sentinel import verdict
 
     table = {}
     for name in names:
         t = verdict.verdict_table(verdict.pair(results["W_base"], results[name]),
                                   {"boundary": boundary, "mastered": mastered})
-        table[name] = verdict.gain_and_drop(t) | {"minutes": minutes.get(name, 0.0)}
+        table[name] = verdict.gain_and_drop(t) | {"minutes": minutes.get(name, 0.0)} | (counts or {}).get(name, {})
     return table
 
 
@@ -151,7 +166,7 @@ def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, 
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
                  mastered: float, table: dict, rounds: int, source: str, final: str = "dev",
                  results: dict[str, list] | None = None, pooled: dict[str, dict] | None = None,
-                 replicates: int = 1) -> pd.DataFrame:
+                 replicates: int = 1, retries: int = 0) -> pd.DataFrame:
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
     reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per deployed
     model as `ablation/final.json`, its every episode (seed and seed namespace) as
@@ -171,7 +186,7 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
         f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
     rid = run.info.run_id
     params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary),
-              "final": final, "replicates": replicates}
+              "final": final, "replicates": replicates, "retries": retries}
     for k, v in params.items():
         client.log_param(rid, k, str(v))
     client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
@@ -196,14 +211,16 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 @flow(name="ablation", log_prints=True)
 def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
              overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2,
-             replicates: int = 1, final: Literal["dev", "test"] = "dev") -> dict:
+             replicates: int = 1, final: Literal["dev", "test"] = "dev", retries: int = 2) -> dict:
     """Run `rounds` rounds of every replicate of every arm (resuming), then the paired final
     evaluation on the `final` seed block (dev, or the sealed test block: `envs.seeds`) and Table 4.
     `overrides` (dotted keys) change the profile for every arm; each arm's own changes come on top
-    (`ARM_CHANGES`); replicate k > 0 of an arm is the lineage `<prefix>-<arm>-r<k>`."""
+    (`ARM_CHANGES`); replicate k > 0 of an arm is the lineage `<prefix>-<arm>-r<k>`. Arms compare at
+    equal learning rounds: each runs until `rounds` rounds are promoted, a rejected round retried up
+    to `retries` times on fresh collection seeds (`LoopConfig.retries`; 0: rejected rounds count)."""
     from flows.secl import secl
 
-    check_arms(arms, rounds, replicates, final)
+    check_arms(arms, rounds, replicates, final, retries)
     t0 = time.perf_counter()
     overrides = dict(overrides or {})
     loop = loop_config(profile, overrides)
@@ -218,13 +235,18 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
         raise tracking.TrackingError(f"tracking.model_name: '{base.model_name}' has no round-0 version (run the "
                                      f"pretrain flow first)")
     minutes: dict[str, float] = {}
+    counts: dict[str, dict] = {}
     for name, (arm, r) in which.items():
-        left = rounds - rounds_done(client, base.experiment, name)
+        left = rounds_left(client, base.experiment, name, rounds, retries)
         t_arm = time.perf_counter()
         if left > 0:
-            secl(profile=profile, overrides={**overrides, **arm_overrides(arm, profile, base, left, prefix, r)})
+            secl(profile=profile, overrides={**overrides, **arm_overrides(arm, profile, base, left, prefix, r),
+                                             "retries": retries})
         minutes[name] = round((time.perf_counter() - t_arm) / 60, 1)
-        print(f"{name}: {rounds} round(s) done ({minutes[name]} min this run)", flush=True)
+        counts[name] = round_counts(client, base.experiment, name, retries)
+        print(f"{name}: {counts[name]['promoted']} round(s) promoted, {counts[name]['rejected']} candidate(s) "
+              f"rejected{' (gave up a round)' if counts[name]['gave_up'] else ''} ({minutes[name]} min this run)",
+              flush=True)
 
     ref = next(iter(configs), None)
     boundary = first_boundary(client, base.experiment, ref) if ref else []
@@ -248,14 +270,16 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
                                              seed_offset=offset, cache=cache, repeat=1)
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
     names = [*configs, *(["none"] if "none" in arms else [])]
-    table = judge_arms(results, names, boundary, mastered, minutes)
+    table = judge_arms(results, names, boundary, mastered, minutes, counts)
     pooled = pool_replicates(results, arms, replicates, boundary, mastered)
     print(f"final block: {final}; round-0 boundary: {boundary}; mastered: {mastered}")
-    print(f"{'model':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s}")
+    print(f"{'model':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s} "
+          f"{'promoted':>8s} {'rejected':>8s}")
     for name, r in table.items():
         ci = r["boundary_ci"] or [float("nan")] * 2
         print(f"{name:14s} {r['boundary_gain'] or 0:+14.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}] "
-              f"{r['mastered_drop'] or 0:+14.3f} {r['minutes']:8.1f}")
+              f"{r['mastered_drop'] or 0:+14.3f} {r['minutes']:8.1f} {r.get('promoted', 0):8d} "
+              f"{r.get('rejected', 0):8d}{'  gave up a round' if r.get('gave_up') else ''}")
     if replicates > 1:
         print("mean over replicates, hierarchical 95% interval (replicates, then pairs within settings):")
         for arm, row in pooled.items():
@@ -266,7 +290,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     lineages = {n: c.tracking.model_name for n, c in configs.items()}
     t4 = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
                       f"{w_base.name} v{w_base.version}", final=final, results=results, pooled=pooled,
-                      replicates=replicates)
+                      replicates=replicates, retries=retries)
     print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
     if len(t4):
         print(t4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
@@ -279,4 +303,4 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             "replicate_gain": main_pooled and main_pooled["diff"],
             "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
             "arms": table, "pooled": pooled, "boundary": boundary, "mastered": mastered, "rounds": rounds,
-            "replicates": replicates, "final": final, "minutes": round((time.perf_counter() - t0) / 60, 1)}
+            "replicates": replicates, "final": final, "retries": retries, "minutes": round((time.perf_counter() - t0) / 60, 1)}

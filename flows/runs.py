@@ -67,6 +67,21 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed, parent_run_id: s
     return Round(run.info.run_id, k, parent_run_id, {"attempt": attempt, "seconds": {}, "started": started})
 
 
+def next_round(outcomes: list[dict], rounds: int, retries: int) -> str | None:
+    """Why a flow run stops after `outcomes` (its rounds so far, `end_round`'s dicts), or None to run
+    another round (`LoopConfig.rounds` and `retries`)."""
+    last = outcomes[-1] if outcomes else None
+    if last and last["status"] not in ("finished", "rejected"):
+        return f"stopping after round {last['round']}: {last['reason']}"
+    if retries == 0:
+        return f"{rounds} round(s) run" if len(outcomes) >= rounds else None
+    if last and last["status"] == "rejected" and last.get("attempt", 0) >= retries:
+        return (f"gave up round {last['round']}: the gate rejected {last['attempt'] + 1} candidates "
+                f"(retries {retries})")
+    promoted = sum(o["status"] == "finished" for o in outcomes)
+    return f"{promoted} round(s) promoted" if promoted >= rounds else None
+
+
 def record_grid_change(client: MlflowClient, rnd: Round, change: dict[str, list[str]] | None) -> None:
     if change:
         client.set_tag(rnd.run_id, "secl.grid_change", json.dumps(change))

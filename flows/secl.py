@@ -18,7 +18,8 @@ after a round has finished and everything it produced is logged, under the linea
 lock, only if it still names the version the round started from, and only if the promotion
 gate passes (a sequential non-inferiority test on the mastered settings,
 sentinel/noninferiority.py); a rejected candidate is registered with its reason, and the next
-round starts again from the deployed version on new collection seeds.
+round starts again from the deployed version on new collection seeds (`retries` > 0: the
+flow run counts promoted rounds and retries a rejected one up to that many times).
 
 Before any compute: the config and grid are validated, the tracking server must answer, what
 an earlier crashed run left in Running is reconciled (`flows/recovery.py`), and a grid that
@@ -103,16 +104,14 @@ def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = No
     outcomes: list[dict] = []
     try:
         with dask_address(cfg.runner) as address:
-            for _ in range(cfg.rounds):
+            while (stop := runs.next_round(outcomes, cfg.rounds, cfg.retries)) is None:
                 one_round = secl_round.with_options(task_runner=task_runner(address),
                                                     timeout_seconds=cfg.timeouts.round_s)
                 outcome = one_round(cfg, settings, parent, change)
                 outcomes.append(outcome)
                 if outcome["status"] == "rejected":  # the next round starts again from the deployed version
                     print(f"round {outcome['round']} rejected: {outcome['reason']}")
-                elif outcome["status"] != "finished":
-                    print(f"stopping after round {outcome['round']}: {outcome['reason']}")
-                    break
+            print(stop)
         summary = report.close_parent(client, cfg, parent, outcomes)
         create_markdown_artifact(summary, key="secl-summary", description="SECL rounds of this flow run")
     except BaseException as e:

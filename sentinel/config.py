@@ -344,7 +344,13 @@ class LoopConfig(_Cfg):
     variant: str = Field("main", min_length=1, description="Name of this lineage's arm (tag `secl.variant` on every "
                          "run and version): one registered model per variant, so arms compare side by side.")
     grid: str = Field("default", description="Settings grid (name or YAML path).")
-    rounds: int = Field(1, gt=0, description="SECL rounds in this flow run.")
+    rounds: int = Field(1, gt=0, description="SECL rounds in this flow run: with `retries` 0, rounds tried (a "
+                        "rejected one among them); with `retries` > 0, rounds promoted.")
+    retries: int = Field(0, ge=0, lt=seeds.ATTEMPTS, description="Rejected candidates retried per round. 0: a round "
+                         "the gate rejects counts as one of `rounds` (the next one starts again from the deployed "
+                         "version, on new collection seeds). r > 0: `rounds` counts promoted rounds; a rejected "
+                         "round is tried again on its next collection block, up to r times, and a round rejected "
+                         "r + 1 times ends the flow run ('gave up'), so arms compare at equal learning rounds.")
     replicate: int = Field(0, ge=0, lt=seeds.REPLICATES, description="Replicate of the arm: its own collection seed "
                            "blocks and adapter training seed (`envs.seeds`), from the same W_base; 0 is the "
                            "arm as it always ran.")

@@ -180,6 +180,25 @@ def test_an_empty_boundary_ends_the_round_cleanly(harness, store, tmp_path):
     assert "injected failure in fuse" in page
 
 
+def test_a_rejected_round_is_retried_on_fresh_seeds_until_its_retries_are_spent(harness, store, monkeypatch):
+    """`retries` 1: `rounds` counts promoted rounds; a gate that rejects every candidate gets two
+    tries of the round, each on its own collection block, and then the flow run gives up."""
+    from flows.secl import secl
+    from sentinel.secl import gate
+
+    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(False, "injected rejection", test))
+    deployed = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name,
+                                                                                               "deployed").version
+    out = secl("smoke", loop_cfg(store, rounds=1, retries=1))
+    assert [(o["status"], o["attempt"]) for o in out["rounds"]] == [("rejected", 0), ("rejected", 1)]
+    assert len({o["round"] for o in out["rounds"]}) == 1
+    tried = runs(store, "round")[-2:]
+    assert tried[0].data.params["collect.seed_block"] != tried[1].data.params["collect.seed_block"]
+    assert [r.data.tags["secl.status"] for r in tried] == ["rejected", "rejected"]
+    mv = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name, "deployed")
+    assert mv.version == deployed
+
+
 def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path, dask_scheduler, sqlite_uri):
     """The pretrain flow without a given checkpoint: EC-Gen shards fan out, L_DCoT trains, the
     data is an MLflow dataset input and the policy's thoughts are an artifact."""

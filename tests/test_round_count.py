@@ -1,0 +1,66 @@
+"""How many rounds a flow run and an ablation arm run (`LoopConfig.rounds`, `retries`): a rejected
+round counts with retries 0; with retries, promoted rounds count and a round rejected retries + 1
+times is given up. No services."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+
+from flows import ablation
+from flows.runs import next_round
+from sentinel.config import LoopConfig
+
+
+def out(status: str, round_: int, attempt: int = 0) -> dict:
+    return {"status": status, "round": round_, "attempt": attempt, "reason": f"{status} reason"}
+
+
+def test_without_retries_every_round_tried_counts():
+    assert next_round([], 2, 0) is None
+    assert next_round([out("rejected", 1)], 2, 0) is None
+    assert next_round([out("rejected", 1), out("finished", 1, 1)], 2, 0) == "2 round(s) run"
+
+
+def test_with_retries_promoted_rounds_count_and_a_round_is_given_up_after_its_last_retry():
+    runs = [out("finished", 1), out("rejected", 2, 0), out("rejected", 2, 1)]
+    assert next_round(runs[:1], 2, 2) is None
+    assert next_round(runs, 2, 2) is None                          # round 2 has one retry left
+    assert next_round(runs + [out("finished", 2, 2)], 2, 2) == "2 round(s) promoted"
+    assert "gave up round 2" in next_round(runs + [out("rejected", 2, 2)], 2, 2)
+    assert "3 candidates" in next_round(runs + [out("rejected", 2, 2)], 2, 2)
+
+
+def test_a_round_that_cannot_go_on_stops_the_flow_run_either_way():
+    for retries in (0, 2):
+        assert next_round([out("empty-boundary", 1)], 3, retries) == "stopping after round 1: empty-boundary reason"
+
+
+def test_retries_are_bounded_by_the_collection_blocks_of_a_round():
+    with pytest.raises(ValueError, match="retries"):
+        LoopConfig(retries=10)
+    with pytest.raises(ValueError, match="ablation.retries"):
+        ablation.check_arms(["default"], 3, retries=-1)
+
+
+class Client:
+    """A fake MlflowClient holding round runs with (status, attempt) tags."""
+
+    def __init__(self, rounds):
+        self.rounds = rounds
+
+    def get_experiment_by_name(self, name):
+        return SimpleNamespace(experiment_id="0")
+
+    def search_runs(self, exp, query):
+        return [SimpleNamespace(data=SimpleNamespace(tags={"secl.status": s, "secl.attempt": str(a)}))
+                for s, a in self.rounds]
+
+
+def test_a_resumed_ablation_runs_what_its_arm_still_lacks():
+    c = Client([("finished", 0), ("rejected", 0), ("failed", 1)])
+    assert ablation.rounds_left(c, "e", "default", 3, retries=0) == 1       # finished and rejected both count
+    assert ablation.rounds_left(c, "e", "default", 3, retries=2) == 2       # only the promoted one counts
+    gave_up = Client([("finished", 0), ("rejected", 0), ("rejected", 1), ("rejected", 2)])
+    assert ablation.round_counts(gave_up, "e", "default", 2) == {"promoted": 1, "rejected": 3, "gave_up": True}
+    assert ablation.rounds_left(gave_up, "e", "default", 3, retries=2) == 0
