@@ -163,14 +163,36 @@ def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, 
     return out
 
 
+def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, boundary: list[str],
+                 mastered: list[str]) -> list[dict]:
+    """The re-collect A/A, the noise floor of a learning round: per arm with several replicates, each
+    pair of its replicates (the same algorithm from the same W_base, collected and trained again on
+    other seeds) against each other on the same final seeds, paired, on the boundary and the
+    mastered settings (`verdict.compare`). The `none` arm is the simulator's A/A beside it."""
+    from itertools import combinations
+
+    from sentinel import verdict
+
+    rows = []
+    for arm in arms:
+        names = [replicate_name(arm, r) for r in range(replicates)] if arm != "none" else []
+        for a, b in combinations(names, 2):
+            for scope, settings in (("boundary", boundary), ("mastered", mastered)):
+                if settings:
+                    v = verdict.compare(verdict.pair(results[a], results[b], settings), scope)
+                    rows.append({"arm": arm, "a": a, "b": b} | v.as_dict())
+    return rows
+
+
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
                  mastered: float, table: dict, rounds: int, source: str, final: str = "dev",
                  results: dict[str, list] | None = None, pooled: dict[str, dict] | None = None,
-                 replicates: int = 1, retries: int = 0) -> pd.DataFrame:
+                 replicates: int = 1, retries: int = 0, aa: list[dict] | None = None) -> pd.DataFrame:
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
     reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per deployed
     model as `ablation/final.json`, its every episode (seed and seed namespace) as
-    `ablation/episodes.json`, the replicate means as `ablation/replicates.json`, metrics
+    `ablation/episodes.json`, the replicate means as `ablation/replicates.json`, the re-collect A/A
+    (replicate against replicate, `recollect_aa`) as `ablation/recollect_aa.json`, metrics
     `<name>/boundary_gain`, `<name>/mastered_drop`; param `final` names the seed block."""
     import pandas as pd
 
@@ -201,6 +223,8 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
                                                                  for k, v in row[scope].items()}}
                 for arm, row in pooled.items() for scope in ("boundary", "mastered") if scope in row]
         client.log_table(rid, data=pd.DataFrame(rows), artifact_file="ablation/replicates.json")
+    if aa:
+        client.log_table(rid, data=pd.DataFrame(aa), artifact_file="ablation/recollect_aa.json")
     roundlog.log_step_metrics(client, rid, {f"{a}/{k}": r[k] for a, r in table.items()
                                             for k in ("boundary_gain", "mastered_drop", "minutes")
                                             if r.get(k) is not None}, rounds)
@@ -287,10 +311,18 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             if b:
                 print(f"{arm:14s} {b['diff']:+14.3f} [{b['ci_low']:+.3f}, {b['ci_high']:+.3f}]  "
                       f"{row['replicates']} replicate(s): {', '.join(f'{d:+.3f}' for d in b['per_replicate'])}")
+    aa = recollect_aa(results, arms, replicates, boundary, mastered)
+    if aa:
+        print("re-collect A/A (replicate against replicate of the same arm, paired on the same seeds; the noise "
+              "floor of a learning round):")
+        for row in aa:
+            print(f"  {row['b']:>14s} vs {row['a']:<14s} {row['scope']:9s} {row['diff']:+.3f} "
+                  f"[{row['ci_low']:+.3f}, {row['ci_high']:+.3f}] ({row['gained']} gained, {row['lost']} lost "
+                  f"of {row['n']} pairs)")
     lineages = {n: c.tracking.model_name for n, c in configs.items()}
     t4 = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
                       f"{w_base.name} v{w_base.version}", final=final, results=results, pooled=pooled,
-                      replicates=replicates, retries=retries)
+                      replicates=replicates, retries=retries, aa=aa)
     print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
     if len(t4):
         print(t4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
@@ -302,5 +334,6 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             "control_gain": table["control"]["boundary_gain"] if "control" in table else None,
             "replicate_gain": main_pooled and main_pooled["diff"],
             "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
-            "arms": table, "pooled": pooled, "boundary": boundary, "mastered": mastered, "rounds": rounds,
-            "replicates": replicates, "final": final, "retries": retries, "minutes": round((time.perf_counter() - t0) / 60, 1)}
+            "arms": table, "pooled": pooled, "recollect_aa": aa, "boundary": boundary, "mastered": mastered,
+            "rounds": rounds, "replicates": replicates, "final": final, "retries": retries,
+            "minutes": round((time.perf_counter() - t0) / 60, 1)}

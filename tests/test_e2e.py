@@ -357,7 +357,8 @@ def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_th
     client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
     main_before = client.get_model_version_by_alias("secl-policy-smoke", "deployed").version
     params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1, "replicates": 2,
-                         "final": "test", "overrides": {"videos": False}})
+                         "final": "test", "retries": 0,  # retries: tests/test_flow_integration.py
+                         "overrides": {"videos": False}})
     for attempt in (1, 2):
         r = sh(str(BIN / "prefect"), "deployment", "run", "ablation/arms", "--params", params, "--watch")
         assert "Completed" in r.stdout + r.stderr, (attempt, r.stdout[-2000:], r.stderr[-2000:])
@@ -379,9 +380,13 @@ def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_th
         {0, 1} if promoted else {0})
     final = client.load_table(exp, "ablation/final.json", run_ids=[runs[-1].info.run_id])
     assert list(final["arm"]) == ["plain_lora", "plain_lora-r1", "none"] and set(final["block"]) == {"test"}
+    assert list(final["promoted"][:2] + final["rejected"][:2]) == [1, 1]  # the one round each replicate ran
     assert "plain_lora/boundary_gain" in runs[-1].data.metrics
     pooled = client.load_table(exp, "ablation/replicates.json", run_ids=[runs[-1].info.run_id])
     assert set(pooled[pooled.scope == "boundary"]["arm"]) == {"plain_lora", "none"}
+    aa = client.load_table(exp, "ablation/recollect_aa.json", run_ids=[runs[-1].info.run_id])
+    assert list(aa[aa.scope == "boundary"][["a", "b"]].itertuples(index=False, name=None)) == \
+        [("plain_lora", "plain_lora-r1")]
     assert_seed_namespaces_never_meet(client, exp)
 
 

@@ -64,3 +64,25 @@ def test_a_resumed_ablation_runs_what_its_arm_still_lacks():
     gave_up = Client([("finished", 0), ("rejected", 0), ("rejected", 1), ("rejected", 2)])
     assert ablation.round_counts(gave_up, "e", "default", 2) == {"promoted": 1, "rejected": 3, "gave_up": True}
     assert ablation.rounds_left(gave_up, "e", "default", 3, retries=2) == 0
+
+
+def result(setting: str, wins: list[int]):
+    from sentinel.boundary import Episode, SettingResult
+
+    return SettingResult(setting=setting, successes=sum(wins), episodes=len(wins),
+                         outcomes=[Episode(seed=i, success=bool(w), steps=10) for i, w in enumerate(wins)])
+
+
+def test_the_recollect_aa_pairs_each_arms_replicates_with_each_other_on_the_same_seeds():
+    res = {"W_base": [result("b", [0] * 10), result("m", [1] * 10)],
+           "default": [result("b", [1] * 6 + [0] * 4), result("m", [1] * 10)],
+           "default-r1": [result("b", [1] * 3 + [0] * 7), result("m", [1] * 9 + [0])],
+           "default-r2": [result("b", [1] * 6 + [0] * 4), result("m", [1] * 10)]}
+    rows = ablation.recollect_aa(res, ["default", "none"], 3, ["b"], ["m"])
+    pairs = [(r["a"], r["b"], r["scope"]) for r in rows]
+    assert pairs == [(a, b, s) for a, b in [("default", "default-r1"), ("default", "default-r2"),
+                                            ("default-r1", "default-r2")] for s in ("boundary", "mastered")]
+    first = rows[0]
+    assert (first["diff"], first["gained"], first["lost"], first["n"]) == (-0.3, 0, 3, 10)
+    assert rows[2]["diff"] == 0.0 and rows[2]["ci_low"] == rows[2]["ci_high"] == 0.0   # identical replicates
+    assert ablation.recollect_aa(res, ["default"], 1, ["b"], ["m"]) == []               # one replicate: no A/A
