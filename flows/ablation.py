@@ -17,7 +17,11 @@ lineage's alias is never moved. Arms:
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
 - `advantage`: `collect.strategy: advantage` (failures kept with per-start advantages, FPO);
-- `none`: no SECL; W_base evaluated a second time on the same seeds (the A/A floor).
+- `sharpen`: no training; W_base sampled at the temperature (of `SHARPEN_TEMPERATURES`) whose
+  boundary SR on the dev block comes closest to the first learning arm's final model's there
+  (`match_temperature`), then evaluated like the others: what sharpening alone buys;
+- `none`: no SECL; W_base evaluated a second time on the same seeds (the simulator's A/A; the
+  re-collect A/A, replicate against replicate, is `recollect_aa`).
 
 After the rounds, W_base and each arm's deployed version run the same held-out seeds (the
 evaluation block): the round-0 boundary settings (chosen by the first arm's round 1) with
@@ -47,7 +51,10 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "plain_lora", "paper", "control", "advantage", "none")
+ARMS = ("default", "successes_only", "placebo", "plain_lora", "paper", "control", "advantage", "sharpen", "none")
+NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
+SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
+"""The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
     "default": {},
     "successes_only": {"collect.hindsight": 0},
@@ -74,6 +81,8 @@ def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "
         raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
     if not 1 <= replicates <= seeds.REPLICATES:
         raise ValueError(f"ablation.replicates must be in [1, {seeds.REPLICATES}], got {replicates}")
+    if "sharpen" in arms and all(a in NO_ROUNDS for a in arms):
+        raise ValueError(f"ablation.arms: 'sharpen' matches a learning arm's gain; name one too, got {arms}")
     if not 0 <= retries < seeds.ATTEMPTS:
         raise ValueError(f"ablation.retries must be in [0, {seeds.ATTEMPTS - 1}], got {retries}")
     if final not in seeds.BLOCKS:
@@ -153,7 +162,7 @@ def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, 
 
     out: dict[str, dict] = {}
     for arm in arms:
-        names = [replicate_name(arm, r) for r in range(replicates if arm != "none" else 1)]
+        names = [replicate_name(arm, r) for r in range(replicates if arm not in NO_ROUNDS else 1)]
         row: dict[str, Any] = {"replicates": len(names)}
         for scope, settings in (("boundary", boundary), ("mastered", mastered)):
             if settings:
@@ -161,6 +170,30 @@ def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, 
                                                          for n in names])
         out[arm] = row
     return out
+
+
+def match_temperature(executor, w_base: str, reference: str, settings: list, boundary: list[str],
+                      budget: dict[str, int], rollout, cache: Path | None = None,
+                      temperatures: tuple[float, ...] = SHARPEN_TEMPERATURES) -> dict[str, Any]:
+    """The sharpening control's temperature, chosen on the dev block only: W_base at each of
+    `temperatures` and the `reference` model (a learning arm's final one) at 1, on the round-0
+    boundary settings' dev seeds; the temperature whose pooled SR comes closest to the
+    reference's. {"temperature", "reference_sr", "sr": {T: pooled SR}}."""
+    dev = [s for s in settings if s.name in boundary]
+    if not dev:
+        raise ValueError("ablation 'sharpen': the round-0 boundary is empty; there is no gain to match")
+    off = seeds.block("dev").offset(0, max(budget[s.name] for s in dev))
+
+    def pooled_sr(ckpt: str, t: float) -> float:
+        res = measure_budget(executor, ckpt, dev, budget, rollout, seed_offset=off, cache=cache, temperature=t)
+        return sum(r.successes for r in res) / sum(r.episodes for r in res)
+
+    ref = pooled_sr(reference, 1.0)
+    sr = {t: pooled_sr(w_base, t) for t in temperatures}
+    best = min(temperatures, key=lambda t: (abs(sr[t] - ref), -t))
+    print(f"sharpen: dev boundary SR of the reference {ref:.3f}; W_base at " +
+          ", ".join(f"T={t}: {v:.3f}" for t, v in sr.items()) + f" -> T = {best}", flush=True)
+    return {"temperature": best, "reference_sr": ref, "sr": sr}
 
 
 def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, boundary: list[str],
@@ -175,7 +208,7 @@ def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, bou
 
     rows = []
     for arm in arms:
-        names = [replicate_name(arm, r) for r in range(replicates)] if arm != "none" else []
+        names = [replicate_name(arm, r) for r in range(replicates)] if arm not in NO_ROUNDS else []
         for a, b in combinations(names, 2):
             for scope, settings in (("boundary", boundary), ("mastered", mastered)):
                 if settings:
@@ -249,7 +282,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     overrides = dict(overrides or {})
     loop = loop_config(profile, overrides)
     base = loop.tracking
-    which = {replicate_name(a, r): (a, r) for a in arms if a != "none" for r in range(replicates)}
+    which = {replicate_name(a, r): (a, r) for a in arms if a not in NO_ROUNDS for r in range(replicates)}
     configs = {name: arm_config(a, profile, base, rounds, prefix, overrides, r)
                for name, (a, r) in which.items()}  # bad config fails here
     settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
@@ -292,8 +325,15 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
         if "none" in arms:
             results["none"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout,
                                              seed_offset=offset, cache=cache, repeat=1)
+        if "sharpen" in arms:
+            sharpen = match_temperature(executor, ckpts["W_base"], ckpts[ref], settings, boundary, budget,
+                                        loop.rollout, cache)
+            print(f"sharpen: W_base at T = {sharpen['temperature']} on the {final} block", flush=True)
+            results["sharpen"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout,
+                                                seed_offset=offset, cache=cache, temperature=sharpen["temperature"])
+            counts["sharpen"] = {"temperature": sharpen["temperature"]}
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
-    names = [*configs, *(["none"] if "none" in arms else [])]
+    names = [*configs, *(a for a in NO_ROUNDS if a in arms)]
     table = judge_arms(results, names, boundary, mastered, minutes, counts)
     pooled = pool_replicates(results, arms, replicates, boundary, mastered)
     print(f"final block: {final}; round-0 boundary: {boundary}; mastered: {mastered}")

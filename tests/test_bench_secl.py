@@ -99,3 +99,37 @@ def test_the_final_evaluation_cache_tells_the_dev_block_from_the_test_block(tmp_
     test = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), seed_offset=seeds.TEST.start,
                           cache=tmp_path)
     assert len(pool.calls) == 2 * len(settings) and test != dev
+
+
+class TemperaturePool:
+    """An executor whose W_base succeeds more often the lower the temperature (SR = 1 - T / 2 in
+    every setting) and whose reference model succeeds at 0.7; it records each job's seed offset."""
+
+    def __init__(self):
+        self.jobs = []
+
+    def submit(self, kind, model, setting, episodes, seed_offset=0, temperature=1.0, **rest):
+        from sentinel.boundary import Episode, SettingResult
+
+        self.jobs.append((model.checkpoint, setting.name, seed_offset, temperature))
+        rate = 0.7 if model.checkpoint == "ref" else 1 - temperature / 2
+        wins = round(rate * episodes)
+        f = Future()
+        f.set_result(SettingResult(setting=setting.name, successes=wins, episodes=episodes,
+                                   outcomes=[Episode(seed=i, success=i < wins, steps=1) for i in range(episodes)]))
+        return f
+
+
+def test_the_sharpening_control_picks_its_temperature_on_dev_boundary_seeds_only():
+    settings = grid_settings(load_grid("smoke"), None)
+    boundary = [settings[0].name, settings[1].name]
+    pool = TemperaturePool()
+    out = ablation.match_temperature(pool, "w_base", "ref", settings, boundary, {s.name: 20 for s in settings},
+                                     RolloutConfig())
+    assert out["temperature"] == 0.5 and out["reference_sr"] == 0.7        # 1 - 0.5 / 2 = 0.75, closest to 0.7
+    assert {s for _, s, _, _ in pool.jobs} == set(boundary)                # the boundary only
+    assert {off for *_, off, _ in pool.jobs} == {0}                        # dev seeds, never the test block
+    import pytest
+
+    with pytest.raises(ValueError, match="'sharpen' matches a learning arm"):
+        ablation.check_arms(["sharpen", "none"], 3)

@@ -356,7 +356,7 @@ def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_th
     sh, env = services
     client = MlflowClient(env["MLFLOW_TRACKING_URI"], env["MLFLOW_TRACKING_URI"])
     main_before = client.get_model_version_by_alias("secl-policy-smoke", "deployed").version
-    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "none"], "rounds": 1, "replicates": 2,
+    params = json.dumps({"profile": "smoke", "arms": ["plain_lora", "sharpen", "none"], "rounds": 1, "replicates": 2,
                          "final": "test", "retries": 0,  # retries: tests/test_flow_integration.py
                          "overrides": {"videos": False}})
     for attempt in (1, 2):
@@ -379,11 +379,12 @@ def test_an_ablation_runs_its_arms_as_lineages_and_logs_table4_without_moving_th
     assert set(t4["variant"]) >= {"plain_lora"} and set(t4[t4.variant == "plain_lora"]["round"]) == (
         {0, 1} if promoted else {0})
     final = client.load_table(exp, "ablation/final.json", run_ids=[runs[-1].info.run_id])
-    assert list(final["arm"]) == ["plain_lora", "plain_lora-r1", "none"] and set(final["block"]) == {"test"}
+    assert list(final["arm"]) == ["plain_lora", "plain_lora-r1", "sharpen", "none"] and set(final["block"]) == {"test"}
+    assert final[final.arm == "sharpen"]["temperature"].item() in (0.75, 0.5, 0.3)
     assert list(final["promoted"][:2] + final["rejected"][:2]) == [1, 1]  # the one round each replicate ran
     assert "plain_lora/boundary_gain" in runs[-1].data.metrics
     pooled = client.load_table(exp, "ablation/replicates.json", run_ids=[runs[-1].info.run_id])
-    assert set(pooled[pooled.scope == "boundary"]["arm"]) == {"plain_lora", "none"}
+    assert set(pooled[pooled.scope == "boundary"]["arm"]) == {"plain_lora", "sharpen", "none"}
     aa = client.load_table(exp, "ablation/recollect_aa.json", run_ids=[runs[-1].info.run_id])
     assert list(aa[aa.scope == "boundary"][["a", "b"]].itertuples(index=False, name=None)) == \
         [("plain_lora", "plain_lora-r1")]

@@ -40,9 +40,10 @@ class Model:
 # ---------------------------------------------------------------- the jobs (run where the executor sends them)
 
 def measure(model: Model, setting: Setting, episodes: int, seed_offset: int = 0,
-            rollout: RolloutConfig | None = None, rule: dict | None = None):
-    """SR over `episodes` seeded episodes from `seed_offset`; with `rule` (SequentialRule fields
-    but the batch, which is the worker's K), stopped as soon as it decides the setting's class."""
+            rollout: RolloutConfig | None = None, rule: dict | None = None, temperature: float = 1.0):
+    """SR over `episodes` seeded episodes from `seed_offset`, sampling at `temperature`; with `rule`
+    (SequentialRule fields but the batch, which is the worker's K), stopped as soon as it decides
+    the setting's class."""
     from sentinel import workers
 
     rollout = rollout or RolloutConfig()
@@ -53,7 +54,8 @@ def measure(model: Model, setting: Setting, episodes: int, seed_offset: int = 0,
         batch = episodes if workers.use_gpu(rollout) else min(rollout.envs_per_worker, episodes)
         seq = SequentialRule(**rule, batch=batch, max_episodes=episodes)
     return workers.measure_setting(workers.resolve_checkpoint(model.checkpoint, model.digest, model.artifact_uri),
-                                   setting, episodes, seed_offset=seed_offset, rollout=rollout, rule=seq)
+                                   setting, episodes, seed_offset=seed_offset, rollout=rollout, rule=seq,
+                                   temperature=temperature)
 
 
 def collect(model: Model, setting: Setting, cfg: CollectConfig, rollout: RolloutConfig | None = None,

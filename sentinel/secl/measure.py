@@ -95,12 +95,14 @@ def extend_pairs(executor: Executor, models: list[Model], results: list[list[Set
 
 def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting], budget: dict[str, int],
                    rollout: RolloutConfig, seed_offset: int = 0, rule: dict | None = None,
-                   cache: str | Path | None = None, repeat: int = 0, timeout_s: float = 24 * 3600) -> list:
+                   cache: str | Path | None = None, repeat: int = 0, timeout_s: float = 24 * 3600,
+                   temperature: float = 1.0) -> list:
     """`budget[name]` episodes of each setting from `seed_offset` (the evaluation block by default),
     in `settings` order: bench.strategies' measurements, bench.frontier's and the ablation's final
     evaluation. With `cache`, the results are kept in that directory by checkpoint digest, budget, seed offset,
     rollout config and code version; `repeat` > 0 is another run of the same model (the A/A arm),
-    never served from the first one's cache."""
+    never served from the first one's cache. `temperature`: the flow's sampling temperature (the
+    sharpening control; 1 everywhere else)."""
     path = None
     if cache is not None:
         from sentinel import codeversion
@@ -108,14 +110,16 @@ def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting],
 
         key = hashlib.sha256(json.dumps([checkpoint_digest(checkpoint), sorted(budget.items()),
                                          rollout.model_dump(mode="json"), codeversion.current()[0],
-                                         repeat, seed_offset]).encode()).hexdigest()[:16]
+                                         repeat, seed_offset] + ([temperature] if temperature != 1.0 else [])
+                                        ).encode()).hexdigest()[:16]
         path = Path(cache) / f"{key}.pkl"
         if path.exists():
             print(f"final evaluation of {checkpoint}: cached ({path.name})", flush=True)
             return pickle.loads(path.read_bytes())
     model = Model(str(checkpoint))
     futures = submit_all(executor, "measure", [dict(model=model, setting=s, episodes=budget[s.name],
-                                                    seed_offset=seed_offset, rollout=rollout, rule=rule)
+                                                    seed_offset=seed_offset, rollout=rollout, rule=rule,
+                                                    **({"temperature": temperature} if temperature != 1.0 else {}))
                                                for s in settings])
     results = gather(futures, timeout_s)
     if path is not None:
