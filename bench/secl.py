@@ -2,7 +2,7 @@
 
     python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--final dev|test]
                          [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
-                         [--work DIR] [--workers 2]
+                         [--work DIR] [--workers 2] [--write docs/results/secl.md]
 
 The `ablation` flow (`flows/ablation.py`, which lists the arms) in a Prefect test server and an
 MLflow SQLite store under `--work` (default: a new temporary directory; pass the same one to
@@ -21,13 +21,17 @@ Prints the table of every deployed model and Table 4 and, last, one JSON object:
 `boundary_gain_ci_low`, `mastered_drop` (positive = worse) of the first arm's replicate 0,
 `replicate_gain` and `replicate_gain_ci` (its mean over replicates with the hierarchical
 interval), `control_gain` (when run), `arms` (every deployed model), `pooled` (per arm over its
-replicates), `final`, `replicates`, `rounds`, `minutes`.
+replicates), `recollect_aa`, `final`, `replicates`, `rounds`, `retries`, `ablation_run_id`,
+`config_digest`, `minutes`. `--write PAGE.md` writes the results page from the ablation run's
+MLflow tables (`reports/results.py`): the tables and the figure with the command, commit, config
+digest and store that regenerate them.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -50,6 +54,9 @@ def main(argv: list[str] | None = None) -> dict:
     ov.add_arguments(ap, ["default", "smoke"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--write", default=None, metavar="PAGE.md",
+                    help="write the results page (and its figure beside it) from what the ablation logged "
+                         "(reports/results.py), e.g. docs/results/secl.md")
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
@@ -82,6 +89,15 @@ def main(argv: list[str] | None = None) -> dict:
                        workers=args.workers, replicates=args.replicates, final=args.final,
                        retries=args.retries)
     out |= {"minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
+    if args.write:
+        from reports import results
+
+        given = list(sys.argv[1:] if argv is None else argv)
+        command = " ".join(["python -m bench.secl", *(results.store_name(Path(a)) if given[i - 1:i] == ["--work"]
+                                                      else a for i, a in enumerate(given))])
+        page = results.write(out, client, Path(args.write),
+                             results.provenance(command, work, out["config_digest"], out["minutes"]))
+        print(f"results page: {page}")
     print(json.dumps(out))
     return out
 

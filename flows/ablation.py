@@ -43,6 +43,7 @@ from prefect import flow
 
 from envs import seeds
 from envs.settings import load_grid
+from reports.results import config_digest
 from sentinel import tracking
 from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
 from sentinel.secl.executor import Pool
@@ -220,13 +221,15 @@ def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, bou
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
                  mastered: float, table: dict, rounds: int, source: str, final: str = "dev",
                  results: dict[str, list] | None = None, pooled: dict[str, dict] | None = None,
-                 replicates: int = 1, retries: int = 0, aa: list[dict] | None = None) -> pd.DataFrame:
+                 replicates: int = 1, retries: int = 0, aa: list[dict] | None = None,
+                 digest: str = "") -> tuple[pd.DataFrame, str]:
     """An `ablation` run in the experiment: Table 4 (rounds x arms against W_base, paired;
     reports/table4.py) as the MLflow table `ablation/table4.json`, the final evaluation per deployed
     model as `ablation/final.json`, its every episode (seed and seed namespace) as
     `ablation/episodes.json`, the replicate means as `ablation/replicates.json`, the re-collect A/A
     (replicate against replicate, `recollect_aa`) as `ablation/recollect_aa.json`, metrics
-    `<name>/boundary_gain`, `<name>/mastered_drop`; param `final` names the seed block."""
+    `<name>/boundary_gain`, `<name>/mastered_drop`; param `final` names the seed block, `config_digest`
+    the loop config's (`reports.results.config_digest`). Returns Table 4 and the run's id."""
     import pandas as pd
 
     from reports import gather, table4
@@ -241,7 +244,7 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
         f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
     rid = run.info.run_id
     params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary),
-              "final": final, "replicates": replicates, "retries": retries}
+              "final": final, "replicates": replicates, "retries": retries, "config_digest": digest}
     for k, v in params.items():
         client.log_param(rid, k, str(v))
     client.log_table(rid, data=t4, artifact_file="ablation/table4.json")
@@ -262,7 +265,7 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
                                             for k in ("boundary_gain", "mastered_drop", "minutes")
                                             if r.get(k) is not None}, rounds)
     client.set_terminated(rid, "FINISHED")
-    return t4
+    return t4, rid
 
 
 @flow(name="ablation", log_prints=True)
@@ -360,9 +363,10 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
                   f"[{row['ci_low']:+.3f}, {row['ci_high']:+.3f}] ({row['gained']} gained, {row['lost']} lost "
                   f"of {row['n']} pairs)")
     lineages = {n: c.tracking.model_name for n, c in configs.items()}
-    t4 = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
+    digest = config_digest(loop)
+    t4, run_id = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
                       f"{w_base.name} v{w_base.version}", final=final, results=results, pooled=pooled,
-                      replicates=replicates, retries=retries, aa=aa)
+                      replicates=replicates, retries=retries, aa=aa, digest=digest)
     print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")
     if len(t4):
         print(t4[["variant", "round", "scope", "n", "sr_round0", "sr", "diff", "ci_low", "ci_high", "p_value"]]
@@ -376,4 +380,4 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
             "arms": table, "pooled": pooled, "recollect_aa": aa, "boundary": boundary, "mastered": mastered,
             "rounds": rounds, "replicates": replicates, "final": final, "retries": retries,
-            "minutes": round((time.perf_counter() - t0) / 60, 1)}
+            "ablation_run_id": run_id, "config_digest": digest, "minutes": round((time.perf_counter() - t0) / 60, 1)}

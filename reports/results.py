@@ -1,0 +1,209 @@
+"""The results page of an ablation, written from what it logged (`python -m bench.secl --write PAGE`).
+
+The page and its figure come from the ablation run's MLflow tables (`flows/ablation.py`:
+`ablation/final.json`, `replicates.json`, `recollect_aa.json`, `episodes.json`, `table4.json`),
+never from hand-copied numbers, with what regenerates them: the command, the commit (and whether
+the tree was dirty), a digest of the loop config, the store, the machine's cores and the wall time.
+
+- the final evaluation per model against W_base on the final seed block (dev or the sealed test
+  block), with the rounds behind it (promoted, rejected);
+- per arm over its replicates: the mean change with the hierarchical interval;
+- the re-collect A/A (replicate against replicate) beside the simulator A/A (`none`);
+- per setting: each model's SR on the final block;
+- Table 4: every deployed round of every lineage against W_base on the dev seeds its rounds
+  logged, and the figure `<page stem>_sr_over_rounds.png` drawn from it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+TABLES = ("final", "replicates", "recollect_aa", "episodes", "table4")
+
+
+def config_digest(config) -> str:
+    """sha256 (first 12 hex digits) of a pydantic config's JSON: the same config, the same digest."""
+    return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:12]
+
+
+def load_tables(client, run_id: str) -> dict[str, pd.DataFrame]:
+    """The ablation run's tables by short name (an absent one is an empty frame)."""
+    run = client.get_run(run_id)
+    logged = {a.path for a in client.list_artifacts(run_id, "ablation")}
+    out = {}
+    for name in TABLES:
+        path = f"ablation/{name}.json"
+        out[name] = (client.load_table(run.info.experiment_id, path, run_ids=[run_id]) if path in logged
+                     else pd.DataFrame())
+    return out
+
+
+def _ci(lo, hi) -> str:
+    return f"[{lo:+.3f}, {hi:+.3f}]"
+
+
+def _listed(v) -> list[float] | None:
+    """A logged interval: a list, or its string form (`log_ablation` writes lists as strings)."""
+    if _missing(v):
+        return None
+    return json.loads(v) if isinstance(v, str) else list(v)
+
+
+def _missing(v) -> bool:
+    return v is None or (isinstance(v, float) and pd.isna(v))
+
+
+def _int(r: dict, k: str) -> str:
+    return "" if _missing(r.get(k)) else f"{int(r[k])}"
+
+
+def _signed(r: dict, k: str) -> str:
+    return "" if _missing(r.get(k)) else f"{r[k]:+.3f}"
+
+
+def final_table(final: pd.DataFrame) -> str:
+    rows = ["| model | block | boundary change | 95% CI | pairs | mastered drop | 95% CI of the change | pairs | "
+            "promoted | rejected |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in final.to_dict("records"):
+        b, m = _listed(r.get("boundary_ci")), _listed(r.get("mastered_diff_ci"))
+        label = r["arm"] + ("" if _missing(r.get("temperature")) else f" (W_base at T = {r['temperature']})")
+        rows.append(f"| {label} | {r['block']} | {_signed(r, 'boundary_gain')} | {_ci(*b) if b else ''} | "
+                    f"{_int(r, 'boundary_pairs')} | {_signed(r, 'mastered_drop')} | {_ci(*m) if m else ''} | "
+                    f"{_int(r, 'mastered_pairs')} | {_int(r, 'promoted')} | {_int(r, 'rejected')} |")
+    return "\n".join(rows)
+
+
+def replicates_table(pooled: pd.DataFrame) -> str:
+    rows = ["| arm | scope | replicates | mean change | hierarchical 95% CI | per replicate | pairs |",
+            "|---|---|---|---|---|---|---|"]
+    for r in pooled.to_dict("records"):
+        per = ", ".join(f"{d:+.3f}" for d in _listed(r["per_replicate"]))
+        rows.append(f"| {r['arm']} | {r['scope']} | {int(r['replicates'])} | {r['diff']:+.3f} | "
+                    f"{_ci(r['ci_low'], r['ci_high'])} | {per} | {int(r['n'])} |")
+    return "\n".join(rows)
+
+
+def aa_table(aa: pd.DataFrame) -> str:
+    rows = ["| arm | replicate b vs a | scope | change | 95% CI | gained | lost | pairs |",
+            "|---|---|---|---|---|---|---|---|"]
+    for r in aa.to_dict("records"):
+        rows.append(f"| {r['arm']} | {r['b']} vs {r['a']} | {r['scope']} | {r['diff']:+.3f} | "
+                    f"{_ci(r['ci_low'], r['ci_high'])} | {int(r['gained'])} | {int(r['lost'])} | {int(r['n'])} |")
+    return "\n".join(rows)
+
+
+def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: list[str]) -> str:
+    sr = episodes.groupby(["setting", "model"])["success"].mean().unstack("model")
+    n = episodes.groupby("setting")["seed"].nunique()
+    models = ["W_base", *[m for m in sr.columns if m != "W_base"]]
+    order = [*boundary, *mastered, *[s for s in sr.index if s not in boundary and s not in mastered]]
+    rows = ["| setting | group | episodes | " + " | ".join(models) + " |", "|---|---|---|" + "---|" * len(models)]
+    for s in order:
+        group = "boundary" if s in boundary else "mastered" if s in mastered else ""
+        rows.append(f"| {s} | {group} | {n[s]} | " + " | ".join(f"{sr.at[s, m]:.3f}" for m in models) + " |")
+    return "\n".join(rows)
+
+
+def table4_table(t4: pd.DataFrame) -> str:
+    rows = ["| lineage | round | scope | pairs | SR round 0 | SR | change | 95% CI | McNemar p |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for r in t4.sort_values(["variant", "scope", "round"]).to_dict("records"):
+        rows.append(f"| {r['variant']} | {r['round']} | {r['scope']} | {int(r['n'])} | {r['sr_round0']:.3f} | "
+                    f"{r['sr']:.3f} | {r['diff']:+.3f} | {_ci(r['ci_low'], r['ci_high'])} | {r['p_value']:.3g} |")
+    return "\n".join(rows)
+
+
+def sr_figure(t4: pd.DataFrame, path: Path) -> Path:
+    """Boundary and mastered SR over rounds, one line per lineage, the paired 95% interval of the
+    change from round 0 drawn around it (Table 4's rows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scopes = [s for s in ("boundary", "mastered") if s in set(t4["scope"])]
+    fig, axes = plt.subplots(1, len(scopes), figsize=(5.2 * len(scopes), 3.6), squeeze=False)
+    for ax, scope in zip(axes[0], scopes):
+        for variant, g in t4[t4.scope == scope].groupby("variant", sort=True):
+            g = g.sort_values("round")
+            lo, hi = g.sr_round0 + g.ci_low, g.sr_round0 + g.ci_high
+            ax.errorbar(g["round"], g["sr"], yerr=[g["sr"] - lo, hi - g["sr"]], marker="o", capsize=3, label=variant)
+        ax.set_xlabel("round (deployed model after it)")
+        ax.set_ylabel("pooled success rate")
+        ax.set_title(f"{scope} settings (dev seeds, paired against W_base)", fontsize=9)
+        ax.set_xticks(sorted(set(t4["round"])))
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def store_name(work: Path) -> str:
+    """`work` relative to the working directory when inside it, else only its name (no path of this
+    machine on a committed page)."""
+    rel = os.path.relpath(Path(work).resolve())
+    return rel if not rel.startswith("..") else Path(work).name
+
+
+def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[str, str]:
+    """What regenerates the page (no path of this machine: the store relative to the working directory)."""
+    from sentinel import codeversion
+
+    _, v = codeversion.current()
+    inside = not os.path.relpath(Path(work).resolve()).startswith("..")
+    store = store_name(work) + ("" if inside else " (a --work directory outside the checkout)")
+    return {"command": command, "date (UTC)": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
+            "commit": v["git_commit"] + (" (dirty tree)" if v["dirty"] == "true" else ""),
+            "config digest": digest, "store": f"{store}: mlflow.db (MLflow, SQLite)",
+            "machine": f"{os.cpu_count()} CPU cores", "wall time": f"{minutes} min"}
+
+
+def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figure: str | None) -> str:
+    """The Markdown page (see the module docstring)."""
+    block = out["final"]
+    lines = ["<!-- generated by reports/results.py from an ablation's MLflow tables; do not edit: rerun the "
+             "command below -->", f"# Ablation: {', '.join(out['arms'])}, {out['rounds']} round(s), "
+             f"{out['replicates']} replicate(s), final block '{block}'", ""]
+    lines += [f"- **{k}**: `{v}`" if k == "command" else f"- **{k}**: {v}" for k, v in prov.items()]
+    lines += ["", f"Round-0 boundary ({len(out['boundary'])} settings): {', '.join(out['boundary']) or '(none)'}. "
+              f"Mastered at round 0 ({len(out['mastered'])}): {', '.join(out['mastered']) or '(none)'}. "
+              f"Arms run to {out['rounds']} promoted round(s), a rejected round retried up to {out['retries']} "
+              "time(s) on fresh collection seeds. Changes are paired against W_base on the same seeds "
+              "(stratified bootstrap 95% intervals; McNemar p on the discordant pairs).", "",
+              f"## Final evaluation on the {block} block", "", final_table(tables["final"]), ""]
+    if not tables["replicates"].empty and out["replicates"] > 1:
+        lines += ["## Mean over replicates", "", "Interval: hierarchical bootstrap (replicates, then pairs within "
+                  "settings).", "", replicates_table(tables["replicates"]), ""]
+    if not tables["recollect_aa"].empty:
+        lines += ["## Re-collect A/A", "", "Replicates of one arm against each other on the same seeds: the noise "
+                  "floor of a learning round (`none` in the final table is the simulator's A/A).", "",
+                  aa_table(tables["recollect_aa"]), ""]
+    if not tables["episodes"].empty:
+        lines += [f"## Per setting, {block} block", "", per_setting_table(tables["episodes"], out["boundary"],
+                                                                          out["mastered"]), ""]
+    if not tables["table4"].empty:
+        lines += ["## Table 4: every deployed round against W_base (dev seeds of the rounds' verdicts)", ""]
+        if figure:
+            lines += [f"![Pooled SR over rounds per lineage, boundary and mastered settings]({figure})", ""]
+        lines += [table4_table(tables["table4"]), ""]
+    return "\n".join(lines)
+
+
+def write(out: dict, client, dest: Path, prov: dict[str, str]) -> Path:
+    """Write the page for the ablation run `out['ablation_run_id']` to `dest` (and its figure beside it)."""
+    tables = load_tables(client, out["ablation_run_id"])
+    figure = None
+    if not tables["table4"].empty:
+        fig = sr_figure(tables["table4"], dest.with_name(f"{dest.stem}_sr_over_rounds.png"))
+        figure = fig.name
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    dest.write_text(page(out, tables, prov, figure))
+    return dest

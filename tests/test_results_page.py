@@ -1,0 +1,57 @@
+"""The results page is written from what an ablation logged (`reports/results.py`): the tables
+`flows.ablation.log_ablation` writes to a real MLflow SQLite store, read back and rendered; no
+number on the page comes from anywhere else."""
+from __future__ import annotations
+
+import pandas as pd
+from mlflow.tracking import MlflowClient
+
+from flows import ablation
+from reports import results
+from sentinel.boundary import Episode, SettingResult
+
+
+def res(setting: str, wins: list[int], seed0: int = 0) -> SettingResult:
+    return SettingResult(setting=setting, successes=sum(wins), episodes=len(wins),
+                         outcomes=[Episode(seed=seed0 + i, success=bool(w), steps=10, namespace="test")
+                                   for i, w in enumerate(wins)])
+
+
+def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqlite_uri):
+    uri = sqlite_uri(tmp_path)
+    client = MlflowClient(uri, uri)
+    client.create_experiment("e", artifact_location=str(tmp_path / "artifacts"))
+    boundary, mastered = ["b1", "b2"], ["m1"]
+    out_of = {"W_base": [res("b1", [0] * 10), res("b2", [1] * 4 + [0] * 6), res("m1", [1] * 10)],
+              "default": [res("b1", [1] * 5 + [0] * 5), res("b2", [1] * 6 + [0] * 4), res("m1", [1] * 9 + [0])],
+              "default-r1": [res("b1", [1] * 3 + [0] * 7), res("b2", [1] * 4 + [0] * 6), res("m1", [1] * 10)],
+              "none": [res("b1", [0] * 10), res("b2", [1] * 4 + [0] * 6), res("m1", [1] * 10)]}
+    counts = {"default": {"promoted": 3, "rejected": 1, "gave_up": False},
+              "default-r1": {"promoted": 3, "rejected": 0, "gave_up": False}}
+    names = ["default", "default-r1", "none"]
+    table = ablation.judge_arms(out_of, names, boundary, mastered, {}, counts)
+    pooled = ablation.pool_replicates(out_of, ["default", "none"], 2, boundary, mastered)
+    aa = ablation.recollect_aa(out_of, ["default", "none"], 2, boundary, mastered)
+    _, run_id = ablation.log_ablation(client, "e", ["default", "none"], {"default": "x", "default-r1": "y"}, boundary,
+                                      0.8, table, 3, "W_base v1", final="test", results=out_of, pooled=pooled,
+                                      replicates=2, retries=2, aa=aa, digest="abc123")
+    out = {"arms": ["default", "none"], "rounds": 3, "replicates": 2, "final": "test", "retries": 2,
+           "boundary": boundary, "mastered": mastered, "ablation_run_id": run_id}
+    prov = results.provenance("python -m bench.secl --final test", tmp_path, "abc123", 12.5)
+    page = results.write(out, client, tmp_path / "docs" / "secl.md", prov).read_text()
+    assert "`python -m bench.secl --final test`" in page and "abc123" in page and "12.5 min" in page
+    assert "/tmp" not in page and "outside the checkout" in page                  # no path of this machine
+    assert "| default | test | +0.350 |" in page                                   # (5 + 6 - 0 - 4) / 20
+    assert "| 3 | 1 |" in page                                                     # promoted, rejected
+    assert "| default | boundary | 2 | +0.250 |" in page                           # mean of +0.35 and +0.15
+    assert "| default | default-r1 vs default | boundary | -0.200 |" in page        # the re-collect A/A
+    assert "| b1 | boundary | 10 | 0.000 | 0.500 | 0.300 | 0.000 |" in page       # per setting, W_base first
+    assert "Table 4" not in page                                                   # no rounds logged in this store
+
+
+def test_the_figure_draws_table4_rows(tmp_path):
+    t4 = pd.DataFrame([{"variant": v, "round": k, "scope": s, "sr_round0": 0.3, "sr": 0.3 + 0.05 * k,
+                        "ci_low": 0.05 * k - 0.04, "ci_high": 0.05 * k + 0.04}
+                       for v in ("default", "placebo") for k in range(3) for s in ("boundary", "mastered")])
+    path = results.sr_figure(t4, tmp_path / "f.png")
+    assert path.stat().st_size > 10_000 and path.read_bytes()[:4] == b"\x89PNG"
