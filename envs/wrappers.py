@@ -84,8 +84,11 @@ class SECLObservation(gym.Wrapper):
 
     def reset(self, *, seed=None, options=None):
         _, info = self.env.reset(seed=seed, options=options)
-        none = torch.zeros(self.env.unwrapped.num_envs, dtype=torch.bool, device=self.env.unwrapped.device)
-        return observe(self.env, self.family, is_grasped=none), info
+        grasped = (options or {}).get("is_grasped")  # a reset to a recorded state that holds the object
+        n, dev = self.env.unwrapped.num_envs, self.env.unwrapped.device
+        grasped = torch.zeros(n, dtype=torch.bool, device=dev) if grasped is None else \
+            torch.as_tensor(grasped, dtype=torch.bool, device=dev).reshape(n)
+        return observe(self.env, self.family, is_grasped=grasped), info
 
     def step(self, action):
         _, reward, terminated, truncated, info = self.env.step(action)

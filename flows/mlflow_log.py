@@ -75,6 +75,7 @@ class MlflowRoundLog:
             per_setting |= {f"collect/kept/{st.setting}": st.kept, f"collect/successes/{st.setting}": st.successes,
                             f"collect/kept_failures/{st.setting}": st.kept_failures,
                             f"collect/relabelled/{st.setting}": st.relabelled,
+                            f"collect/branched/{st.setting}": st.branched,
                             f"collect/starts/{st.setting}": st.starts,
                             f"collect/always_success_starts/{st.setting}": st.always_success_starts,
                             f"collect/never_success_starts/{st.setting}": st.never_success_starts}
@@ -83,7 +84,10 @@ class MlflowRoundLog:
             vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
             fails = f" and {st.kept_failures} failures (with advantages)" if st.kept_failures else ""
             fails += f" and {st.relabelled} failures relabelled with the goal they reached" if st.relabelled else ""
-            print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled} of {st.successes} "
+            fails += f" and {st.branched} successes from points of earlier ones (reverse curriculum)" \
+                if st.branched else ""
+            print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled - st.branched} of "
+                  f"{st.successes} "
                   f"successes{fails} from {st.starts} starts; outcome varies across attempts on {vary} of starts")
         self._metrics(per_setting | {"collect/kept": dataset.episodes})
         self.client.log_table(self.run_id, data=episodes_table(stats),

@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from envs import seeds
 from envs.ecgen import ECGenConfig
+from envs.families import Family
 from sentinel import overrides as ov
 
 
@@ -172,6 +173,13 @@ class CollectConfig(_Cfg):
     hindsight_placebo: bool = Field(False, description="A control: the relabelled failures keep their cut but get "
                                     "another relabelled episode's goal, one the task confirms they did not reach "
                                     "(same count, lengths and goal distribution; the goal unrelated to the actions).")
+    reverse_starts: int = Field(0, ge=0, le=256, description="A reverse curriculum for long tasks: up to this many "
+                                "points along the policy's own successful episodes of a boundary setting (at 75%, "
+                                "50% and 25% of their steps), each the start of `attempts` more attempts (the "
+                                "simulator state restored, the steps the episode had left); their successes are kept "
+                                "where the outcome varies, as 'multi_attempt' keeps them. Only 'multi_attempt', only "
+                                "in `reverse_families`. 0: off.")
+    reverse_families: list[Family] = Field(["stack_cube"], description="Families the reverse curriculum applies to.")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -185,6 +193,10 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.hindsight relabels the policy's own failures as successes; it needs strategy "
                              f"'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
                              f"hindsight={self.hindsight} (set collect.hindsight to 0 for {self.strategy!r})")
+        if self.reverse_starts and self.strategy != "multi_attempt":
+            raise ValueError(f"collect.reverse_starts restarts the policy from points of its own successes, attempts "
+                             f"times each; it needs strategy 'multi_attempt', got strategy={self.strategy!r}, "
+                             f"reverse_starts={self.reverse_starts}")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")

@@ -50,7 +50,18 @@ class Rollout:
     advantage: float | None = None  # 'advantage' collection: success minus its start's success rate
     relabelled: bool = False  # a failure relabelled with the goal it reached (`sentinel.hindsight`)
     states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, D) env.get_state() (`states=True`)
+    start_step: int = 0  # > 0: started from this step of another episode's recorded state (`collect.reverse_starts`)
     self_labelled = True  # statuses and memories are the policy's own, not labels
+
+
+@dataclass(frozen=True)
+class StartState:
+    """A recorded point of an episode to start another from: the simulator state (`get_state`) and
+    whether the gripper held the primary object there (a reset runs no physics step, so the
+    contact query cannot tell)."""
+
+    state: np.ndarray
+    is_grasped: bool
 
 
 def sampler_seed(env_seed: int, attempt: int = 0) -> int:
@@ -69,16 +80,28 @@ class EnvBatch:
         self.fresh_scene = fresh_scene
         self._rebuild = [bool(r) for r in rebuild_first] + [False] * (len(self.envs) - len(rebuild_first))
 
-    def reset(self, seeds: Sequence[int]) -> torch.Tensor:
-        opts = {"reconfigure": True} if self.fresh_scene else None
+    def reset(self, seeds: Sequence[int], states: Sequence[StartState | None] | None = None) -> torch.Tensor:
+        """Reset episode j with env seed `seeds[j]`; with `states[j]`, the episode starts from that
+        recorded state instead of the task's initial one (ManiSkill's `reset_to_env_states`; the
+        seed still seeds the wrappers' noise)."""
+        def opts(rebuild: bool, start: StartState | None) -> dict | None:
+            o = {"reconfigure": True} if rebuild or self.fresh_scene else {}
+            if start is not None:
+                state = torch.as_tensor(np.asarray(start.state, np.float32)).reshape(1, -1)
+                o |= {"reset_to_env_states": {"env_states": state}, "is_grasped": [bool(start.is_grasped)]}
+            return o or None
+
+        states = list(states) if states is not None else [None] * len(seeds)
         if self.vector:
-            obs, _ = self.envs[0].reset(seed=list(seeds) + [seeds[0]] * (self.size - len(seeds)), options=opts)
+            if any(x is not None for x in states):
+                raise NotImplementedError("EnvBatch.reset: starting from recorded states runs on CPU envs only")
+            obs, _ = self.envs[0].reset(seed=list(seeds) + [seeds[0]] * (self.size - len(seeds)),
+                                        options=opts(False, None))
             return torch.as_tensor(obs)[: len(seeds)].cpu()
         out = []
         for j, s in enumerate(seeds):
             rebuild, self._rebuild[j] = self._rebuild[j], False
-            out.append(torch.as_tensor(self.envs[j].reset(
-                seed=int(s), options={"reconfigure": True} if rebuild else opts)[0]).cpu())
+            out.append(torch.as_tensor(self.envs[j].reset(seed=int(s), options=opts(rebuild, states[j]))[0]).cpu())
         return torch.cat(out)
 
     def states(self, rows: torch.Tensor) -> np.ndarray:
@@ -113,22 +136,31 @@ def run_episodes(
     record: bool = False,
     fresh_scene: bool = False,
     states: bool = False,
+    start_states: list[StartState | None] | None = None,
+    limits: list[int] | None = None,
 ) -> list[Rollout]:
     """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed order;
     `record`: keep observations and actions; `states`: also every step's simulator state (ManiSkill's
-    `get_state`), for checking a relabelled goal with the task's own success function."""
+    `get_state`), for checking a relabelled goal with the task's own success function.
+    `start_states[i]`: episode i starts from that recorded state (CPU envs), `limits[i]`: it runs
+    at most that many steps (default: the setting's step limit)."""
     attempts = attempts if attempts is not None else [0] * len(env_seeds)
+    start_states = start_states if start_states is not None else [None] * len(env_seeds)
+    limits = limits if limits is not None else [setting.max_episode_steps] * len(env_seeds)
     batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
     out: list[Rollout] = []
     for start in range(0, len(env_seeds), batch.size):
-        seeds, atts = env_seeds[start:start + batch.size], attempts[start:start + batch.size]
-        out += _run_group(batch, controller, setting, seeds, atts, record, states)
+        group = slice(start, start + batch.size)
+        out += _run_group(batch, controller, setting, env_seeds[group], attempts[group], record, states,
+                          start_states[group], limits[group])
     return out
 
 
-def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states=False) -> list[Rollout]:
+def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states=False, start_states=None,
+               limits=None) -> list[Rollout]:
     n = len(seeds)
-    obs = batch.reset(seeds)
+    obs = batch.reset(seeds, start_states)
+    limit = torch.as_tensor(limits if limits is not None else [setting.max_episode_steps] * n)
     state_hist: list[list[np.ndarray]] = [[x] for x in batch.states(torch.arange(n))] if states else [[]] * n
     controller.reset([sampler_seed(s, a) for s, a in zip(seeds, attempts)])
     active = torch.arange(n)
@@ -145,6 +177,7 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, st
             mem_hist[r].append(mem)
         o, s, d = batch.step(action, active)
         steps[active] += 1
+        d = d | (steps[active] >= limit[active])
         success[active] |= s
         if record:
             for i, r in enumerate(active.tolist()):

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from envs.factory import make_env
+from envs.observation import LAYOUT
 from envs.seeds import namespace_of
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
@@ -27,7 +28,7 @@ from sentinel.checkpoint import load_deployed
 from sentinel.config import CollectConfig, RolloutConfig
 from sentinel.controller import SentinelController
 from sentinel.policy import SentinelPolicy
-from sentinel.rollout import EnvBatch, Rollout, evaluate, run_episodes
+from sentinel.rollout import EnvBatch, Rollout, StartState, evaluate, run_episodes
 
 _POLICIES: dict[str, SentinelPolicy] = {}
 
@@ -127,6 +128,11 @@ class CollectStats:
         """`collect.hindsight`: kept failures relabelled as successes for the goal they reached."""
         return sum(r.relabelled for r in self.rollouts)
 
+    @property
+    def branched(self) -> int:
+        """`collect.reverse_starts`: kept successes that started from a point of another episode."""
+        return sum(r.start_step > 0 for r in self.rollouts)
+
 
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
                     rollout: RolloutConfig | None = None, seed_offset: int = 0) -> CollectStats:
@@ -145,13 +151,16 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         with env_batch(setting, rollout, len(seeds)) as envs:
             rolls = run_episodes(envs, ctl, setting, seeds, record=True, states=bool(cfg.hindsight))
             relabelled = hindsight(envs, setting, rolls, cfg)
+        branched = []
         kept = [r for r in rolls if r.success]
         per_start = [[r.success] for r in rolls]
     else:
         seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
         atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
+        reverse = cfg.reverse_starts > 0 and setting.family in cfg.reverse_families
         with env_batch(setting, rollout, len(seeds)) as envs:
-            rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True, states=bool(cfg.hindsight))
+            rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True, states=bool(cfg.hindsight) or reverse)
+            branched = reverse_rollouts(envs, ctl, setting, rolls, cfg) if reverse else []
             relabelled = hindsight(envs, setting, rolls, cfg)
         groups = [rolls[i:i + cfg.attempts] for i in range(0, len(rolls), cfg.attempts)]
         per_start = [[r.success for r in g] for g in groups]
@@ -162,7 +171,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
             kept = [r for g in varying_groups for r in g if r.success]
     if cfg.strategy != "advantage":
         kept = kept[: cfg.budget]
-    kept = [dataclasses.replace(r, states=None) for r in kept] + relabelled  # states stay in the worker
+    kept = [dataclasses.replace(r, states=None) for r in kept + kept_branches(branched, cfg)] + relabelled
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -172,8 +181,49 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
-        episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls],
-    )
+        episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls + branched],
+    )  # the recorded simulator states stay in the worker
+
+
+REVERSE_FRACTIONS = (0.75, 0.5, 0.25)
+"""Where along a successful episode a reverse-curriculum start lies (share of its steps), nearest
+the goal first."""
+
+
+def reverse_starts(rolls: list[Rollout], n: int) -> list[tuple[Rollout, int]]:
+    """Up to `n` (episode, step) start points along the successful episodes of `rolls` (with
+    recorded states): every fraction of `REVERSE_FRACTIONS` of the first success, then of the
+    next one, so the starts spread over episodes and over the remaining horizon."""
+    out = []
+    for r in (r for r in rolls if r.success and r.states is not None):
+        for f in REVERSE_FRACTIONS:
+            if len(out) < n and (t := int(f * r.steps)) >= 1:
+                out.append((r, t))
+    return out
+
+
+def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
+    """The reverse curriculum (`collect.reverse_starts`): from states along the policy's own
+    successful episodes of this task, `cfg.attempts` new attempts each (own sampler seeds), each
+    given the steps its source had left; every attempt, with `start_step` set."""
+    starts = reverse_starts(rolls, cfg.reverse_starts)
+    if not starts:
+        return []
+    grasped = LAYOUT["is_grasped"].start
+    seeds = [r.env_seed for r, _ in starts for _ in range(cfg.attempts)]
+    atts = [cfg.attempts * (1 + i) + a for i, _ in enumerate(starts) for a in range(cfg.attempts)]
+    points = [StartState(r.states[t], bool(r.obs[t, grasped] > 0.5)) for r, t in starts for _ in range(cfg.attempts)]
+    limits = [setting.max_episode_steps - t for _, t in starts for _ in range(cfg.attempts)]
+    out = run_episodes(envs, ctl, setting, seeds, atts, record=True, start_states=points, limits=limits)
+    return [dataclasses.replace(r, start_step=t) for r, (t, _) in
+            zip(out, [(t, a) for _, t in starts for a in range(cfg.attempts)])]
+
+
+def kept_branches(branched: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
+    """The reverse-curriculum successes kept: those of start points whose outcome varies across
+    their attempts (as `multi_attempt` keeps them)."""
+    groups = [branched[i:i + cfg.attempts] for i in range(0, len(branched), cfg.attempts)]
+    return [r for g in groups if 0 < sum(x.success for x in g) < len(g) for r in g if r.success]
 
 
 class SimTask:
@@ -294,6 +344,7 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         success=np.array([r.success for r in rolls], bool),
         advantage=np.array([np.nan if r.advantage is None else r.advantage for r in rolls], np.float64),
         relabelled=np.array([r.relabelled for r in rolls], bool),
+        start_step=np.array([r.start_step for r in rolls], np.int64),
     )
     return path
 
@@ -311,7 +362,8 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
                            tuple(json.loads(str(z["thoughts"][i]))),
                            z["action_mask"][a:a + T] if "action_mask" in z.files else None,
                            None if np.isnan(adv) else adv,
-                           bool(z["relabelled"][i]) if "relabelled" in z.files else False))
+                           bool(z["relabelled"][i]) if "relabelled" in z.files else False,
+                           start_step=int(z["start_step"][i]) if "start_step" in z.files else 0))
         o, a = o + T + 1, a + T
     return out
 

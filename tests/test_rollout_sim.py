@@ -97,6 +97,54 @@ def test_relabelled_failures_are_task_confirmed_in_support_and_their_placebo_mat
     assert all(np.linalg.norm(f.obs[0, tgt] - r.obs[0, tgt]) > 0.01 for f, r in zip(fake, real))
 
 
+@pytest.mark.parametrize("name", ["stack_nominal", "pick_nominal"])
+def test_a_reset_to_a_recorded_state_gives_back_that_state_and_its_observation(name):
+    """`EnvBatch.reset(..., states)`: the scene is put back into a state recorded mid-episode (the
+    expert holding or placing the cube), and the observation the policy then sees is the one
+    recorded at that step, the is-grasped entry included."""
+    import torch
+
+    from envs.experts import make_expert
+    from envs.factory import make_env
+    from sentinel.rollout import EnvBatch, StartState
+
+    setting = load_grid("default")[name]
+    env, expert = make_env(setting, backend="cpu"), make_expert(setting.family)
+    try:
+        obs, _ = env.reset(seed=setting.seed + 1)
+        expert.reset(env)
+        seen, states = [obs[0].numpy().copy()], [env.unwrapped.get_state()[0].numpy().copy()]
+        for _ in range(30):
+            obs, *_ = env.step(expert.act(env))
+            seen.append(obs[0].numpy().copy())
+            states.append(env.unwrapped.get_state()[0].numpy().copy())
+        t = next(i for i in range(len(seen)) if seen[i][16] > 0.5)  # the first step the expert holds the cube
+        batch = EnvBatch([env])
+        got = batch.reset([setting.seed + 7], [StartState(states[t], True)])
+        np.testing.assert_allclose(env.unwrapped.get_state()[0].numpy(), states[t], atol=1e-6)
+        np.testing.assert_allclose(got[0].numpy(), seen[t], atol=1e-5)
+        plain = batch.reset([setting.seed + 1])
+        assert float(plain[0, 16]) == 0.0 and not torch.allclose(plain[0], got[0])
+    finally:
+        env.close()
+
+
+def test_the_reverse_curriculum_restarts_from_points_of_the_policys_own_successes(smoke_checkpoint):
+    setting = load_grid("default")["stack_nominal"]
+    cfg = CollectConfig(strategy="multi_attempt", starts=4, attempts=2, budget=100, hindsight=0, reverse_starts=3)
+    st = workers.collect_setting(smoke_checkpoint, setting, cfg)
+    plain = workers.collect_setting(smoke_checkpoint, setting, cfg.model_copy(update={"reverse_starts": 0}))
+    assert st.successes == plain.successes and st.starts == plain.starts == 4   # the same attempts first
+    succeeded = {s for s, _, ok in plain.episodes if ok}
+    branched = [r for r in st.rollouts if r.start_step > 0]
+    assert st.branched == len(branched) and all(r.states is None for r in st.rollouts)
+    extra = len(st.episodes) - len(plain.episodes)
+    assert extra == min(3, 3 * len(succeeded)) * cfg.attempts or not succeeded   # 3 points x 2 attempts
+    for r in branched:
+        assert r.success and r.env_seed in succeeded
+        assert r.start_step + r.steps <= setting.max_episode_steps
+
+
 @pytest.mark.parametrize("setting_name", ["pick_nominal", "stack_nominal"])
 def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoint, setting_name):
     """K = 1 (one env, episodes in turn) and K = 8 (eight envs, one batched policy call per step,
