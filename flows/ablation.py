@@ -382,6 +382,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             "control_gain": table["control"]["boundary_gain"] if "control" in table else None,
             "replicate_gain": main_pooled and main_pooled["diff"],
             "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
-            "arms": table, "pooled": pooled, "recollect_aa": aa, "boundary": boundary, "mastered": mastered,
+            "arm_names": arms, "arms": table, "pooled": pooled, "recollect_aa": aa, "boundary": boundary,
+            "mastered": mastered,
             "rounds": rounds, "replicates": replicates, "final": final, "retries": retries,
             "ablation_run_id": run_id, "config_digest": digest, "minutes": round((time.perf_counter() - t0) / 60, 1)}

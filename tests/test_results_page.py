@@ -35,7 +35,7 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     _, run_id = ablation.log_ablation(client, "e", ["default", "none"], {"default": "x", "default-r1": "y"}, boundary,
                                       0.8, table, 3, "W_base v1", final="test", results=out_of, pooled=pooled,
                                       replicates=2, retries=2, aa=aa, digest="abc123")
-    out = {"arms": ["default", "none"], "rounds": 3, "replicates": 2, "final": "test", "retries": 2,
+    out = {"arm_names": ["default", "none"], "rounds": 3, "replicates": 2, "final": "test", "retries": 2,
            "boundary": boundary, "mastered": mastered, "ablation_run_id": run_id}
     prov = results.provenance("python -m bench.secl --final test", tmp_path, "abc123", 12.5)
     page = results.write(out, client, tmp_path / "docs" / "secl.md", prov).read_text()
