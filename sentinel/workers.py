@@ -205,7 +205,8 @@ def reverse_starts(rolls: list[Rollout], n: int) -> list[tuple[Rollout, int]]:
 def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
     """The reverse curriculum (`collect.reverse_starts`): from states along the policy's own
     successful episodes of this task, `cfg.attempts` new attempts each (own sampler seeds), each
-    given the steps its source had left; every attempt, with `start_step` set."""
+    given the steps its source had left; every attempt, with `start_step` set. A GPU batch runs
+    them on a CPU env of its own."""
     starts = reverse_starts(rolls, cfg.reverse_starts)
     if not starts:
         return []
@@ -214,7 +215,13 @@ def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout]
     atts = [cfg.attempts * (1 + i) + a for i, _ in enumerate(starts) for a in range(cfg.attempts)]
     points = [StartState(r.states[t], bool(r.obs[t, grasped] > 0.5)) for r, t in starts for _ in range(cfg.attempts)]
     limits = [setting.max_episode_steps - t for _, t in starts for _ in range(cfg.attempts)]
-    out = run_episodes(envs, ctl, setting, seeds, atts, record=True, start_states=points, limits=limits)
+    cpu = [make_env(setting, backend="cpu")] if envs.vector else []  # restoring a state runs on CPU envs
+    try:
+        out = run_episodes(EnvBatch(cpu) if cpu else envs, ctl, setting, seeds, atts, record=True,
+                           start_states=points, limits=limits)
+    finally:
+        for env in cpu:
+            env.close()
     return [dataclasses.replace(r, start_step=t) for r, (t, _) in
             zip(out, [(t, a) for _, t in starts for a in range(cfg.attempts)])]
 
