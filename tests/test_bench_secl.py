@@ -133,3 +133,14 @@ def test_the_sharpening_control_picks_its_temperature_on_dev_boundary_seeds_only
 
     with pytest.raises(ValueError, match="'sharpen' matches a learning arm"):
         ablation.check_arms(["sharpen", "none"], 3)
+
+
+def test_an_evaluation_of_some_settings_is_never_served_as_one_of_all(tmp_path):
+    """The sharpening control evaluates W_base on the boundary only, then on every setting at the
+    same temperature and seeds: the two are different cache entries."""
+    settings = grid_settings(load_grid("smoke"), None)
+    budget = {s.name: 4 for s in settings}
+    pool = CountingPool()
+    some = measure_budget(pool, CKPT, settings[:1], budget, RolloutConfig(), cache=tmp_path, temperature=0.5)
+    every = measure_budget(pool, CKPT, settings, budget, RolloutConfig(), cache=tmp_path, temperature=0.5)
+    assert len(some) == 1 and len(every) == len(settings) and len(pool.calls) == 1 + len(settings)

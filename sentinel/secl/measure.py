@@ -108,7 +108,8 @@ def measure_budget(executor: Executor, checkpoint: str, settings: list[Setting],
         from sentinel import codeversion
         from sentinel.checkpoint import checkpoint_digest
 
-        key = hashlib.sha256(json.dumps([checkpoint_digest(checkpoint), sorted(budget.items()),
+        evaluated = sorted((s.name, budget[s.name]) for s in settings)  # a subset of the budget is its own entry
+        key = hashlib.sha256(json.dumps([checkpoint_digest(checkpoint), evaluated,
                                          rollout.model_dump(mode="json"), codeversion.current()[0],
                                          repeat, seed_offset] + ([temperature] if temperature != 1.0 else [])
                                         ).encode()).hexdigest()[:16]
