@@ -66,35 +66,36 @@ def _signed(r: dict, k: str) -> str:
     return "" if _missing(r.get(k)) else f"{r[k]:+.3f}"
 
 
+def markdown(header: list[str], rows: list[list]) -> str:
+    """A Markdown table: the header, then one line per row of cells (already formatted)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
 def final_table(final: pd.DataFrame) -> str:
-    rows = ["| model | block | boundary change | 95% CI | pairs | mastered drop | 95% CI of the change | pairs | "
-            "promoted | rejected |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = []
     for r in final.to_dict("records"):
         b, m = _listed(r.get("boundary_ci")), _listed(r.get("mastered_diff_ci"))
         label = r["arm"] + ("" if _missing(r.get("temperature")) else f" (W_base at T = {r['temperature']})")
-        rows.append(f"| {label} | {r['block']} | {_signed(r, 'boundary_gain')} | {_ci(*b) if b else ''} | "
-                    f"{_int(r, 'boundary_pairs')} | {_signed(r, 'mastered_drop')} | {_ci(*m) if m else ''} | "
-                    f"{_int(r, 'mastered_pairs')} | {_int(r, 'promoted')} | {_int(r, 'rejected')} |")
-    return "\n".join(rows)
+        rows.append([label, r["block"], _signed(r, "boundary_gain"), _ci(*b) if b else "", _int(r, "boundary_pairs"),
+                     _signed(r, "mastered_drop"), _ci(*m) if m else "", _int(r, "mastered_pairs"),
+                     _int(r, "promoted"), _int(r, "rejected")])
+    return markdown(["model", "block", "boundary change", "95% CI", "pairs", "mastered drop", "95% CI of the change",
+                     "pairs", "promoted", "rejected"], rows)
 
 
 def replicates_table(pooled: pd.DataFrame) -> str:
-    rows = ["| arm | scope | replicates | mean change | hierarchical 95% CI | per replicate | pairs |",
-            "|---|---|---|---|---|---|---|"]
-    for r in pooled.to_dict("records"):
-        per = ", ".join(f"{d:+.3f}" for d in _listed(r["per_replicate"]))
-        rows.append(f"| {r['arm']} | {r['scope']} | {int(r['replicates'])} | {r['diff']:+.3f} | "
-                    f"{_ci(r['ci_low'], r['ci_high'])} | {per} | {int(r['n'])} |")
-    return "\n".join(rows)
+    return markdown(["arm", "scope", "replicates", "mean change", "hierarchical 95% CI", "per replicate", "pairs"],
+                    [[r["arm"], r["scope"], int(r["replicates"]), f"{r['diff']:+.3f}", _ci(r["ci_low"], r["ci_high"]),
+                      ", ".join(f"{d:+.3f}" for d in _listed(r["per_replicate"])), int(r["n"])]
+                     for r in pooled.to_dict("records")])
 
 
 def aa_table(aa: pd.DataFrame) -> str:
-    rows = ["| arm | replicate b vs a | scope | change | 95% CI | gained | lost | pairs |",
-            "|---|---|---|---|---|---|---|---|"]
-    for r in aa.to_dict("records"):
-        rows.append(f"| {r['arm']} | {r['b']} vs {r['a']} | {r['scope']} | {r['diff']:+.3f} | "
-                    f"{_ci(r['ci_low'], r['ci_high'])} | {int(r['gained'])} | {int(r['lost'])} | {int(r['n'])} |")
-    return "\n".join(rows)
+    return markdown(["arm", "replicate b vs a", "scope", "change", "95% CI", "gained", "lost", "pairs"],
+                    [[r["arm"], f"{r['b']} vs {r['a']}", r["scope"], f"{r['diff']:+.3f}",
+                      _ci(r["ci_low"], r["ci_high"]), int(r["gained"]), int(r["lost"]), int(r["n"])]
+                     for r in aa.to_dict("records")])
 
 
 def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: list[str]) -> str:
@@ -102,20 +103,16 @@ def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: lis
     n = episodes.groupby("setting")["seed"].nunique()
     models = ["W_base", *[m for m in sr.columns if m != "W_base"]]
     order = [*boundary, *mastered, *[s for s in sr.index if s not in boundary and s not in mastered]]
-    rows = ["| setting | group | episodes | " + " | ".join(models) + " |", "|---|---|---|" + "---|" * len(models)]
-    for s in order:
-        group = "boundary" if s in boundary else "mastered" if s in mastered else ""
-        rows.append(f"| {s} | {group} | {n[s]} | " + " | ".join(f"{sr.at[s, m]:.3f}" for m in models) + " |")
-    return "\n".join(rows)
+    group = lambda s: "boundary" if s in boundary else "mastered" if s in mastered else ""  # noqa: E731
+    return markdown(["setting", "group", "episodes", *models],
+                    [[s, group(s), n[s], *(f"{sr.at[s, m]:.3f}" for m in models)] for s in order])
 
 
 def table4_table(t4: pd.DataFrame) -> str:
-    rows = ["| lineage | round | scope | pairs | SR round 0 | SR | change | 95% CI | McNemar p |",
-            "|---|---|---|---|---|---|---|---|---|"]
-    for r in t4.sort_values(["variant", "scope", "round"]).to_dict("records"):
-        rows.append(f"| {r['variant']} | {r['round']} | {r['scope']} | {int(r['n'])} | {r['sr_round0']:.3f} | "
-                    f"{r['sr']:.3f} | {r['diff']:+.3f} | {_ci(r['ci_low'], r['ci_high'])} | {r['p_value']:.3g} |")
-    return "\n".join(rows)
+    return markdown(["lineage", "round", "scope", "pairs", "SR round 0", "SR", "change", "95% CI", "McNemar p"],
+                    [[r["variant"], r["round"], r["scope"], int(r["n"]), f"{r['sr_round0']:.3f}", f"{r['sr']:.3f}",
+                      f"{r['diff']:+.3f}", _ci(r["ci_low"], r["ci_high"]), f"{r['p_value']:.3g}"]
+                     for r in t4.sort_values(["variant", "scope", "round"]).to_dict("records")])
 
 
 def sr_figure(t4: pd.DataFrame, path: Path) -> Path:
