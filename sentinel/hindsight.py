@@ -18,13 +18,13 @@ Which failures are proposed (`propose`, from the recorded observations), per fam
 - stack_cube: never (its target is a place on the other cube, which did not move);
 and the cube must stay within `inside` x the goal tolerance of where it ended from some step on.
 
-Which proposals are kept (`relabel_all`, with a `Task`: the environment's own check,
+Which proposals are kept (`relabel`, with a `Task`: the environment's own check,
 `envs.goals`): the new goal lies in the setting's goal support (unless `support=False`), and the
 task's success function, evaluated at the recorded simulator state with the goal moved there,
 holds at some step; the episode is cut at the first such step (at least `min_steps`), as a real
 episode ends when the task is first achieved. PickCube's check includes its static-robot term.
 
-The placebo (`placebo=True`, a control): the same kept episodes, cut at the same steps, but each
+The placebo (`placebo`, a control; `collect.hindsight_placebo`): the same kept episodes, cut at the same steps, but each
 labelled with another kept episode's goal, one the task confirms it did NOT reach at the cut: the
 same count, lengths and goal distribution, with the goal unrelated to what the actions did.
 """

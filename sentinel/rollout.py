@@ -156,11 +156,11 @@ def run_episodes(
     return out
 
 
-def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states=False, start_states=None,
-               limits=None) -> list[Rollout]:
+def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states, start_states,
+               limits) -> list[Rollout]:
     n = len(seeds)
     obs = batch.reset(seeds, start_states)
-    limit = torch.as_tensor(limits if limits is not None else [setting.max_episode_steps] * n)
+    limit = torch.as_tensor(limits)
     state_hist: list[list[np.ndarray]] = [[x] for x in batch.states(torch.arange(n))] if states else [[]] * n
     controller.reset([sampler_seed(s, a) for s, a in zip(seeds, attempts)])
     active = torch.arange(n)

@@ -205,25 +205,18 @@ def reverse_starts(rolls: list[Rollout], n: int) -> list[tuple[Rollout, int]]:
 def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
     """The reverse curriculum (`collect.reverse_starts`): from states along the policy's own
     successful episodes of this task, `cfg.attempts` new attempts each (own sampler seeds), each
-    given the steps its source had left; every attempt, with `start_step` set. A GPU batch runs
-    them on a CPU env of its own."""
+    given the steps its source had left; every attempt, with `start_step` set (on `cpu_batch`)."""
     starts = reverse_starts(rolls, cfg.reverse_starts)
     if not starts:
         return []
+    each = [(r, t) for r, t in starts for _ in range(cfg.attempts)]  # start-major, `attempts` per start
     grasped = LAYOUT["is_grasped"].start
-    seeds = [r.env_seed for r, _ in starts for _ in range(cfg.attempts)]
-    atts = [cfg.attempts * (1 + i) + a for i, _ in enumerate(starts) for a in range(cfg.attempts)]
-    points = [StartState(r.states[t], bool(r.obs[t, grasped] > 0.5)) for r, t in starts for _ in range(cfg.attempts)]
-    limits = [setting.max_episode_steps - t for _, t in starts for _ in range(cfg.attempts)]
-    cpu = [make_env(setting, backend="cpu")] if envs.vector else []  # restoring a state runs on CPU envs
-    try:
-        out = run_episodes(EnvBatch(cpu) if cpu else envs, ctl, setting, seeds, atts, record=True,
-                           start_states=points, limits=limits)
-    finally:
-        for env in cpu:
-            env.close()
-    return [dataclasses.replace(r, start_step=t) for r, (t, _) in
-            zip(out, [(t, a) for _, t in starts for a in range(cfg.attempts)])]
+    atts = [cfg.attempts * (1 + i) + a for i in range(len(starts)) for a in range(cfg.attempts)]
+    with cpu_batch(envs, setting) as cpu:
+        out = run_episodes(cpu, ctl, setting, [r.env_seed for r, _ in each], atts, record=True,
+                           start_states=[StartState(r.states[t], bool(r.obs[t, grasped] > 0.5)) for r, t in each],
+                           limits=[setting.max_episode_steps - t for _, t in each])
+    return [dataclasses.replace(r, start_step=t) for r, (_, t) in zip(out, each)]
 
 
 def kept_branches(branched: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
@@ -249,19 +242,28 @@ class SimTask:
         return self._goals.success_at(self.env, self.family, state, goal)
 
 
+@contextmanager
+def cpu_batch(envs: EnvBatch, setting: Setting):
+    """`envs` when they are CPU envs, else (a GPU batch) one CPU env of the setting for the task,
+    closed after: what restoring a recorded simulator state needs."""
+    if not envs.vector:
+        yield envs
+        return
+    env = make_env(setting, backend="cpu")
+    try:
+        yield EnvBatch([env])
+    finally:
+        env.close()
+
+
 def hindsight(envs: EnvBatch, setting: Setting, rolls: list[Rollout], cfg: CollectConfig) -> list[Rollout]:
     """The relabelled failures of a collection task (`cfg.hindsight` of them at most), checked by
-    the task on a CPU env of the batch (a GPU batch gets one of its own); run after the task's
-    episodes, inside `env_batch`, since the check moves the env's state."""
+    the task on a CPU env of the batch (`cpu_batch`); run after the task's episodes, inside
+    `env_batch`, since the check moves the env's state."""
     if not cfg.hindsight or setting.family == "stack_cube":
         return []
-    if envs.vector:
-        env = make_env(setting, backend="cpu")
-        try:
-            return hindsight_rollouts(rolls, setting.family, cfg, SimTask(env, setting.family))
-        finally:
-            env.close()
-    return hindsight_rollouts(rolls, setting.family, cfg, SimTask(envs.envs[0], setting.family))
+    with cpu_batch(envs, setting) as cpu:
+        return hindsight_rollouts(rolls, setting.family, cfg, SimTask(cpu.envs[0], setting.family))
 
 
 def hindsight_rollouts(rolls: list[Rollout], family: str, cfg: CollectConfig, task=None) -> list[Rollout]:
