@@ -45,6 +45,7 @@ from prefect import flow
 
 from envs import seeds
 from envs.settings import load_grid
+from flows import runs as runs_
 from reports.results import config_digest
 from sentinel import tracking
 from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
@@ -124,7 +125,7 @@ def round_counts(client, experiment: str, variant: str, retries: int = 0) -> dic
     runs = client.search_runs([exp.experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.variant` = '{variant}'")
     status = [(r.data.tags.get("secl.status"), int(r.data.tags.get("secl.attempt", "0"))) for r in runs]
     return {"promoted": sum(s == "finished" for s, _ in status), "rejected": sum(s == "rejected" for s, _ in status),
-            "gave_up": retries > 0 and any(s == "rejected" and a >= retries for s, a in status)}
+            "gave_up": any(runs_.gave_up(s, a, retries) for s, a in status)}
 
 
 def rounds_left(client, experiment: str, variant: str, rounds: int, retries: int = 0) -> int:

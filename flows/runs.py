@@ -67,6 +67,11 @@ def open_round(client: MlflowClient, cfg: LoopConfig, deployed, parent_run_id: s
     return Round(run.info.run_id, k, parent_run_id, {"attempt": attempt, "seconds": {}, "started": started})
 
 
+def gave_up(status: str | None, attempt: int, retries: int) -> bool:
+    """A round whose candidate the gate rejected on its last allowed try (`LoopConfig.retries` > 0)."""
+    return retries > 0 and status == "rejected" and attempt >= retries
+
+
 def next_round(outcomes: list[dict], rounds: int, retries: int) -> str | None:
     """Why a flow run stops after `outcomes` (its rounds so far, `end_round`'s dicts), or None to run
     another round (`LoopConfig.rounds` and `retries`)."""
@@ -75,7 +80,7 @@ def next_round(outcomes: list[dict], rounds: int, retries: int) -> str | None:
         return f"stopping after round {last['round']}: {last['reason']}"
     if retries == 0:
         return f"{rounds} round(s) run" if len(outcomes) >= rounds else None
-    if last and last["status"] == "rejected" and last.get("attempt", 0) >= retries:
+    if last and gave_up(last["status"], last.get("attempt", 0), retries):
         return (f"gave up round {last['round']}: the gate rejected {last['attempt'] + 1} candidates "
                 f"(retries {retries})")
     promoted = sum(o["status"] == "finished" for o in outcomes)
