@@ -178,8 +178,16 @@ class CollectConfig(_Cfg):
                                 "50% and 25% of their steps), each the start of `attempts` more attempts (the "
                                 "simulator state restored, the steps the episode had left); their successes are kept "
                                 "where the outcome varies, as 'multi_attempt' keeps them. Only 'multi_attempt', only "
-                                "in `reverse_families`. 0: off.")
-    reverse_families: list[Family] = Field(["stack_cube"], description="Families the reverse curriculum applies to.")
+                                "in `branch_families`. 0: off.")
+    branch_failures: int = Field(0, ge=0, le=256, description="Branches from the policy's own failures, for long "
+                                 "tasks: up to this many failed attempts of a boundary setting are each replayed to "
+                                 "`BRANCH_FRACTION` of the setting's step limit (the same simulator and controller "
+                                 "state: its memory and status included) and continued `attempts` times with fresh "
+                                 "sampler seeds; the successes are kept from the branch step on (the source failed "
+                                 "from there, so every one is an outcome that varied). Only 'multi_attempt', only in "
+                                 "`branch_families`. 0: off.")
+    branch_families: list[Family] = Field(["stack_cube"], description="Families the reverse curriculum "
+                                          "(`reverse_starts`) and the failure branches (`branch_failures`) apply to.")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -197,6 +205,10 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.reverse_starts restarts the policy from points of its own successes, attempts "
                              f"times each; it needs strategy 'multi_attempt', got strategy={self.strategy!r}, "
                              f"reverse_starts={self.reverse_starts}")
+        if self.branch_failures and self.strategy != "multi_attempt":
+            raise ValueError(f"collect.branch_failures continues the policy's own failed attempts, attempts times "
+                             f"each; it needs strategy 'multi_attempt', got strategy={self.strategy!r}, "
+                             f"branch_failures={self.branch_failures}")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")

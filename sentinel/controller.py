@@ -115,6 +115,11 @@ class SentinelController:
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = 0
         self._rows = torch.arange(n)
 
+    def reseed(self, row: int, seed: int) -> None:
+        """Draw row `row`'s sampler noise from a new generator from here on (a branch of its episode:
+        memory, status and queued actions kept)."""
+        self.generators[row] = torch.Generator().manual_seed(int(seed))
+
     # per env step, what the executed action of each row served by the last `act` was conditioned on
     @property
     def step_status(self) -> list[int]:

@@ -138,13 +138,17 @@ def run_episodes(
     states: bool = False,
     start_states: list[StartState | None] | None = None,
     limits: list[int] | None = None,
+    reseed: list[tuple[int, int] | None] | None = None,
 ) -> list[Rollout]:
     """One episode per env seed, K = len(envs) (or the GPU env's num_envs) at a time, in seed order;
     `record`: keep observations and actions; `states`: also every step's simulator state (ManiSkill's
     `get_state`), for checking a relabelled goal with the task's own success function.
     `start_states[i]`: episode i starts from that recorded state (CPU envs), `limits[i]`: it runs
-    at most that many steps (default: the setting's step limit)."""
+    at most that many steps (default: the setting's step limit). `reseed[i] = (t, attempt)`: from
+    its step t on, episode i draws its sampler noise as `attempt` would (a branch of the episode
+    its first attempt runs: the same states, memory and status up to t)."""
     attempts = attempts if attempts is not None else [0] * len(env_seeds)
+    reseed = reseed if reseed is not None else [None] * len(env_seeds)
     start_states = start_states if start_states is not None else [None] * len(env_seeds)
     limits = limits if limits is not None else [setting.max_episode_steps] * len(env_seeds)
     batch = envs if isinstance(envs, EnvBatch) else EnvBatch(envs, fresh_scene)
@@ -152,12 +156,12 @@ def run_episodes(
     for start in range(0, len(env_seeds), batch.size):
         group = slice(start, start + batch.size)
         out += _run_group(batch, controller, setting, env_seeds[group], attempts[group], record, states,
-                          start_states[group], limits[group])
+                          start_states[group], limits[group], reseed[group])
     return out
 
 
 def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, states, start_states,
-               limits) -> list[Rollout]:
+               limits, reseed) -> list[Rollout]:
     n = len(seeds)
     obs = batch.reset(seeds, start_states)
     limit = torch.as_tensor(limits)
@@ -171,6 +175,9 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, st
     status_hist: list[list[int]] = [[] for _ in range(n)]
     mem_hist: list[list[str]] = [[] for _ in range(n)]
     for _ in range(setting.max_episode_steps):
+        for r in active.tolist():
+            if reseed[r] is not None and int(steps[r]) == reseed[r][0]:
+                controller.reseed(r, sampler_seed(seeds[r], reseed[r][1]))
         action = controller.act(obs[active], active)
         for r, st, mem in zip(active.tolist(), controller.step_status, controller.step_memory):
             status_hist[r].append(st)

@@ -28,7 +28,7 @@ from sentinel.checkpoint import load_deployed
 from sentinel.config import CollectConfig, RolloutConfig
 from sentinel.controller import SentinelController
 from sentinel.policy import SentinelPolicy
-from sentinel.rollout import EnvBatch, Rollout, StartState, evaluate, run_episodes
+from sentinel.rollout import EnvBatch, Rollout, StartState, evaluate, run_episodes, sampler_seed
 
 _POLICIES: dict[str, SentinelPolicy] = {}
 
@@ -130,7 +130,8 @@ class CollectStats:
 
     @property
     def branched(self) -> int:
-        """`collect.reverse_starts`: kept successes that started from a point of another episode."""
+        """`collect.reverse_starts` / `branch_failures`: kept successes that started from a point of
+        another episode (its recorded state, or its replay)."""
         return sum(r.start_step > 0 for r in self.rollouts)
 
 
@@ -157,10 +158,12 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     else:
         seeds = [base + i for i in range(cfg.starts) for _ in range(cfg.attempts)]
         atts = [a for _ in range(cfg.starts) for a in range(cfg.attempts)]
-        reverse = cfg.reverse_starts > 0 and setting.family in cfg.reverse_families
+        long_task = setting.family in cfg.branch_families
+        reverse = cfg.reverse_starts > 0 and long_task
         with env_batch(setting, rollout, len(seeds)) as envs:
             rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True, states=bool(cfg.hindsight) or reverse)
             branched = reverse_rollouts(envs, ctl, setting, rolls, cfg) if reverse else []
+            forked = failure_branches(envs, ctl, setting, rolls, atts, cfg) if cfg.branch_failures and long_task else []
             relabelled = hindsight(envs, setting, rolls, cfg)
         groups = [rolls[i:i + cfg.attempts] for i in range(0, len(rolls), cfg.attempts)]
         per_start = [[r.success for r in g] for g in groups]
@@ -172,6 +175,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     if cfg.strategy != "advantage":
         kept = kept[: cfg.budget]
     kept = [dataclasses.replace(r, states=None) for r in kept + kept_branches(branched, cfg)] + relabelled
+    kept += [r for r in forked if r.success]
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -181,7 +185,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
         seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
-        episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls + branched],
+        episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls + branched + forked],
     )  # the recorded simulator states stay in the worker
 
 
@@ -217,6 +221,41 @@ def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout]
                            start_states=[StartState(r.states[t], bool(r.obs[t, grasped] > 0.5)) for r, t in each],
                            limits=[setting.max_episode_steps - t for _, t in each])
     return [dataclasses.replace(r, start_step=t) for r, (_, t) in zip(out, each)]
+
+
+BRANCH_FRACTION = 0.2
+"""Where a failure branch leaves its source episode: this share of the setting's step limit (on
+W_base's stack_nominal dev-block failures, continuing from 20 / 30 / 50 steps succeeded in 21% /
+12% / 3% of attempts: the longer a failure runs, the less its memory lets it recover; see
+`failure_branches`)."""
+BRANCH_BLOCK = 257
+"""Failure branches sample as attempts `attempts * (BRANCH_BLOCK + i) + k` of their env seed: after
+the first attempts and the reverse curriculum's (at most 256 starts), so no two runs share noise."""
+
+
+def failure_branches(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout], attempts: list[int],
+                     cfg: CollectConfig) -> list[Rollout]:
+    """Branches from the policy's own failures (`collect.branch_failures`): the first failed
+    attempts of `rolls` (made as `attempts`) that ran past the branch step t are each run again
+    `cfg.attempts` times, replayed to t (the same simulator and controller state, memory and status
+    included: the context the failure was in) and from t on sampled with fresh noise. Every branch,
+    cut to its steps from t (`start_step` t)."""
+    execute = ctl.cfg.execute
+    t = int(BRANCH_FRACTION * setting.max_episode_steps) // execute * execute  # on a policy call
+    sources = [(r, a) for r, a in zip(rolls, attempts) if not r.success and r.steps > t][: cfg.branch_failures]
+    if not sources or t < execute:
+        return []
+    each = [(r, a) for r, a in sources for _ in range(cfg.attempts)]
+    new = [cfg.attempts * (BRANCH_BLOCK + i) + k for i in range(len(sources)) for k in range(cfg.attempts)]
+    out = run_episodes(envs, ctl, setting, [r.env_seed for r, _ in each], [a for _, a in each], record=True,
+                       reseed=[(t, n) for n in new])
+    return [branch_suffix(r, t, sampler_seed(r.env_seed, n)) for r, n in zip(out, new)]
+
+
+def branch_suffix(r: Rollout, t: int, seed: int) -> Rollout:
+    """The part of a branched episode from its branch step t on (what its own noise decided)."""
+    return dataclasses.replace(r, sampler_seed=seed, steps=r.steps - t, obs=r.obs[t:], actions=r.actions[t:],
+                               status=r.status[t:], step_memory=r.step_memory[t:], states=None, start_step=t)
 
 
 def kept_branches(branched: list[Rollout], cfg: CollectConfig) -> list[Rollout]:

@@ -6,7 +6,7 @@ import pytest
 
 from envs.settings import load_grid
 from sentinel import workers
-from sentinel.config import CollectConfig
+from sentinel.config import CollectConfig, RolloutConfig
 
 pytestmark = pytest.mark.sim
 
@@ -143,6 +143,36 @@ def test_the_reverse_curriculum_restarts_from_points_of_the_policys_own_successe
     for r in branched:
         assert r.success and r.env_seed in succeeded
         assert r.start_step + r.steps <= setting.max_episode_steps
+
+
+def test_failure_branches_replay_the_failure_to_the_branch_step_then_sample_afresh(smoke_checkpoint):
+    from sentinel.rollout import run_episodes
+
+    setting = load_grid("default")["stack_nominal"]
+    rollout = RolloutConfig()
+    policy = workers.deployed_policy(smoke_checkpoint)
+    cfg = CollectConfig(strategy="multi_attempt", starts=4, attempts=2, budget=100, hindsight=0, branch_failures=2)
+    seeds, atts = [setting.seed + i for i in range(4) for _ in range(2)], [0, 1] * 4
+    with workers.env_batch(setting, rollout, 8) as envs:
+        ctl = workers.controller(policy, setting, rollout)
+        rolls = run_episodes(envs, ctl, setting, seeds, atts, record=True)
+        branches = workers.failure_branches(envs, ctl, setting, rolls, atts, cfg)
+    sources = [r for r in rolls if not r.success][:2]
+    assert len(sources) == 2 and len(branches) == 2 * cfg.attempts
+    t = int(workers.BRANCH_FRACTION * setting.max_episode_steps)
+    for src, pair in zip(sources, (branches[:2], branches[2:])):
+        for b in pair:  # the failure's own state, status and memory at t; its own noise from there
+            assert b.env_seed == src.env_seed and b.start_step == t and b.steps + t <= setting.max_episode_steps
+            np.testing.assert_array_equal(b.obs[0], src.obs[t])
+            assert b.status[0] == src.status[t] and b.step_memory[0] == src.step_memory[t]
+            assert not np.array_equal(b.actions[0], src.actions[t])
+        assert pair[0].sampler_seed != pair[1].sampler_seed and not np.array_equal(pair[0].actions, pair[1].actions)
+    st = workers.collect_setting(smoke_checkpoint, setting, cfg)
+    plain = workers.collect_setting(smoke_checkpoint, setting, cfg.model_copy(update={"branch_failures": 0}))
+    assert (st.successes, st.starts) == (plain.successes, plain.starts)  # the same first attempts
+    assert len(st.episodes) == len(plain.episodes) + 2 * cfg.attempts
+    kept = [r for r in st.rollouts if r.start_step > 0]
+    assert st.branched == len(kept) == sum(b.success for b in branches) and all(r.success for r in kept)
 
 
 @pytest.mark.parametrize("setting_name", ["pick_nominal", "stack_nominal"])
