@@ -49,8 +49,11 @@ settings: install
 
 # Regenerates tests/data/smoke_policy (the small committed checkpoint the tests deploy): EC-Gen
 # data in the ecgen grid (about 3 min on 2 cores), then 3000 L_DCoT steps (about 17 min).
+# `make checkpoint SEED=1 CHECKPOINT=.secl/w_base-1`: a second W_base (EC-Gen and training seed 1), for bench.secl --checkpoint.
+SEED ?= 0
+CHECKPOINT ?= tests/data/smoke_policy
 checkpoint: install
-	$(PY) -m sentinel.offline --data .secl/ecgen-checkpoint --episodes 125 --steps 3000 --out tests/data/smoke_policy
+	$(PY) -m sentinel.offline --data .secl/ecgen-checkpoint-$(SEED) --episodes 125 --steps 3000 --seed $(SEED) --out $(CHECKPOINT)
 
 # Latency, monitor and ablation benchmarks of the Sentinel policy (docs/benchmarks.md).
 bench-sentinel: install

@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0, help="EC-Gen seed")
+    ap.add_argument("--seed", type=int, default=0, help="EC-Gen seed and training seed (a second W_base: another seed)")
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
     sources = [s for s in load_grid(args.data_grid).settings if not args.settings or s.name in args.settings]
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     instructions = sorted({s.instruction for s in load_grid(args.eval_grid).settings}
                           | {s.instruction for s in sources})
     ckpt, metrics = pretrain_base(episodes, instructions, PolicyConfig(monitor=args.monitor),
-                                  TrainConfig(steps=args.steps, batch_size=args.batch_size), args.out)
+                                  TrainConfig(steps=args.steps, batch_size=args.batch_size, seed=args.seed), args.out)
     print(f"wrote {ckpt} (final loss {metrics.get('loss', float('nan')):.4f})")
 
 
