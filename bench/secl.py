@@ -1,6 +1,7 @@
 """Arms x rounds of the SECL loop through the real flows, judged paired on held-out seeds.
 
-    python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--final dev|test]
+    python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--control-replicates R]
+                         [--final dev|test]
                          [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
                          [--work DIR] [--workers 2] [--write docs/results/secl.md]
 
@@ -13,7 +14,8 @@ pretrain flow as `bench-base`; arm lineages are `bench-<arm>`.
 The final evaluation reads the dev seed block (`--final dev`, the default: the seeds every default
 was chosen on) or the sealed test block (`--final test`: read by nothing else, `envs/seeds.py`);
 run it once, for the final table. `--replicates R` runs each arm R times from the same W_base,
-each replicate with its own collection seeds and training seed and its own lineage. Arms compare
+each replicate with its own collection seeds and training seed and its own lineage
+(`--control-replicates` gives the arms after the first fewer). Arms compare
 at equal learning rounds: `--rounds` counts promoted rounds, a rejected one retried on fresh
 collection seeds up to `--retries` times (the table reports promoted and rejected per model).
 
@@ -46,6 +48,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--arms", default="default", help=f"comma-separated, of {', '.join(ARMS)}")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--replicates", type=int, default=1, help="replicates of each arm (own seeds and lineage)")
+    ap.add_argument("--control-replicates", type=int, default=None,
+                    help="replicates of the arms after the first (default: --replicates)")
     ap.add_argument("--retries", type=int, default=2, help="a rejected round is retried up to this many times "
                     "(arms compare at equal promoted rounds; 0: a rejected round counts)")
     ap.add_argument("--final", choices=["dev", "test"], default="dev",
@@ -60,7 +64,7 @@ def main(argv: list[str] | None = None) -> dict:
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
-        check_arms(arms, args.rounds, args.replicates, args.final, args.retries)
+        check_arms(arms, args.rounds, args.replicates, args.final, args.retries, args.control_replicates)
         loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
         ap.error(str(e))
@@ -87,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
         out = ablation(arms=arms, rounds=args.rounds, profile=args.profile,
                        overrides={**ov.as_mapping(args.overrides), "tracking": base}, prefix="bench",
                        workers=args.workers, replicates=args.replicates, final=args.final,
-                       retries=args.retries)
+                       retries=args.retries, control_replicates=args.control_replicates)
     out |= {"minutes": round((time.perf_counter() - t0) / 60, 1), "work": str(work)}
     if args.write:
         from reports import results

@@ -77,7 +77,8 @@ SMOKE_PAPER = {"collect.starts": 8, "collect.budget": 8}  # the paper arm's coll
 DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]
 
 
-def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "dev", retries: int = 0) -> None:
+def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "dev", retries: int = 0,
+               control_replicates: int | None = None) -> None:
     """Bad arms, rounds, replicates, final block or retries: an error naming the field and the value,
     before anything runs."""
     if not arms:
@@ -90,6 +91,9 @@ def check_arms(arms: list[str], rounds: int, replicates: int = 1, final: str = "
         raise ValueError(f"ablation.rounds must be >= 1, got {rounds}")
     if not 1 <= replicates <= seeds.REPLICATES:
         raise ValueError(f"ablation.replicates must be in [1, {seeds.REPLICATES}], got {replicates}")
+    if control_replicates is not None and not 1 <= control_replicates <= replicates:
+        raise ValueError(f"ablation.control_replicates must be in [1, replicates = {replicates}], "
+                         f"got {control_replicates}")
     if "sharpen" in arms and all(a in NO_ROUNDS for a in arms):
         raise ValueError(f"ablation.arms: 'sharpen' matches a learning arm's gain; name one too, got {arms}")
     if not 0 <= retries < seeds.ATTEMPTS:
@@ -163,7 +167,18 @@ def judge_arms(results: dict[str, list], names: list[str], boundary: list[str], 
     return table
 
 
-def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, boundary: list[str],
+def replicate_counts(arms: list[str], replicates: int, control_replicates: int | None = None) -> dict[str, int]:
+    """Replicates per arm: the first arm (the one under test) `replicates`, every other learning arm
+    `control_replicates` (default: as many), an arm without rounds of its own (`NO_ROUNDS`) 1."""
+    return {a: 1 if a in NO_ROUNDS else replicates if i == 0 or control_replicates is None else control_replicates
+            for i, a in enumerate(arms)}
+
+
+def _count(replicates: int | dict[str, int], arm: str) -> int:
+    return 1 if arm in NO_ROUNDS else replicates[arm] if isinstance(replicates, dict) else replicates
+
+
+def pool_replicates(results: dict[str, list], arms: list[str], replicates: int | dict[str, int], boundary: list[str],
                     mastered: list[str]) -> dict[str, dict]:
     """Per arm with several replicates: the mean change over its replicates on the boundary and the
     mastered settings, each with the hierarchical interval (`verdict.replicate_interval`)."""
@@ -171,7 +186,7 @@ def pool_replicates(results: dict[str, list], arms: list[str], replicates: int, 
 
     out: dict[str, dict] = {}
     for arm in arms:
-        names = [replicate_name(arm, r) for r in range(replicates if arm not in NO_ROUNDS else 1)]
+        names = [replicate_name(arm, r) for r in range(_count(replicates, arm))]
         row: dict[str, Any] = {"replicates": len(names)}
         for scope, settings in (("boundary", boundary), ("mastered", mastered)):
             if settings:
@@ -205,7 +220,7 @@ def match_temperature(executor, w_base: str, reference: str, settings: list, bou
     return {"temperature": best, "reference_sr": ref, "sr": sr}
 
 
-def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, boundary: list[str],
+def recollect_aa(results: dict[str, list], arms: list[str], replicates: int | dict[str, int], boundary: list[str],
                  mastered: list[str]) -> list[dict]:
     """The re-collect A/A, the noise floor of a learning round: per arm with several replicates, each
     pair of its replicates (the same algorithm from the same W_base, collected and trained again on
@@ -217,7 +232,7 @@ def recollect_aa(results: dict[str, list], arms: list[str], replicates: int, bou
 
     rows = []
     for arm in arms:
-        names = [replicate_name(arm, r) for r in range(replicates)] if arm not in NO_ROUNDS else []
+        names = [replicate_name(arm, r) for r in range(_count(replicates, arm))] if arm not in NO_ROUNDS else []
         for a, b in combinations(names, 2):
             for scope, settings in (("boundary", boundary), ("mastered", mastered)):
                 if settings:
@@ -279,21 +294,25 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 @flow(name="ablation", log_prints=True)
 def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
              overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2,
-             replicates: int = 1, final: Literal["dev", "test"] = "dev", retries: int = 2) -> dict:
+             replicates: int = 1, final: Literal["dev", "test"] = "dev", retries: int = 2,
+             control_replicates: int | None = None) -> dict:
     """Run `rounds` rounds of every replicate of every arm (resuming), then the paired final
     evaluation on the `final` seed block (dev, or the sealed test block: `envs.seeds`) and Table 4.
     `overrides` (dotted keys) change the profile for every arm; each arm's own changes come on top
     (`ARM_CHANGES`); replicate k > 0 of an arm is the lineage `<prefix>-<arm>-r<k>`. Arms compare at
     equal learning rounds: each runs until `rounds` rounds are promoted, a rejected round retried up
-    to `retries` times on fresh collection seeds (`LoopConfig.retries`; 0: rejected rounds count)."""
+    to `retries` times on fresh collection seeds (`LoopConfig.retries`; 0: rejected rounds count).
+    The first arm runs `replicates` replicates, the other learning arms `control_replicates`
+    (default: as many)."""
     from flows.secl import secl
 
-    check_arms(arms, rounds, replicates, final, retries)
+    check_arms(arms, rounds, replicates, final, retries, control_replicates)
+    reps = replicate_counts(arms, replicates, control_replicates)
     t0 = time.perf_counter()
     overrides = dict(overrides or {})
     loop = loop_config(profile, overrides)
     base = loop.tracking
-    which = {replicate_name(a, r): (a, r) for a in arms if a not in NO_ROUNDS for r in range(replicates)}
+    which = {replicate_name(a, r): (a, r) for a in arms if a not in NO_ROUNDS for r in range(reps[a])}
     configs = {name: arm_config(a, profile, base, rounds, prefix, overrides, r)
                for name, (a, r) in which.items()}  # bad config fails here
     settings = grid_settings(load_grid(loop.grid), loop.eval_episodes)
@@ -346,7 +365,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
     mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
     names = [*configs, *(a for a in NO_ROUNDS if a in arms)]
     table = judge_arms(results, names, boundary, mastered, minutes, counts)
-    pooled = pool_replicates(results, arms, replicates, boundary, mastered)
+    pooled = pool_replicates(results, arms, reps, boundary, mastered)
     print(f"final block: {final}; round-0 boundary: {boundary}; mastered: {mastered}")
     print(f"{'model':14s} {'boundary gain':>14s} {'95% CI':>18s} {'mastered drop':>14s} {'minutes':>8s} "
           f"{'promoted':>8s} {'rejected':>8s}")
@@ -362,7 +381,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             if b:
                 print(f"{arm:14s} {b['diff']:+14.3f} [{b['ci_low']:+.3f}, {b['ci_high']:+.3f}]  "
                       f"{row['replicates']} replicate(s): {', '.join(f'{d:+.3f}' for d in b['per_replicate'])}")
-    aa = recollect_aa(results, arms, replicates, boundary, mastered)
+    aa = recollect_aa(results, arms, reps, boundary, mastered)
     if aa:
         print("re-collect A/A (replicate against replicate of the same arm, paired on the same seeds; the noise "
               "floor of a learning round):")
@@ -388,5 +407,5 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
             "replicate_gain_ci": main_pooled and [main_pooled["ci_low"], main_pooled["ci_high"]],
             "arm_names": arms, "arms": table, "pooled": pooled, "recollect_aa": aa, "boundary": boundary,
             "mastered": mastered,
-            "rounds": rounds, "replicates": replicates, "final": final, "retries": retries,
+            "rounds": rounds, "replicates": replicates, "replicate_counts": reps, "final": final, "retries": retries,
             "ablation_run_id": run_id, "config_digest": digest, "minutes": round((time.perf_counter() - t0) / 60, 1)}

@@ -86,3 +86,18 @@ def test_the_recollect_aa_pairs_each_arms_replicates_with_each_other_on_the_same
     assert (first["diff"], first["gained"], first["lost"], first["n"]) == (-0.3, 0, 3, 10)
     assert rows[2]["diff"] == 0.0 and rows[2]["ci_low"] == rows[2]["ci_high"] == 0.0   # identical replicates
     assert ablation.recollect_aa(res, ["default"], 1, ["b"], ["m"]) == []               # one replicate: no A/A
+
+
+def test_the_arm_under_test_gets_its_replicates_and_the_controls_theirs():
+    counts = ablation.replicate_counts(["default", "placebo", "sharpen", "none"], 3, control_replicates=1)
+    assert counts == {"default": 3, "placebo": 1, "sharpen": 1, "none": 1}
+    assert ablation.replicate_counts(["placebo", "default"], 2) == {"placebo": 2, "default": 2}
+    res = {"W_base": [result("b", [0] * 10)], "default": [result("b", [1] * 6 + [0] * 4)],
+           "default-r1": [result("b", [1] * 3 + [0] * 7)], "placebo": [result("b", [1] * 2 + [0] * 8)]}
+    pooled = ablation.pool_replicates(res, ["default", "placebo"], {"default": 2, "placebo": 1}, ["b"], [])
+    assert (pooled["default"]["replicates"], pooled["placebo"]["replicates"]) == (2, 1)
+    rows = ablation.recollect_aa(res, ["default", "placebo"], {"default": 2, "placebo": 1}, ["b"], [])
+    assert [(r["a"], r["b"]) for r in rows] == [("default", "default-r1")]   # one placebo replicate: no A/A
+    for bad in (0, 4):
+        with pytest.raises(ValueError, match=f"ablation.control_replicates .*got {bad}"):
+            ablation.check_arms(["default", "placebo"], 3, replicates=3, control_replicates=bad)
