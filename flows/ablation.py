@@ -15,6 +15,8 @@ lineage's alias is never moved. Arms:
   did not reach (another relabelled episode's; `collect.hindsight_placebo`);
 - `reverse`: the default plus a reverse curriculum on stacking (`collect.reverse_starts` 12:
   attempts restarted from points along the policy's own successful stacking episodes);
+- `any_goal`: the default with relabelled goals anywhere the cube came to rest, not only inside
+  the setting's goal support (`collect.hindsight_support` false);
 - `branch`: the default plus failure branches on stacking (`collect.branch_failures` 24: the
   policy's own failed stacking attempts continued with fresh noise from 20% of the step limit);
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
@@ -57,8 +59,8 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "reverse", "branch", "plain_lora", "paper", "control", "advantage",
-        "sharpen", "none")
+ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "plain_lora", "paper", "control",
+        "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
@@ -66,6 +68,7 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "default": {},
     "successes_only": {"collect.hindsight": 0},
     "placebo": {"collect.hindsight_placebo": True},
+    "any_goal": {"collect.hindsight_support": False},
     "reverse": {"collect.reverse_starts": 12},
     "branch": {"collect.branch_failures": 24},
     "plain_lora": {"secl.beta": 0.0},
