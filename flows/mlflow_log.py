@@ -84,8 +84,8 @@ class MlflowRoundLog:
             vary = "n/a" if st.varying_start_fraction is None else f"{st.varying_start_fraction:.2f}"
             fails = f" and {st.kept_failures} failures (with advantages)" if st.kept_failures else ""
             fails += f" and {st.relabelled} failures relabelled with the goal they reached" if st.relabelled else ""
-            fails += f" and {st.branched} successes from points of earlier ones (reverse curriculum)" \
-                if st.branched else ""
+            fails += f" and {st.branched} successes from points of earlier episodes (reverse curriculum or failure " \
+                     "branches)" if st.branched else ""
             print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled - st.branched} of "
                   f"{st.successes} "
                   f"successes{fails} from {st.starts} starts; outcome varies across attempts on {vary} of starts")
