@@ -47,11 +47,22 @@ class Lineage:
 
 
 @dataclass
+class FinalTable:
+    """An ablation run's final evaluation (`ablation/final.json`) and the seed block it read."""
+
+    run_id: str
+    name: str
+    block: str  # dev | test (the sealed block, `envs/seeds.py`)
+    table: pd.DataFrame
+
+
+@dataclass
 class Report:
     experiment: str
     experiment_id: str
     tracking_uri: str
     lineages: list[Lineage]
+    finals: list[FinalTable] = field(default_factory=list)
 
 
 def _metric(metrics: dict[str, float], name: str, setting: str) -> float | None:
@@ -153,4 +164,17 @@ def gather(client: MlflowClient, experiment: str, alias: str = "deployed", model
                              f"(lineages there: {', '.join(dict(names)) or 'none'})")
         names = [(m, v) for m, v in names if m in models]
     return Report(experiment, exp.experiment_id, client.tracking_uri,
-                  [lineage(client, exp.experiment_id, m, v, alias, videos) for m, v in names])
+                  [lineage(client, exp.experiment_id, m, v, alias, videos) for m, v in names],
+                  finals(client, exp.experiment_id))
+
+
+def finals(client: MlflowClient, experiment_id: str) -> list[FinalTable]:
+    """Every ablation run's final evaluation in the experiment, newest first."""
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for run in client.search_runs([experiment_id], "tags.`secl.kind` = 'ablation'",
+                                      order_by=["start_time DESC"], max_results=200):
+            t = _table(client, run.info.run_id, "ablation/final.json", tmp)
+            if t is not None:
+                out.append(FinalTable(run.info.run_id, run.info.run_name, run.data.params.get("final", "dev"), t))
+    return out

@@ -271,6 +271,20 @@ def table4_html(report: Report) -> str:
               "interval, the exact McNemar p and the number of pairs.</p>")
 
 
+def finals_html(report: Report, run_url) -> str:
+    """Each ablation's final table with the seed block it read: 'test' is the sealed block, read
+    once for the final result; 'dev' is the block every default was chosen on."""
+    from reports.results import final_rows
+
+    parts = []
+    for f in report.finals:
+        header, rows = final_rows(f.table)
+        parts.append(f'<h3><a href="{run_url(f.run_id)}">{html.escape(f.name)}</a>: {html.escape(f.block)} block'
+                     f'{" (sealed)" if f.block == "test" else ""}</h3>'
+                     + _table(header, [[html.escape(str(c)) for c in r] for r in rows], left=2))
+    return "".join(parts)
+
+
 def render(report: Report, generated: datetime | None = None) -> str:
     generated = generated or datetime.now(timezone.utc)
     base = report.tracking_uri.rstrip("/") if report.tracking_uri.startswith("http") else ""
@@ -286,6 +300,8 @@ def render(report: Report, generated: datetime | None = None) -> str:
     parts.append(_table(header, rows, left=2))
     parts.append('<p class="muted">Point values from each lineage\'s matrix; paired intervals below.</p>')
     parts.append('<h2 id="table4">Paired against round 0</h2>' + table4_html(report))
+    if report.finals:
+        parts.append('<h2 id="final">Final evaluations of ablations</h2>' + finals_html(report, run_url))
     for lin in report.lineages:
         slug = html.escape(lin.model_name)
         parts.append(f'<h2 id="lineage-{slug}">Lineage <code>{slug}</code> (variant <code>'

@@ -73,6 +73,12 @@ def markdown(header: list[str], rows: list[list]) -> str:
 
 
 def final_table(final: pd.DataFrame) -> str:
+    return markdown(*final_rows(final))
+
+
+def final_rows(final: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
+    """Header and formatted rows of an ablation's final table (`ablation/final.json`), for the
+    results page and the HTML report."""
     rows = []
     for r in final.to_dict("records"):
         b, m = _listed(r.get("boundary_ci")), _listed(r.get("mastered_diff_ci"))
@@ -80,8 +86,8 @@ def final_table(final: pd.DataFrame) -> str:
         rows.append([label, r["block"], _signed(r, "boundary_gain"), _ci(*b) if b else "", _int(r, "boundary_pairs"),
                      _signed(r, "mastered_drop"), _ci(*m) if m else "", _int(r, "mastered_pairs"),
                      _int(r, "promoted"), _int(r, "rejected")])
-    return markdown(["model", "block", "boundary change", "95% CI", "pairs", "mastered drop", "95% CI of the change",
-                     "pairs", "promoted", "rejected"], rows)
+    return (["model", "block", "boundary change", "95% CI", "pairs", "mastered drop", "95% CI of the change", "pairs",
+             "promoted", "rejected"], rows)
 
 
 def replicates_table(pooled: pd.DataFrame) -> str:

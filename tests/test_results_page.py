@@ -47,6 +47,11 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     assert "| default | default-r1 vs default | boundary | -0.200 |" in page        # the re-collect A/A
     assert "| b1 | boundary | 10 | 0.000 | 0.500 | 0.300 | 0.000 |" in page       # per setting, W_base first
     assert "Table 4" not in page                                                   # no rounds logged in this store
+    from reports import gather, html
+    report = gather.gather(client, "e", videos=False)                             # the HTML report reads it too
+    assert [(f.run_id, f.block) for f in report.finals] == [(run_id, "test")]
+    page = html.render(report)
+    assert "test block (sealed)</h3>" in page and ">+0.350</td>" in page
 
 
 def test_the_figure_draws_table4_rows(tmp_path):
