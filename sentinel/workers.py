@@ -224,10 +224,9 @@ def reverse_rollouts(envs: EnvBatch, ctl, setting: Setting, rolls: list[Rollout]
 
 
 BRANCH_FRACTION = 0.2
-"""Where a failure branch leaves its source episode: this share of the setting's step limit (on
-W_base's stack_nominal dev-block failures, continuing from 20 / 30 / 50 steps succeeded in 21% /
-12% / 3% of attempts: the longer a failure runs, the less its memory lets it recover; see
-`failure_branches`)."""
+"""Where a failure branch leaves its source episode: this share of the setting's step limit. Chosen
+on W_base's stack_nominal failures on dev seeds, continued from 20, 30 and 50 steps: the longer a
+failure has run, the fewer of its branches recover (its memory is stuck by then; `failure_branches`)."""
 BRANCH_BLOCK = 257
 """Failure branches sample as attempts `attempts * (BRANCH_BLOCK + i) + k` of their env seed: after
 the first attempts and the reverse curriculum's (at most 256 starts), so no two runs share noise."""
