@@ -152,7 +152,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         with env_batch(setting, rollout, len(seeds)) as envs:
             rolls = run_episodes(envs, ctl, setting, seeds, record=True, states=bool(cfg.hindsight))
             relabelled = hindsight(envs, setting, rolls, cfg)
-        branched = []
+        branched = forked = []
         kept = [r for r in rolls if r.success]
         per_start = [[r.success] for r in rolls]
     else:
