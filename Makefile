@@ -49,7 +49,7 @@ settings: install
 
 # Regenerates tests/data/smoke_policy (the small committed checkpoint the tests deploy): EC-Gen
 # data in the ecgen grid (about 3 min on 2 cores), then 3000 L_DCoT steps (about 17 min).
-# `make checkpoint SEED=1 CHECKPOINT=.secl/w_base-1`: a second W_base (EC-Gen and training seed 1), for bench.secl --checkpoint.
+# `make checkpoint SEED=1 CHECKPOINT=tests/data/w_base_seed1`: the second W_base (EC-Gen and training seed 1), for bench.secl --checkpoint.
 SEED ?= 0
 CHECKPOINT ?= tests/data/smoke_policy
 checkpoint: install
