@@ -235,7 +235,7 @@ def recollect_aa(results: dict[str, list], arms: list[str], replicates: int | di
 
     rows = []
     for arm in arms:
-        names = [replicate_name(arm, r) for r in range(_count(replicates, arm))] if arm not in NO_ROUNDS else []
+        names = [replicate_name(arm, r) for r in range(_count(replicates, arm))]  # one (no A/A) for NO_ROUNDS
         for a, b in combinations(names, 2):
             for scope, settings in (("boundary", boundary), ("mastered", mastered)):
                 if settings:

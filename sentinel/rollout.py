@@ -174,10 +174,12 @@ def _run_group(batch: EnvBatch, controller, setting, seeds, attempts, record, st
     act_hist: list[list[np.ndarray]] = [[] for _ in range(n)]
     status_hist: list[list[int]] = [[] for _ in range(n)]
     mem_hist: list[list[str]] = [[] for _ in range(n)]
+    branches = {r: x for r, x in enumerate(reseed) if x is not None}  # row -> (step, attempt)
     for _ in range(setting.max_episode_steps):
-        for r in active.tolist():
-            if reseed[r] is not None and int(steps[r]) == reseed[r][0]:
-                controller.reseed(r, sampler_seed(seeds[r], reseed[r][1]))
+        for r, (t, attempt) in list(branches.items()):
+            if int(steps[r]) == t:
+                controller.reseed(r, sampler_seed(seeds[r], attempt))
+                del branches[r]
         action = controller.act(obs[active], active)
         for r, st, mem in zip(active.tolist(), controller.step_status, controller.step_memory):
             status_hist[r].append(st)
