@@ -32,6 +32,13 @@ this controller generated for that status, in this or an earlier episode) is che
 teacher-forced pass, and only what it gets wrong is decoded token by token
 (`SentinelPolicy.generate_thought`). Greedy decoding is deterministic, so the thoughts are the
 ones decoding without drafts gives, whatever the draft.
+
+`stale_errors=K` (0: off, Algorithm 1 as the paper gives it) guards against a reflection that
+repeats itself: a row whose status is Error at K policy calls in a row, each leaving its memory as
+it was (the thought restates the correction already in memory), gets an empty memory, so its next
+call starts over from the Initial plan (counted in `cleared`). Without it a row can flag the same
+stale error to the end of its episode, the action expert conditioned on the same "back off" memory
+all along (stacking, docs/concepts.md).
 """
 from __future__ import annotations
 
@@ -44,7 +51,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from envs.thoughts import INITIAL, NORMAL, STATUSES, Memory, apply_thought
+from envs.thoughts import ERROR, INITIAL, NORMAL, STATUSES, Memory, apply_thought
 from sentinel.attention import Prefix
 from sentinel.config import PolicyConfig
 from sentinel.policy import SentinelPolicy, core_policy
@@ -85,7 +92,10 @@ class SentinelController:
 
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
-                 drafts: bool = True):
+                 drafts: bool = True, stale_errors: int = 0):
+        if stale_errors < 0:
+            raise ValueError(f"stale_errors must be >= 0 (0: off), got {stale_errors}")
+        self.stale_errors = stale_errors
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
         self.use_drafts = drafts
         self.dtype = torch.float64 if precision == "float64" else torch.float32
@@ -112,7 +122,8 @@ class SentinelController:
         self.drafts: list[dict[int, list[int]]] = [{} for _ in range(n)]  # row -> status -> last thought's ids
         self.log: list[ThoughtRecord] = []
         self.calls = self.reasoning_calls = self.thought_tokens = 0
-        self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = 0
+        self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = self.cleared = 0
+        self.stale = [0] * n  # each row's policy calls in a row with an Error that left its memory as it was
         self._rows = torch.arange(n)
 
     def reseed(self, row: int, seed: int) -> None:
@@ -180,6 +191,7 @@ class SentinelController:
         rows = torch.arange(n) if rows is None else rows
         state = state.to(self.dtype)
         feats, context = self._encode(state, rows)
+        entering = [self.memories[int(r)].render() for r in rows] if self.stale_errors else None
         if self.reasoning == "never":
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
@@ -220,9 +232,22 @@ class SentinelController:
                 feats[moved] = self._encode(state[moved], rows[moved])[0]
                 self.reencoded_rows += len(changed)
         self.status[rows] = status
+        if entering is not None:
+            self._clear_stale(status, rows, entering)
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)
         return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype)).float()
+
+    def _clear_stale(self, status: torch.Tensor, rows: torch.Tensor, entering: list[str]) -> None:
+        """`stale_errors`: empty the memory of rows whose Error has left it unchanged K calls in a row
+        (after this call's chunk, which was conditioned on it: the next call re-plans)."""
+        for i, r in enumerate(rows.tolist()):
+            same = int(status[i]) == ERROR and self.memories[r].render() == entering[i]
+            self.stale[r] = self.stale[r] + 1 if same else 0
+            if self.stale[r] >= self.stale_errors:
+                self.memories[r], self.stale[r], self.last_thought[r] = Memory(), 0, None
+                self.cleared += 1
+                self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[ERROR], "(stale error: memory cleared)", ""))
 
     def _reuse(self, status: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Rows whose status repeats their last thought's, memory unchanged since: re-apply it."""

@@ -91,7 +91,8 @@ def env_batch(setting: Setting, rollout: RolloutConfig, episodes: int):
 def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
                temperature: float = 1.0) -> SentinelController:
     return SentinelController(policy, policy.cfg, setting.instruction, temperature=temperature,
-                              precision=rollout.precision, thought_reuse=rollout.thought_reuse)
+                              precision=rollout.precision, thought_reuse=rollout.thought_reuse,
+                              stale_errors=rollout.stale_errors)
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
