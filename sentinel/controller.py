@@ -35,8 +35,8 @@ ones decoding without drafts gives, whatever the draft.
 
 `stale_errors=K` (0: off, Algorithm 1 as the paper gives it) guards against a reflection that
 repeats itself: a row whose status is Error at K policy calls in a row, each leaving its memory as
-it was (the thought restates the correction already in memory), gets an empty memory, so its next
-call starts over from the Initial plan (counted in `cleared`). Without it a row can flag the same
+it was (the thought restates the correction already in memory), enters its next call with an
+empty memory, so it re-plans (counted in `cleared`). Without it a row can flag the same
 stale error to the end of its episode, the action expert conditioned on the same "back off" memory
 all along (stacking, docs/concepts.md).
 """
@@ -190,8 +190,8 @@ class SentinelController:
         n = state.shape[0]
         rows = torch.arange(n) if rows is None else rows
         state = state.to(self.dtype)
+        entering = self._stale_memories(rows) if self.stale_errors else None
         feats, context = self._encode(state, rows)
-        entering = [self.memories[int(r)].render() for r in rows] if self.stale_errors else None
         if self.reasoning == "never":
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
@@ -233,21 +233,28 @@ class SentinelController:
                 self.reencoded_rows += len(changed)
         self.status[rows] = status
         if entering is not None:
-            self._clear_stale(status, rows, entering)
+            self._mark_stale(status, rows, entering)
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)
         return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype)).float()
 
-    def _clear_stale(self, status: torch.Tensor, rows: torch.Tensor, entering: list[str]) -> None:
-        """`stale_errors`: empty the memory of rows whose Error has left it unchanged K calls in a row
-        (after this call's chunk, which was conditioned on it: the next call re-plans)."""
-        for i, r in enumerate(rows.tolist()):
-            same = int(status[i]) == ERROR and self.memories[r].render() == entering[i]
-            self.stale[r] = self.stale[r] + 1 if same else 0
+    def _stale_memories(self, rows: torch.Tensor) -> list[str]:
+        """`stale_errors`: empty the memory of the rows marked stale by their last call (so this call
+        re-plans); the memories the rows enter this call with."""
+        for r in rows.tolist():
             if self.stale[r] >= self.stale_errors:
                 self.memories[r], self.stale[r], self.last_thought[r] = Memory(), 0, None
                 self.cleared += 1
                 self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[ERROR], "(stale error: memory cleared)", ""))
+        return [self.memories[r].render() for r in rows.tolist()]
+
+    def _mark_stale(self, status: torch.Tensor, rows: torch.Tensor, entering: list[str]) -> None:
+        """Count each row's calls in a row whose Error left its memory as it entered the call; at
+        `stale_errors` the next call empties it (not this one: this call's chunk, and the memory
+        recorded for its steps, are the stale memory's)."""
+        for i, r in enumerate(rows.tolist()):
+            same = int(status[i]) == ERROR and self.memories[r].render() == entering[i]
+            self.stale[r] = self.stale[r] + 1 if same else 0
 
     def _reuse(self, status: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
         """Rows whose status repeats their last thought's, memory unchanged since: re-apply it."""

@@ -158,14 +158,16 @@ def test_a_non_normal_status_thinks_and_updates_memory():
 
 
 @pytest.mark.parametrize("k", [0, 1, 3])
-def test_a_stale_error_clears_the_memory_after_k_calls_that_left_it_unchanged(k):
-    """A monitor stuck on Error whose thought restates itself: with `stale_errors` k the memory is
-    emptied at the k-th call in a row that left it as it was (0: never); the chunks are the same."""
+def test_a_stale_error_empties_the_memory_after_k_calls_that_left_it_unchanged(k):
+    """A monitor stuck on Error whose thought restates the memory: with `stale_errors` k, the call
+    after the k-th in a row that left the memory as it was starts from an empty memory (0: never).
+    The thought re-plans from an empty memory ('now : reach'), else restates 'now : grasp cube'."""
     def run(stale: int) -> tuple[SentinelController, list[str], list[torch.Tensor]]:
         ctl = _controller(ERROR)
         ctl.stale_errors = stale
-        ids = TOK.ids("now : grasp cube")
-        ctl.policy.generate_thought = lambda ctx, status, drafts=None: [ids] * len(status)
+        plan, same = TOK.ids("now : reach"), TOK.ids("now : grasp cube")
+        ctl.policy.generate_thought = lambda ctx, status, drafts=None: [
+            plan if ctl.memories[0].empty else same] * len(status)
         mem, chunks = [], []
         for _ in range(8):
             chunks.append(ctl.call(torch.ones(1, STATE_DIM)))
@@ -174,14 +176,15 @@ def test_a_stale_error_clears_the_memory_after_k_calls_that_left_it_unchanged(k)
 
     ctl, mem, chunks = run(k)
     _, off, off_chunks = run(0)
-    assert off == ["now : grasp cube"] * 8  # off: the same stale memory to the end
+    assert off == ["now : reach"] + ["now : grasp cube"] * 7  # off: the same stale memory to the end
     if k == 0:
         assert ctl.cleared == 0 and mem == off
-    else:  # call 1 sets the memory; calls 2..k+1 leave it as it was, so call k+1 empties it; then again
-        period = k + 1
-        assert [m == "" for m in mem] == [(i + 1) % period == 0 for i in range(8)]
-        assert ctl.cleared == 8 // period and ctl.stale == [0 if 8 % period == 0 else 8 % period - 1]
-    assert all(torch.equal(a, b) for a, b in zip(chunks, off_chunks))  # each chunk before its call's clearing
+    else:  # one call plans, one restates into a new memory, k leave it as it was; the next re-plans
+        assert mem == ["now : reach" if i % (k + 2) == 0 else "now : grasp cube" for i in range(8)]
+        assert ctl.cleared == 7 // (k + 2)
+        assert [r.thought for r in ctl.log].count("(stale error: memory cleared)") == ctl.cleared
+        assert all(torch.equal(a, b) for a, b in zip(chunks[:k + 2], off_chunks))  # the same until the re-plan
+        assert not torch.equal(chunks[k + 2], off_chunks[k + 2])
     with pytest.raises(ValueError, match="stale_errors"):
         SentinelController(ctl.policy, CFG, "push the cube", stale_errors=-1)
 
