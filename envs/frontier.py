@@ -26,7 +26,8 @@ import yaml
 from envs.families import FAMILIES, Family
 from envs.settings import Setting, SettingsGrid, WrapperSpec
 
-__all__ = ["KNOBS", "Admission", "Edit", "Knob", "child_name", "edit", "edits", "grid_yaml", "knob_value", "propose"]
+__all__ = ["KNOBS", "Admission", "Edit", "Knob", "child_name", "edit", "edits", "grid_yaml", "knob_value", "propose",
+           "replay"]
 
 Direction = Literal["harder", "easier"]
 SLIDES: tuple[Family, ...] = ("push_cube", "pull_cube")
@@ -210,6 +211,29 @@ def propose(settings: Sequence[Setting], sr: Mapping[str, float], tau_low: float
                 taken.add(child[0].name)
             if not q:
                 queues.remove(q)
+    return out
+
+
+def replay(settings: Sequence[Setting], admissions: Iterable[Mapping[str, Any]]) -> list[Setting]:
+    """`settings` and, in order, every admitted setting of a lineage's family tree (`Admission`
+    records, as dicts), each rebuilt from its parent by its edit: how a later flow run gets back
+    the grid its lineage grew. An admission whose parent is missing, or whose edit no longer gives
+    its name and value, is an error naming it."""
+    out = list(settings)
+    by = {s.name: s for s in out}
+    for a in admissions:
+        if a["name"] in by:
+            continue
+        if a["parent"] not in by:
+            raise ValueError(f"frontier: admitted setting {a['name']!r} (round {a.get('round')}) has parent "
+                             f"{a['parent']!r}, which is not in the grid")
+        made = edit(by[a["parent"]], a["knob"], a["direction"])
+        if made is None or made[0].name != a["name"] or made[1].after != a["after"]:
+            raise ValueError(f"frontier: admitted setting {a['name']!r} is not what edit {a['knob']} "
+                             f"{a['direction']} of {a['parent']!r} gives now (got "
+                             f"{made[0].name if made else 'no edit'!r}): the edit space changed")
+        out.append(made[0])
+        by[made[0].name] = made[0]
     return out
 
 

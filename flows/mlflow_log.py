@@ -65,6 +65,25 @@ class MlflowRoundLog:
         self.rnd.info["boundary"] = boundary
         print(f"boundary ({tau_low} <= SR <= {tau_high}): {boundary or 'none'}")
 
+    def frontier(self, growth, measured: list) -> None:
+        """The frontier stage: the admitted settings' measure (`measure/sr/*`, as the grid's), every
+        screened proposal's episodes (`frontier/screened.json`), the admissions (`frontier/admitted.json`:
+        the round's part of the grid's family tree), and what was skipped and why. The round's whole grid
+        (`grid.yaml`) and the lineage's whole tree (`frontier/tree.json`) are the flow's (`runs.log_grid`)."""
+        print(growth.describe())
+        roundlog.log_results(self.client, [self.run_id], measured, step=self.step, prefix="measure/sr")
+        self._metrics({"frontier/screened": len(growth.screened), "frontier/admitted": len(growth.admitted),
+                       "frontier/skipped": len(growth.skipped)})
+        if growth.screened:
+            screened = verdict_.outcomes_table(growth.screened, f"v{self.deployed.version}")
+            self.client.log_table(self.run_id, data=screened, artifact_file="frontier/screened.json")
+        self.client.log_dict(self.run_id, {"admitted": [a.as_dict() for a in growth.admissions],
+                                           "skipped": [{"name": n, "reason": why} for n, why in growth.skipped]},
+                             "frontier/admitted.json")
+        self.client.set_tag(self.run_id, "secl.frontier_admitted", ",".join(a.name for a in growth.admissions)
+                            or "(none)")
+        self.rnd.info["frontier"] = [a.as_dict() for a in growth.admissions]
+
     def collect_block(self, block: int) -> None:
         self.client.log_param(self.run_id, "collect.seed_block", str(block))
 

@@ -47,6 +47,21 @@ def deploy(client: MlflowClient, cfg: LoopConfig) -> Deployed:
                     f"models:/{mv.name}/{mv.version}", matrix, history)
 
 
+def grown(client: MlflowClient, cfg: LoopConfig, settings: list[Setting]) -> tuple[list[Setting], list[dict]]:
+    """The grid's settings and those the frontier admitted into the deployed version's lineage
+    (rebuilt from its family tree, `envs.frontier.replay`), with that tree."""
+    from envs import frontier
+
+    mv = tracking.resolve_alias(client, cfg.tracking)
+    tree = tracking.load_frontier(client, mv.tags["matrix_run_id"])
+    if not tree:
+        return settings, []
+    grown_ = frontier.replay(settings, tree)  # a child keeps its parent's episodes and step limit
+    print(f"frontier: lineage '{cfg.tracking.model_name}' v{mv.version} has grown the grid by "
+          f"{len(grown_) - len(settings)} setting(s)")
+    return grown_, tree
+
+
 def fork_lineage(client: MlflowClient, cfg: LoopConfig) -> str | None:
     """A lineage with no deployed version and a `tracking.base_model` starts from that model's
     round-0 version: the same logged model registered as its v1 (tags, matrix run and all), under

@@ -93,6 +93,18 @@ def record_grid_change(client: MlflowClient, rnd: Round, change: dict[str, list[
         print(f"round {rnd.round}: grid change recorded: added {change['added']}, dropped {change['removed']}")
 
 
+def log_grid(client: MlflowClient, rnd: Round, cfg: LoopConfig, settings: list, tree: list[dict]) -> None:
+    """The round's settings as a grid file (`grid.yaml`) and, where the frontier has grown the
+    lineage's grid, its family tree (`frontier/tree.json`, what the next flow run rebuilds the
+    grid from): logged before anything is registered, so a registered version's run always has them."""
+    from envs.frontier import grid_yaml
+    from envs.settings import SettingsGrid
+
+    client.log_text(rnd.run_id, grid_yaml(SettingsGrid(name=cfg.grid, settings=settings)), "grid.yaml")
+    if tree:
+        client.log_dict(rnd.run_id, {"admitted": tree}, tracking.FRONTIER_JSON)
+
+
 def end_round(client: MlflowClient, rnd: Round, status: str, reason: str, version: str | None = None) -> dict:
     client.set_tag(rnd.run_id, "secl.status", status)
     client.set_tag(rnd.run_id, "secl.reason", reason)

@@ -23,7 +23,9 @@ flow run counts promoted rounds and retries a rejected one up to that many times
 
 Before any compute: the config and grid are validated, the tracking server must answer, what
 an earlier crashed run left in Running is reconciled (`flows/recovery.py`), and a grid that
-differs from the lineage's settings is refused (or recorded, `grid_change: record`). Each
+differs from the lineage's settings is refused (or recorded, `grid_change: record`); settings
+the frontier admitted into the deployed version's lineage (`frontier.min_settings`) are part of
+its grid, rebuilt from the family tree its round run logged (`frontier/tree.json`). Each
 round is bounded by `timeouts.round_s`, each fan-out task by `timeouts.task_s`.
 """
 from __future__ import annotations
@@ -35,7 +37,7 @@ from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact
 from prefect.runtime import flow_run
 
-from envs import seeds
+from envs import frontier, seeds
 from envs.settings import Setting, load_grid
 from flows import recovery, registry, report, runs
 from flows.executor import PrefectExecutor
@@ -51,7 +53,7 @@ from sentinel.secl.round import run_round
 
 @flow(name="secl-round", log_prints=True)
 def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
-               grid_change: dict[str, list[str]] | None = None) -> dict:
+               grid_change: dict[str, list[str]] | None = None, tree: list[dict] | None = None) -> dict:
     log = get_run_logger()
     client = tracking.connect(cfg.tracking)
     t_deploy = Clock.now()
@@ -69,6 +71,7 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         out = run_round(cfg, settings, deployed.model, rnd.round, runs.work_dir(cfg, f"from-v{deployed.version}"),
                         PrefectExecutor(cfg.timeouts.task_s, rnd.run_id, client.tracking_uri), mlog,
                         attempt=rnd.info["attempt"], clock=clock)
+        runs.log_grid(client, rnd, cfg, out.settings, [*(tree or []), *rnd.info.get("frontier", [])])
         if out.status != "judged":  # an empty boundary, or nothing collected: nothing to register
             return runs.end_round(client, rnd, out.status, out.reason)
         judgement = out.judgement
@@ -97,6 +100,7 @@ def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = No
     recovery.check_heartbeats()                                               # heartbeats the zombie automation accepts
     recovery.reconcile(client, cfg.tracking.experiment)                       # what a crashed run left behind
     registry.fork_lineage(client, cfg)                                        # an arm's first run: W_base of base_model
+    settings, tree = registry.grown(client, cfg, settings)                    # what the frontier admitted so far
     change = registry.check_grid(client, cfg, settings)                       # an alias with no model, another grid
     registry.open_lineage(client, cfg)                                        # the lineage's run: rounds as lines
     parent = runs.open_parent(client, cfg, run_name=f"secl-{flow_run.get_name() or 'local'}")
@@ -107,8 +111,11 @@ def secl(profile: ProfileName = "default", overrides: dict[str, Any] | None = No
             while (stop := runs.next_round(outcomes, cfg.rounds, cfg.retries)) is None:
                 one_round = secl_round.with_options(task_runner=task_runner(address),
                                                     timeout_seconds=cfg.timeouts.round_s)
-                outcome = one_round(cfg, settings, parent, change)
+                outcome = one_round(cfg, settings, parent, change, tree)
                 outcomes.append(outcome)
+                if outcome["status"] == "finished" and outcome.get("frontier"):  # the next round's grid
+                    tree = [*tree, *outcome["frontier"]]
+                    settings = frontier.replay(settings, outcome["frontier"])
                 if outcome["status"] == "rejected":  # the next round starts again from the deployed version
                     print(f"round {outcome['round']} rejected: {outcome['reason']}")
             print(stop)

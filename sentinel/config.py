@@ -365,6 +365,19 @@ class PretrainConfig(_Cfg):
                                    "working directory) as W_base instead of generating data and training.")
 
 
+class FrontierConfig(_Cfg):
+    """New settings for a round whose boundary has run dry (`sentinel/secl/frontier.py`; the edit
+    space is `envs/frontier.py`)."""
+
+    min_settings: int = Field(0, ge=0, description="When the round's boundary has fewer settings than this, the "
+                              "round proposes new settings (mastered ones one rung harder, those below the band one "
+                              "rung easier) and screens them with the sequential boundary test on the frontier "
+                              "seed namespace before collecting; those it puts inside the band join the grid and "
+                              "the boundary. 0: off.")
+    proposals: int = Field(8, gt=0, le=64, description="Most proposals screened in one round.")
+    seed: int = Field(0, ge=0, lt=2**31, description="Seed of the proposals' order (with the round number).")
+
+
 class LoopConfig(_Cfg):
     """One run of the SECL loop (flow `secl`, deployment `loop`)."""
 
@@ -393,6 +406,8 @@ class LoopConfig(_Cfg):
     gate: GateConfig = Field(default_factory=GateConfig, description="Promotion gate.")
     rollout: RolloutConfig = Field(default_factory=RolloutConfig, description="Episodes per worker, batching.")
     collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
+    frontier: FrontierConfig = Field(default_factory=FrontierConfig, description="New settings when the boundary "
+                                     "runs dry.")
     lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
     train: AdapterTrainConfig = Field(default_factory=AdapterTrainConfig, description="Online adapter training.")
     evaluate_online: bool = Field(

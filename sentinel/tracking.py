@@ -32,6 +32,8 @@ from mlflow.tracking import MlflowClient
 from sentinel import codeversion, forgetting
 from sentinel.config import TrackingConfig
 
+FRONTIER_JSON = "frontier/tree.json"
+"""A round run's family tree of the lineage's grid: every setting the frontier admitted up to it."""
 MATRIX_JSON = "matrix/matrix.json"
 ABSENT = "RESOURCE_DOES_NOT_EXIST"
 # MLflow 3.x opens experiments without this tag on its GenAI page
@@ -333,6 +335,15 @@ def load_matrix(client: MlflowClient, run_id: str) -> tuple[pd.DataFrame, dict[i
         payload = json.loads(Path(path).read_text())
     rows = {int(r): v for r, v in payload["rows"].items()}
     return forgetting.matrix_from_rows(rows), {int(k): v for k, v in payload.get("boundary", {}).items()}
+
+
+def load_frontier(client: MlflowClient, run_id: str) -> list[dict]:
+    """The lineage's family tree as of the round run `run_id` (`FRONTIER_JSON`: the admitted
+    settings, oldest first); empty where the run has none (W_base's run, a grid never grown)."""
+    if not any(a.path == FRONTIER_JSON for a in client.list_artifacts(run_id, "frontier")):
+        return []
+    with tempfile.TemporaryDirectory() as tmp:
+        return json.loads(Path(client.download_artifacts(run_id, FRONTIER_JSON, tmp)).read_text())["admitted"]
 
 
 def flat_params(cfg, prefix: str = "") -> dict[str, str]:

@@ -94,3 +94,19 @@ def test_a_ladder_must_be_monotone_with_distinct_rungs():
         fr.Knob("bad", "env", "spawn_half_size", (0.1, 0.2, 0.15), 0.1)
     with pytest.raises(ValueError, match="distinct"):
         fr.Knob("bad", "env", "spawn_half_size", (0.1,), 0.1)
+
+
+def test_a_family_tree_replays_to_the_same_settings_and_a_broken_one_is_named():
+    rng = np.random.default_rng(3)
+    first = fr.propose(GRID.settings, {"pick_nominal": 0.95}, 0.2, 0.8, 2, rng)
+    grown = [*GRID.settings, *(c for c, _ in first)]
+    second = fr.propose(grown, {c.name: 0.9 for c, _ in first}, 0.2, 0.8, 2, rng)  # grandchildren
+    tree = [fr.Admission.of(e, c.name, r, 0.5, 12).as_dict() for r, batch in ((1, first), (2, second))
+            for c, e in batch]
+    assert fr.replay(GRID.settings, tree) == [*grown, *(c for c, _ in second)]
+    assert fr.replay(GRID.settings, tree[:2]) == grown
+    with pytest.raises(ValueError, match="parent"):
+        fr.replay(GRID.settings, tree[2:])
+    bad = [{**tree[0], "after": 123.0}]
+    with pytest.raises(ValueError, match="edit space changed"):
+        fr.replay(GRID.settings, bad)

@@ -1,6 +1,6 @@
 """One SECL round, as a plain function: the algorithm in order.
 
-    measure -> select -> collect (+ the boundary's extra "before" episodes beside it)
+    measure -> select -> [frontier] -> collect (+ the boundary's extra "before" episodes beside it)
             -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it) -> verdict
 
 `deployed` is the model the round starts from (the flow deploys it from the registry; a benchmark
@@ -18,6 +18,7 @@ from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.config import LoopConfig
 from sentinel.secl import adapt, collect, gate, measure, select, videos
+from sentinel.secl import frontier as frontier_
 from sentinel.secl.adapt import Candidate
 from sentinel.secl.collect import Dataset
 from sentinel.secl.executor import Executor, Model, gather
@@ -37,6 +38,8 @@ class RoundResult:
     after: list[SettingResult] | None = None
     online: list[SettingResult] | None = None
     judgement: Judgement | None = None
+    settings: list[Setting] = field(default_factory=list)  # the round's settings: the grid's and any admitted
+    growth: frontier_.Growth | None = None                  # the frontier stage's, when it ran
 
 
 def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_: int, work: Path,
@@ -45,13 +48,16 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
     adapters and candidate go under `work`. `before`: the deployed model's measure, already run
     (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
-    a new one on `log`)."""
+    a new one on `log`). With `frontier.min_settings` above the boundary's size, the frontier stage
+    adds settings (`RoundResult.settings`: the grid's and the admitted ones)."""
     log = log or NullLog()
     clock = clock or Clock(log)
     timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
 
+    growth = None
+
     def end(status: str, reason: str, **parts) -> RoundResult:
-        return RoundResult(status, reason, clock.seconds, **parts)
+        return RoundResult(status, reason, clock.seconds, settings=list(settings), growth=growth, **parts)
 
     with clock("measure"):
         if before is None:
@@ -59,6 +65,14 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         log.measured(before)
     with clock("select_boundary"):
         boundary = select.select(executor, deployed, before, settings, cfg, log)
+    if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
+        with clock("frontier"):
+            growth = frontier_.grow(executor, deployed, before, settings, cfg, round_, timeout_s)
+            admitted = measure.measure(executor, deployed, growth.admitted, timeout_s, rollout) if growth.admitted \
+                else []
+            before, settings = before + admitted, [*settings, *growth.admitted]
+            boundary = [*boundary, *(s.name for s in growth.admitted)]
+            log.frontier(growth, admitted)
     if not boundary:
         return end("empty-boundary", f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; "
                    "nothing to learn", before=before)

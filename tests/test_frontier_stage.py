@@ -1,0 +1,90 @@
+"""The frontier stage in the round (sentinel/secl/frontier.py, run_round), on a fake executor: a
+boundary run dry grows the grid from the mastered settings, screening reads only the frontier
+seed namespace, a proposal the simulator rejects is skipped with its reason, and the admitted
+settings are measured, collected and judged like the grid's."""
+from __future__ import annotations
+
+from concurrent.futures import Future
+
+from envs import seeds
+from envs.settings import load_grid
+from sentinel.boundary import Episode, SettingResult
+from sentinel.config import loop_config
+from sentinel.secl import frontier, measure
+from sentinel.secl.executor import Model
+from sentinel.secl.round import run_round
+from sentinel.workers import CollectStats
+
+
+class Jobs:
+    """Grid settings succeed every time (mastered), proposed children half the time but the first
+    one never; collection keeps nothing (the round ends there). Records (kind, setting, seed offset)."""
+
+    def __init__(self):
+        self.seen: list[tuple[str, str, int]] = []
+        self.failed = ""
+
+    def submit(self, kind, **args):
+        s = args["setting"]
+        self.seen.append((kind, s.name, args.get("seed_offset", -1)))
+        f = Future()
+        if kind == "collect":
+            f.set_result(CollectStats(setting=s.name, strategy="successes", starts=1, attempts=1, successes=0, kept=0,
+                                      varying_start_fraction=None, always_success_starts=0, never_success_starts=1,
+                                      seconds=0.0))
+            return f
+        n, first = args["episodes"], args["seed_offset"]
+        wins = n // 2 if "__" in s.name else n
+        if "__" in s.name and not self.failed:  # the first child screened fails every episode: below the band
+            self.failed, wins = s.name, 0
+        f.set_result(SettingResult(setting=s.name, successes=wins, episodes=n,
+                                   outcomes=[Episode(seed=first + i, success=i < wins, steps=5) for i in range(n)]))
+        return f
+
+
+def _cfg(**more):
+    return loop_config("smoke", {"secl.tau_low": 0.2, "secl.tau_high": 0.8, "selection.rule": "fixed",
+                                 "frontier.min_settings": 2, "frontier.proposals": 4, **more})
+
+
+def test_a_dry_boundary_grows_the_grid_from_its_mastered_settings(tmp_path, monkeypatch):
+    rejected = []
+
+    def check(s):  # the simulator "rejects" the first proposal
+        if not rejected:
+            rejected.append(s.name)
+            return "RuntimeError: no scene"
+        return None
+
+    monkeypatch.setattr(frontier, "buildable", check)
+    cfg = _cfg()
+    grid = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    jobs = Jobs()
+    out = run_round(cfg, grid, Model("ck", "d"), 1, tmp_path, jobs)
+    g = out.growth
+    assert g is not None and [n for n, _ in g.skipped] == rejected and "simulator rejects" in g.skipped[0][1]
+    assert len(g.screened) == cfg.frontier.proposals - 1 and len(g.admitted) == len(g.screened) - 1
+    assert jobs.failed in {r.setting for r in g.screened} - {s.name for s in g.admitted}  # SR 0: not admitted
+    assert [a.name for a in g.admissions] == [s.name for s in g.admitted]
+    for a in g.admissions:
+        assert a.parent in {s.name for s in grid} and a.direction == "harder" and a.round == 1
+    names = [s.name for s in out.settings]
+    assert names == [s.name for s in grid] + [s.name for s in g.admitted]
+    assert out.boundary == [s.name for s in g.admitted]  # the grid's own settings are mastered
+    assert out.status == "no-successes" and "frontier" in out.seconds
+    screen = [(n, o) for k, n, o in jobs.seen if k == "measure" and n in {r.setting for r in g.screened}]
+    # screened from the frontier namespace's start; the admitted then measured on dev (and topped up there)
+    assert {seeds.namespace_of(o) for _, o in screen} == {"frontier", "dev"}
+    assert {o for _, o in screen if seeds.namespace_of(o) == "frontier"} == {seeds.FRONTIER.start}
+    assert [o for n, o in screen if n == jobs.failed] == [seeds.FRONTIER.start]  # screened only, never on dev
+    assert sum(o == seeds.FRONTIER.start for _, o in screen) == len(g.screened)
+    assert {n for k, n, _ in jobs.seen if k == "collect"} == set(out.boundary)
+    assert {r.setting for r in out.before} == set(names)
+
+
+def test_the_frontier_stays_out_of_a_round_whose_boundary_is_big_enough(tmp_path, monkeypatch):
+    monkeypatch.setattr(frontier, "buildable", lambda s: None)
+    cfg = _cfg(**{"frontier.min_settings": 0})
+    grid = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    out = run_round(cfg, grid, Model("ck", "d"), 1, tmp_path, Jobs())
+    assert out.growth is None and out.status == "empty-boundary" and out.settings == grid
