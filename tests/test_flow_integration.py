@@ -199,6 +199,52 @@ def test_a_rejected_round_is_retried_on_fresh_seeds_until_its_retries_are_spent(
     assert mv.version == deployed
 
 
+def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harness, store, monkeypatch):
+    """`frontier.min_settings` above the boundary's size: the round's admitted setting (the screening
+    is faked here, `tests/test_frontier_stage.py` covers it; the rest of the round is real) is
+    measured, collected, judged and a matrix column; its round run logs the grid and the family tree,
+    and a later flow run of the lineage starts on the grown grid without a grid change."""
+    from envs import frontier as edits
+    from envs.settings import load_grid
+    from flows.secl import secl
+    from sentinel.secl import frontier, gate
+    from sentinel.secl.measure import grid_settings
+
+    cfg = loop_config("smoke", loop_cfg(store))
+    parent = {s.name: s for s in grid_settings(load_grid(cfg.grid), cfg.eval_episodes)}["pick_nominal"]
+    child, edit = edits.edit(parent, "spawn", "easier")
+
+    def grow(executor, model, before, settings, cfg, round_, timeout_s, known=(), check=None):
+        return frontier.Growth(admitted=[child], admissions=[edits.Admission.of(edit, child.name, round_, 0.5, 6)])
+
+    monkeypatch.setattr(frontier, "grow", grow)
+    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(True, "injected promotion", test))
+    out = secl("smoke", loop_cfg(store, **{"frontier.min_settings": 4}))
+    assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["frontier"][0]["name"] == child.name
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    rnd = runs(store, "round")[-1]
+    assert rnd.data.tags["secl.frontier_admitted"] == child.name and child.name in rnd.data.tags["secl.boundary"]
+    assert f"measure/sr/{child.name}" in rnd.data.metrics and f"collect/kept/{child.name}" in rnd.data.metrics
+    grid = load_grid(client.download_artifacts(rnd.info.run_id, "grid.yaml"))
+    assert [s.name for s in grid.settings] == [*parent_names(cfg), child.name] and grid[child.name] == child
+    assert tracking.load_frontier(client, rnd.info.run_id) == [out["rounds"][0]["frontier"][0]]
+    mv = client.get_model_version_by_alias(store.model_name, "deployed")
+    matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
+    assert child.name in matrix.columns
+    monkeypatch.undo()
+    again = secl("smoke", loop_cfg(store))  # the default grid_change 'refuse': the grown grid is the lineage's
+    nxt = runs(store, "round")[-1]
+    assert nxt.info.run_id != rnd.info.run_id and again["rounds"][0]["round"] == out["rounds"][0]["round"] + 1
+    assert f"measure/sr/{child.name}" in nxt.data.metrics and "frontier/admitted" not in nxt.data.metrics
+    assert tracking.load_frontier(client, nxt.info.run_id) == tracking.load_frontier(client, rnd.info.run_id)
+
+
+def parent_names(cfg) -> list[str]:
+    from envs.settings import load_grid
+
+    return [s.name for s in load_grid(cfg.grid).settings]
+
+
 def test_pretrain_generates_ecgen_data_and_trains_the_sentinel_policy(harness, tmp_path, dask_scheduler, sqlite_uri):
     """The pretrain flow without a given checkpoint: EC-Gen shards fan out, L_DCoT trains, the
     data is an MLflow dataset input and the policy's thoughts are an artifact."""

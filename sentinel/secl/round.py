@@ -73,6 +73,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             before, settings = before + admitted, [*settings, *growth.admitted]
             boundary = [*boundary, *(s.name for s in growth.admitted)]
             log.frontier(growth, admitted)
+            if growth.admitted:
+                log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
     if not boundary:
         return end("empty-boundary", f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; "
                    "nothing to learn", before=before)
