@@ -44,9 +44,11 @@ def forgetting(matrix: pd.DataFrame) -> pd.DataFrame:
 
 
 def round_metrics(matrix: pd.DataFrame) -> pd.DataFrame:
-    """Per round: mean_sr, mean_forgetting, max_forgetting, bwt."""
+    """Per round: mean_sr, mean_forgetting, max_forgetting, bwt. A setting that joined the grid
+    later (a grid change, or the frontier) counts from the round it was first measured: its own
+    first SR is its baseline."""
     f = forgetting(matrix)
-    base = matrix.iloc[0]
+    base = matrix.bfill().iloc[0]
     return pd.DataFrame({
         "mean_sr": matrix.mean(axis=1),
         "mean_forgetting": f.mean(axis=1),

@@ -72,3 +72,11 @@ def test_transfer_follows_the_written_definitions() -> None:
     assert t.loc["b", "pre"] == pytest.approx(0.1) and t.loc["b", "fwt"] == pytest.approx(0.4)
     assert pd.isna(t.loc["b", "nbt"]) and t.loc["b", "auc"] == pytest.approx(0.8)  # trained in the last round
     assert forgetting.transfer(m, {}).empty
+
+
+def test_a_setting_that_joins_later_counts_from_its_first_measure():
+    m = pd.DataFrame({"a": [0.5, 0.6, 0.7], "b": [float("nan"), 0.4, 0.2]}, index=pd.Index([0, 1, 2], name="round"))
+    r = forgetting.round_metrics(m)
+    assert r.loc[1, "bwt"] == pytest.approx((0.1 + 0.0) / 2)  # b's baseline is its own round-1 SR
+    assert r.loc[2, "bwt"] == pytest.approx((0.2 - 0.2) / 2)
+    assert r.loc[2, "max_forgetting"] == pytest.approx(0.2) and r.loc[1, "mean_sr"] == pytest.approx(0.5)
