@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from concurrent.futures import Future
 
+import pytest
+
 from envs import seeds
 from envs.settings import load_grid
 from sentinel.boundary import Episode, SettingResult
@@ -13,7 +15,10 @@ from sentinel.config import loop_config
 from sentinel.secl import frontier, measure
 from sentinel.secl.executor import Model
 from sentinel.secl.round import run_round
+from sentinel.sequential import decide
 from sentinel.workers import CollectStats
+
+CKPT = "tests/data/smoke_policy"
 
 
 class Jobs:
@@ -88,3 +93,29 @@ def test_the_frontier_stays_out_of_a_round_whose_boundary_is_big_enough(tmp_path
     grid = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
     out = run_round(cfg, grid, Model("ck", "d"), 1, tmp_path, Jobs())
     assert out.growth is None and out.status == "empty-boundary" and out.settings == grid
+
+
+@pytest.mark.sim
+def test_screening_runs_the_proposals_in_the_simulator_on_frontier_seeds_only(monkeypatch):
+    """The real thing on the smoke policy: the simulator check builds each proposal, the sequential
+    test screens it on real episodes from the frontier namespace, and a proposal whose env cannot be
+    built (a cube too large for the task) is skipped with the simulator's reason, not an error."""
+    from envs import frontier as edits
+    from sentinel.secl.executor import InProcess
+
+    cfg = _cfg(**{"frontier.proposals": 2})
+    grid = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    broken = grid[0].model_copy(update={"name": "pick_nominal__broken", "env_kwargs": {"cube_half_size": -1.0}})
+    real = edits.edit(grid[0], "spawn", "easier")
+    monkeypatch.setattr(edits, "propose", lambda *a, **k: [(broken, real[1]), real])
+    ex = InProcess()
+    before = [SettingResult(setting=s.name, successes=s.episodes, episodes=s.episodes) for s in grid]
+    g = frontier.grow(ex, Model(CKPT, "smoke"), before, grid, cfg, 1, 600)
+    assert [n for n, _ in g.skipped] == ["pick_nominal__broken"] and "cube_half_size" in g.skipped[0][1]
+    assert [r.setting for r in g.screened] == [real[0].name] and 4 <= g.screened[0].episodes <= real[0].episodes
+    assert {seeds.namespace_of(e.seed - real[0].seed) for e in g.screened[0].outcomes} == {"frontier"}
+    assert [k for k, _ in ex.submitted] == ["measure"]
+    r = g.screened[0]
+    said = decide(r.successes, r.episodes, cfg.secl.tau_low, cfg.secl.tau_high, delta=cfg.selection.delta,
+                  alpha=cfg.selection.alpha, max_episodes=real[0].episodes)
+    assert said is not None and ([s.name for s in g.admitted] == [real[0].name]) == (said == "inside")
