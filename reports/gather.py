@@ -44,6 +44,7 @@ class Lineage:
     ci: dict[int, dict[str, tuple[float, float, float]]]  # round -> setting -> (low, high, episodes)
     rounds: list[RoundRun]
     lineage_run_id: str | None = None
+    tree: list[dict] = field(default_factory=list)  # the frontier's admissions (`frontier/tree.json`), oldest first
 
 
 @dataclass
@@ -107,10 +108,11 @@ def lineage_names(client: MlflowClient, experiment_id: str) -> list[tuple[str, s
 def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: str, alias: str,
             videos: bool = True) -> Lineage:
     mv = tracking.alias_version(client, model_name, alias)
-    matrix, history, ci = pd.DataFrame(), {}, {}
+    matrix, history, ci, tree = pd.DataFrame(), {}, {}, []
     if mv is not None:
         version = client.get_model_version(model_name, mv)
         matrix, history = tracking.load_matrix(client, version.tags["matrix_run_id"])
+        tree = tracking.load_frontier(client, version.tags["matrix_run_id"])
         deployed = {int(v.tags.get("round", "-1")): v for v in client.search_model_versions(f"name = '{model_name}'")
                     if v.tags.get("secl.rejected") != "true"}
         for r in matrix.index:
@@ -146,7 +148,7 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
             if rr.videos:
                 break
     return Lineage(model_name, variant, mv, matrix, history, ci, rounds,
-                   lineagelog.find(client, experiment_id, model_name))
+                   lineagelog.find(client, experiment_id, model_name), tree)
 
 
 def gather(client: MlflowClient, experiment: str, alias: str = "deployed", models: list[str] | None = None,

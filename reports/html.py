@@ -200,6 +200,32 @@ def _videos_html(rr: RoundRun) -> str:
     return f'<h4>First held-out episode, before and after</h4><div class="videos">{figs}</div>'
 
 
+def _tree_html(lin: Lineage) -> str:
+    """The settings the frontier admitted, as a family tree under the grid settings they came from:
+    each with its edit, the round that admitted it, its screening SR and its SR now."""
+    kids: dict[str, list[dict]] = {}
+    for a in lin.tree:
+        kids.setdefault(a["parent"], []).append(a)
+    now = lin.matrix.ffill().iloc[-1] if not lin.matrix.empty else pd.Series(dtype=float)
+    rows: list[list[str]] = []
+
+    def walk(name: str, depth: int) -> None:
+        for a in kids.get(name, []):
+            sr = now.get(a["name"])
+            rows.append(["&nbsp;&nbsp;" * depth + "&#8627; " + html.escape(a["name"]), html.escape(a["parent"]),
+                         html.escape(f"{a['knob']} {a['before']} -> {a['after']} ({a['direction']})"), str(a["round"]),
+                         f"{a['screened_sr']:.2f} of {a['screened_episodes']}", _f(sr)])
+            walk(a["name"], depth + 1)
+
+    for root in dict.fromkeys(a["parent"] for a in lin.tree):
+        if root not in {a["name"] for a in lin.tree}:
+            walk(root, 0)
+    return (f"<p>{len(lin.tree)} setting(s) admitted by the frontier (<code>frontier.min_settings</code>), each one "
+            "knob rung from its parent (<code>envs/frontier.py</code>), screened by the sequential test on the "
+            "frontier seeds.</p>"
+            + _table(["setting", "parent", "edit", "admitted in round", "screening SR", "SR now"], rows))
+
+
 def _rounds_html(lin: Lineage, run_url) -> str:
     if not lin.rounds:
         return '<p class="muted">No SECL round has run in this lineage.</p>'
@@ -318,6 +344,8 @@ def render(report: Report, generated: datetime | None = None) -> str:
                          + _matrix_html(lin.matrix, lin.history))
             parts.append("<h3>Forgetting and transfer</h3>" + _forgetting_html(lin))
             parts.append("<h3>Boundary history</h3>" + _boundary_html(lin))
+            if lin.tree:
+                parts.append("<h3>Grid family tree</h3>" + _tree_html(lin))
         parts.append("<h3>Rounds</h3>" + _rounds_html(lin, run_url))
     parts.append("<h2 id=\"definitions\">Definitions</h2>" + DEFINITIONS)
     body = "\n".join(parts)

@@ -199,7 +199,7 @@ def test_a_rejected_round_is_retried_on_fresh_seeds_until_its_retries_are_spent(
     assert mv.version == deployed
 
 
-def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harness, store, monkeypatch):
+def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harness, store, monkeypatch, tmp_path):
     """`frontier.min_settings` above the boundary's size: the round's admitted setting (the screening
     is faked here, `tests/test_frontier_stage.py` covers it; the rest of the round is real) is
     measured, collected, judged and a matrix column; its round run logs the grid and the family tree,
@@ -237,6 +237,8 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     assert nxt.info.run_id != rnd.info.run_id and again["rounds"][0]["round"] == out["rounds"][0]["round"] + 1
     assert f"measure/sr/{child.name}" in nxt.data.metrics and "frontier/admitted" not in nxt.data.metrics
     assert tracking.load_frontier(client, nxt.info.run_id) == tracking.load_frontier(client, rnd.info.run_id)
+    page = Path(client.download_artifacts(again["parent_run_id"], "report/secl_report.html", str(tmp_path))).read_text()
+    assert "Grid family tree" in page and child.name in page and "spawn 0.1 -&gt; 0.05 (easier)" in page
 
 
 def parent_names(cfg) -> list[str]:
