@@ -339,7 +339,8 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["
               flush=True)
 
     ref = next(iter(configs), None)
-    boundary = first_boundary(client, base.experiment, ref) if ref else []
+    grid = {s.name for s in settings}  # the frontier's admitted settings are not the round-0 grid's
+    boundary = [n for n in first_boundary(client, base.experiment, ref) if n in grid] if ref else []
     ckpts = {"W_base": str(tracking.download_checkpoint(client, w_base))}
     for name, cfg in configs.items():
         mv = client.get_model_version_by_alias(cfg.tracking.model_name, cfg.tracking.alias)
