@@ -16,6 +16,7 @@ Pure: no simulator, no torch. Screening the proposals on the policy is `sentinel
 """
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
@@ -26,8 +27,8 @@ import yaml
 from envs.families import FAMILIES, Family
 from envs.settings import Setting, SettingsGrid, WrapperSpec
 
-__all__ = ["KNOBS", "Admission", "Edit", "Knob", "child_name", "edit", "edits", "grid_yaml", "knob_value", "propose",
-           "replay"]
+__all__ = ["KNOBS", "Admission", "Edit", "Knob", "child_name", "edit", "edits", "grid_yaml", "held_out", "knob_value",
+           "propose", "replay"]
 
 Direction = Literal["harder", "easier"]
 SLIDES: tuple[Family, ...] = ("push_cube", "pull_cube")
@@ -145,16 +146,20 @@ def child_name(parent: str, knob: Knob, value: Any) -> str:
 def _with_value(setting: Setting, knob: Knob, value: Any) -> dict[str, Any]:
     """The fields of `setting` with `knob` set to `value`."""
     data = setting.model_dump()
+    nominal = value == knob.nominal  # back at the nominal value: the knob is left unset (the wrapper off)
     if knob.where == "env":
-        data["env_kwargs"] = {**setting.env_kwargs, knob.field: value}
+        data["env_kwargs"] = {k: v for k, v in setting.env_kwargs.items() if k != knob.field}
+        data["env_kwargs"] |= {} if nominal else {knob.field: value}
         return data
     wrappers, found = [], False
     for w in setting.wrappers:
         if w.name == knob.where:
-            w = WrapperSpec(name=w.name, kwargs={**w.kwargs, knob.field: value})
             found = True
+            if nominal:
+                continue
+            w = WrapperSpec(name=w.name, kwargs={**w.kwargs, knob.field: value})
         wrappers.append(w.model_dump())
-    if not found:
+    if not found and not nominal:
         wrappers.append({"name": knob.where, "kwargs": {**WRAPPER_DEFAULTS[knob.where], knob.field: value}})
     data["wrappers"] = wrappers
     return data
@@ -211,6 +216,36 @@ def propose(settings: Sequence[Setting], sr: Mapping[str, float], tau_low: float
                 taken.add(child[0].name)
             if not q:
                 queues.remove(q)
+    return out
+
+
+def held_out(settings: Sequence[Setting], n: int, rng: np.random.Generator, depth: tuple[int, int] = (1, 3)) \
+        -> list[Setting]:
+    """`n` settings no round trains on, from the same edit space as the frontier's proposals: each
+    a chain of `depth` (inclusive range) random one-rung edits, harder or easier, of a random
+    setting of `settings`; distinct, none a setting of `settings` (by name or by what it sets).
+    The same `rng` state gives the same ones (named by their edit chains)."""
+    if n < 0:
+        raise ValueError(f"held_out: n must be >= 0, got {n}")
+    def task(s: Setting) -> str:  # what the setting is, whatever its name (a chain may come back to its parent)
+        return json.dumps(s.model_dump(exclude={"name"}), sort_keys=True, default=str)
+
+    names = {s.name for s in settings} | {task(s) for s in settings}
+    out: list[Setting] = []
+    for _ in range(100 * n):
+        if len(out) >= n:
+            break
+        s = settings[int(rng.integers(len(settings)))]
+        for _ in range(int(rng.integers(depth[0], depth[1] + 1))):
+            options = [e for d in ("harder", "easier") for e in edits(s, d)]
+            if not options:
+                break
+            s = options[int(rng.integers(len(options)))][0]
+        if s.name not in names and task(s) not in names:
+            out.append(s)
+            names |= {s.name, task(s)}
+    if len(out) < n:
+        raise ValueError(f"held_out: found only {len(out)} distinct settings of the {n} asked for")
     return out
 
 

@@ -376,6 +376,13 @@ class FrontierConfig(_Cfg):
                               "the boundary. 0: off.")
     proposals: int = Field(8, gt=0, le=64, description="Most proposals screened in one round.")
     seed: int = Field(0, ge=0, lt=2**31, description="Seed of the proposals' order (with the round number).")
+    held_out: int = Field(0, ge=0, le=64, description="Settings no round trains on or admits, drawn from the same "
+                          "edit space by their own random stream (`held_out_seed`: chains of one to three edits of "
+                          "grid settings), measured on the evaluation seeds at round 1 (the deployed model) and "
+                          "after every `held_out_every`-th promoted round (the new model): does evolving on the "
+                          "frontier carry over to settings it never saw? 0: none.")
+    held_out_every: int = Field(2, gt=0, description="Rounds between two measurements of the held-out settings.")
+    held_out_seed: int = Field(1, ge=0, lt=2**31, description="Seed of the held-out settings' draw.")
 
 
 class LoopConfig(_Cfg):

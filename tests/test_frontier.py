@@ -110,3 +110,27 @@ def test_a_family_tree_replays_to_the_same_settings_and_a_broken_one_is_named():
     bad = [{**tree[0], "after": 123.0}]
     with pytest.raises(ValueError, match="edit space changed"):
         fr.replay(GRID.settings, bad)
+
+
+def test_held_out_settings_are_edit_chains_outside_the_grid_and_seeded():
+    a = fr.held_out(GRID.settings, 6, np.random.default_rng(5))
+    b = fr.held_out(GRID.settings, 6, np.random.default_rng(5))
+    assert a == b and len({s.name for s in a}) == 6 and not {s.name for s in a} & {s.name for s in GRID.settings}
+    tasks = [_fields(s) for s in a]
+    assert all(t not in [_fields(g) for g in GRID.settings] for t in tasks)
+    assert all(tasks.count(t) == 1 for t in tasks)
+    for s in a:
+        parent, *chain = s.name.split("__")
+        assert parent in {g.name for g in GRID.settings} and 1 <= len(chain) <= 3
+        assert s.family == GRID[parent].family
+    assert fr.held_out(GRID.settings, 6, np.random.default_rng(6)) != a
+    with pytest.raises(ValueError, match="n must be"):
+        fr.held_out(GRID.settings, -1, np.random.default_rng(0))
+
+
+def test_an_edit_back_to_the_nominal_value_unsets_the_knob():
+    child, e = fr.edit(GRID["pick_disturbed"], "disturb", "easier")
+    assert (e.before, e.after) == (0.05, 0.0) and child.wrappers == []  # a disturbance of probability 0: none
+    wide, _ = fr.edit(GRID["pick_nominal"], "spawn", "harder")
+    back, _ = fr.edit(wide, "spawn", "easier")
+    assert back.env_kwargs == {} and _fields(back) == _fields(GRID["pick_nominal"])
