@@ -84,6 +84,19 @@ class MlflowRoundLog:
                             or "(none)")
         self.rnd.info["frontier"] = [a.as_dict() for a in growth.admissions]
 
+    def held_out(self, step: int, results: list) -> None:
+        """The held-out settings (`frontier.held_out`) of the model after round `step`: `held_out/sr/*`
+        and the pooled `held_out/sr` at that step, and their episodes (`held_out/episodes_<step>.json`:
+        every measurement on the same evaluation seeds, so rounds pair)."""
+        n = sum(r.episodes for r in results)
+        pooled = sum(r.successes for r in results) / n if n else float("nan")
+        print(f"held-out settings after round {step}: pooled SR {pooled:.3f} over {len(results)} settings, "
+              f"{n} episodes")
+        roundlog.log_step_metrics(self.client, self.run_id, {f"held_out/sr/{r.setting}": r.sr for r in results}
+                                  | {"held_out/sr": pooled}, step)
+        self.client.log_table(self.run_id, data=verdict_.outcomes_table(results, f"round {step}"),
+                              artifact_file=f"held_out/episodes_{step}.json")
+
     def collect_block(self, block: int) -> None:
         self.client.log_param(self.run_id, "collect.seed_block", str(block))
 

@@ -119,3 +119,32 @@ def test_screening_runs_the_proposals_in_the_simulator_on_frontier_seeds_only(mo
     said = decide(r.successes, r.episodes, cfg.secl.tau_low, cfg.secl.tau_high, delta=cfg.selection.delta,
                   alpha=cfg.selection.alpha, max_episodes=real[0].episodes)
     assert said is not None and ([s.name for s in g.admitted] == [real[0].name]) == (said == "inside")
+
+
+class HeldLog:
+    """A logger that keeps the held-out measurements and ignores the rest."""
+
+    def __init__(self):
+        self.held: list[tuple[int, list[str]]] = []
+
+    def held_out(self, step, results):
+        self.held.append((step, [r.setting for r in results]))
+
+    def __getattr__(self, name):
+        return lambda *a, **k: None
+
+
+def test_held_out_settings_are_measured_at_round_one_and_never_proposed(tmp_path, monkeypatch):
+    monkeypatch.setattr(frontier, "buildable", lambda s: None)
+    cfg = _cfg(**{"frontier.held_out": 3, "frontier.proposals": 64})
+    held = frontier.held_out_settings(cfg)
+    assert len(held) == 3 and held == frontier.held_out_settings(cfg)  # the same every round
+    log, jobs = HeldLog(), Jobs()
+    out = run_round(cfg, measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes), Model("ck", "d"), 1,
+                    tmp_path, jobs, log)
+    assert log.held == [(0, [s.name for s in held])]  # round 1 measures the deployed model: round 0
+    assert all(o == 0 for k, n, o in jobs.seen if n in {s.name for s in held})  # on the evaluation seeds
+    assert not {s.name for s in held} & {r.setting for r in out.growth.screened}
+    log2 = HeldLog()
+    run_round(cfg, out.settings, Model("ck", "d"), 2, tmp_path, Jobs(), log2)
+    assert log2.held == []  # measured again only after a promoted round (every `held_out_every`)

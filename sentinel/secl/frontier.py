@@ -47,6 +47,17 @@ class Growth:
         return "\n".join(lines)
 
 
+def held_out_settings(cfg: LoopConfig) -> list[Setting]:
+    """The held-out settings of `frontier.held_out` (`envs.frontier.held_out`, from the configured
+    grid, not the grown one, and `frontier.held_out_seed`): the same in every round and flow run."""
+    if not cfg.frontier.held_out:
+        return []
+    from envs.settings import load_grid
+
+    base = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    return frontier.held_out(base, cfg.frontier.held_out, np.random.default_rng(cfg.frontier.held_out_seed))
+
+
 def buildable(setting: Setting) -> str | None:
     """None if the simulator builds and resets `setting` (one CPU env), else why not."""
     from envs.factory import make_env

@@ -63,11 +63,16 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         if before is None:
             before = measure.measure(executor, deployed, settings, timeout_s, rollout)
         log.measured(before)
+    held = frontier_.held_out_settings(cfg)
+    if held and round_ == 1:  # the held-out settings' round 0: the deployed model before any round
+        with clock("held_out"):
+            log.held_out(0, measure.measure(executor, deployed, held, timeout_s, rollout))
     with clock("select_boundary"):
         boundary = select.select(executor, deployed, before, settings, cfg, log)
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
-            growth = frontier_.grow(executor, deployed, before, settings, cfg, round_, timeout_s)
+            growth = frontier_.grow(executor, deployed, before, settings, cfg, round_, timeout_s,
+                                    known=[s.name for s in held])
             admitted = measure.measure(executor, deployed, growth.admitted, timeout_s, rollout) if growth.admitted \
                 else []
             before, settings = before + admitted, [*settings, *growth.admitted]
@@ -112,5 +117,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
                                         timeout_s, rollout)
 
         judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri, extend)
+    if held and judgement.promote and round_ % cfg.frontier.held_out_every == 0:
+        with clock("held_out"):  # settings no round trains on, every few rounds: the new model
+            log.held_out(round_, measure.measure(executor, candidate.model, held, timeout_s, rollout))
     return end("judged", judgement.reason, before=judgement.before, boundary=boundary, dataset=dataset,
                candidate=candidate, after=judgement.after, online=online, judgement=judgement)
