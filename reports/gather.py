@@ -45,6 +45,7 @@ class Lineage:
     rounds: list[RoundRun]
     lineage_run_id: str | None = None
     tree: list[dict] = field(default_factory=list)  # the frontier's admissions (`frontier/tree.json`), oldest first
+    held_out: dict[int, pd.DataFrame] = field(default_factory=dict)  # model round -> its held-out episodes
 
 
 @dataclass
@@ -127,7 +128,7 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
                     ci[int(r)][s] = (lo, hi, n or 0.0)
     runs = client.search_runs([experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.model_name` = "
                               f"'{model_name}'", order_by=["start_time ASC"], max_results=2000)
-    rounds = []
+    rounds, held = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         for run in runs:
             t = run.data.tags
@@ -141,6 +142,12 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
                 _table(client, run.info.run_id, "evaluation/verdict.json", tmp),
                 _table(client, run.info.run_id, "evaluation/before_after.json", tmp),
                 episodes=_table(client, run.info.run_id, "evaluation/episodes.json", tmp), seconds=seconds))
+            if any(k.startswith("held_out/") for k in run.data.metrics):
+                for f in client.list_artifacts(run.info.run_id, "held_out"):
+                    name = Path(f.path).stem  # episodes_<round>; a retried round 1 measures round 0 again, the same
+                    got = _table(client, run.info.run_id, f.path, tmp) if name.startswith("episodes_") else None
+                    if got is not None:
+                        held[int(name.split("_")[1])] = got
         # videos of the newest round that has them: the page stays small however many nights ran (older
         # rounds' videos are in their runs' videos/, which the report links to)
         for rr in reversed(rounds) if videos else []:
@@ -148,7 +155,7 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
             if rr.videos:
                 break
     return Lineage(model_name, variant, mv, matrix, history, ci, rounds,
-                   lineagelog.find(client, experiment_id, model_name), tree)
+                   lineagelog.find(client, experiment_id, model_name), tree, dict(sorted(held.items())))
 
 
 def gather(client: MlflowClient, experiment: str, alias: str = "deployed", models: list[str] | None = None,

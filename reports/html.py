@@ -11,7 +11,7 @@ import pandas as pd
 
 from reports import figures, table4
 from reports.gather import Lineage, Report, RoundRun
-from sentinel import forgetting, tracking
+from sentinel import forgetting, tracking, verdict
 
 SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix",  # headings
             "Forgetting and transfer", "Boundary history", "Rounds", "Definitions")
@@ -226,6 +226,31 @@ def _tree_html(lin: Lineage) -> str:
             + _table(["setting", "parent", "edit", "admitted in round", "screening SR", "SR now"], rows))
 
 
+def _held_out_html(lin: Lineage) -> str:
+    """SR of the held-out settings (`frontier.held_out`: never trained on, never admitted) per
+    measured round, and each round's pooled change from round 0, paired on the same seeds."""
+    steps = list(lin.held_out)
+    sr = {k: t.groupby("setting")["success"].mean() for k, t in lin.held_out.items()}
+    names = sorted(set().union(*(v.index for v in sr.values())))
+    rows = [[html.escape(n)] + [_f(sr[k].get(n)) for k in steps] for n in names]
+    rows.append(["<b>pooled</b>"] + [_f(float(lin.held_out[k]["success"].mean())) for k in steps])
+    change = ["<b>change from round 0</b> (paired, 95% CI)"]
+    base = lin.held_out.get(0)
+    for k in steps:
+        if base is None or k == 0:
+            change.append("")
+            continue
+        pairs = base.merge(lin.held_out[k], on=["setting", "seed"], suffixes=("_0", "_k"))
+        pairs = pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
+                              "after": pairs["success_k"].astype(int)})
+        v = verdict.compare(pairs, "held_out", boot=2000)
+        change.append(f"{_signed(v.diff)} [{v.ci_low:+.3f}, {v.ci_high:+.3f}], {v.n} pairs")
+    rows.append(change)
+    return ("<p>Settings no round trains on or admits (<code>frontier.held_out</code>: edit chains drawn by "
+            "their own seed), measured on the evaluation seeds after the rounds shown.</p>"
+            + _table(["setting"] + [f"round {k}" for k in steps], rows))
+
+
 def _rounds_html(lin: Lineage, run_url) -> str:
     if not lin.rounds:
         return '<p class="muted">No SECL round has run in this lineage.</p>'
@@ -346,6 +371,8 @@ def render(report: Report, generated: datetime | None = None) -> str:
             parts.append("<h3>Boundary history</h3>" + _boundary_html(lin))
             if lin.tree:
                 parts.append("<h3>Grid family tree</h3>" + _tree_html(lin))
+            if lin.held_out:
+                parts.append("<h3>Held-out settings</h3>" + _held_out_html(lin))
         parts.append("<h3>Rounds</h3>" + _rounds_html(lin, run_url))
     parts.append("<h2 id=\"definitions\">Definitions</h2>" + DEFINITIONS)
     body = "\n".join(parts)

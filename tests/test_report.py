@@ -54,3 +54,20 @@ def test_report_renders_every_section_for_single_failed_and_empty_lineages():
     assert page.count('<h2 id="lineage-') == 4 and ">failed</span>" in page and ">empty-boundary</span>" in page
     assert "No deployed version yet." in page and "workflowType=machine_learning" in page
     assert page.count("<img ") == 2 * 3  # SR-over-rounds and heatmap for the 3 lineages with a matrix
+
+
+def test_the_held_out_section_pairs_each_round_with_round_0():
+    import pandas as pd
+
+    from reports import html as page
+    from reports.gather import Lineage
+
+    def eps(wins: dict[str, int], n: int = 10) -> pd.DataFrame:
+        return pd.DataFrame([{"setting": s, "seed": i, "success": i < w} for s, w in wins.items() for i in range(n)])
+
+    held = {0: eps({"a__spawn_0p2": 2, "b__mass_3000": 5}), 2: eps({"a__spawn_0p2": 6, "b__mass_3000": 5})}
+    lin = Lineage("m", "main", "3", pd.DataFrame(), {}, {}, [], held_out=held)
+    out = page._held_out_html(lin)
+    assert "round 0" in out and "round 2" in out and "a__spawn_0p2" in out
+    assert "0.35" in out and "0.55" in out  # pooled: 7 of 20, then 11 of 20
+    assert "+0.200" in out and "20 pairs" in out  # 4 pairs gained, none lost, of 20
