@@ -20,7 +20,7 @@ from flows import videos
 from flows.registry import Deployed
 from flows.runs import Round
 from reports import summary
-from sentinel import forgetting, roundlog, tracking
+from sentinel import forgetting, lineagelog, roundlog, tracking
 from sentinel import verdict as verdict_
 from sentinel.config import LoopConfig
 from sentinel.secl.collect import Dataset, episodes_table, features
@@ -92,8 +92,12 @@ class MlflowRoundLog:
         pooled = sum(r.successes for r in results) / n if n else float("nan")
         print(f"held-out settings after round {step}: pooled SR {pooled:.3f} over {len(results)} settings, "
               f"{n} episodes")
-        roundlog.log_step_metrics(self.client, self.run_id, {f"held_out/sr/{r.setting}": r.sr for r in results}
-                                  | {"held_out/sr": pooled}, step)
+        values = {f"held_out/sr/{r.setting}": r.sr for r in results} | {"held_out/sr": pooled}
+        roundlog.log_step_metrics(self.client, self.run_id, values, step)
+        exp = self.client.get_run(self.run_id).info.experiment_id
+        lineage = lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
+        if lineage is not None:  # the lineage run's chart: held-out SR over rounds beside sr/<setting>
+            roundlog.log_step_metrics(self.client, lineage, values, step)
         self.client.log_table(self.run_id, data=verdict_.outcomes_table(results, f"round {step}"),
                               artifact_file=f"held_out/episodes_{step}.json")
 

@@ -219,10 +219,17 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
 
     monkeypatch.setattr(frontier, "grow", grow)
     monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(True, "injected promotion", test))
-    out = secl("smoke", loop_cfg(store, **{"frontier.min_settings": 4}))
+    out = secl("smoke", loop_cfg(store, **{"frontier.min_settings": 4, "frontier.held_out": 2,
+                                           "frontier.held_out_every": 1}))
     assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["frontier"][0]["name"] == child.name
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
     rnd = runs(store, "round")[-1]
+    # held-out settings (every promoted round here): on the round run, its episodes, and the lineage run's chart
+    k = out["rounds"][0]["round"]
+    assert "held_out/sr" in rnd.data.metrics and len([m for m in rnd.data.metrics if m.startswith("held_out/sr/")]) == 2
+    assert {a.path for a in client.list_artifacts(rnd.info.run_id, "held_out")} == {f"held_out/episodes_{k}.json"}
+    (lineage,) = runs(store, "lineage")
+    assert [m.step for m in client.get_metric_history(lineage.info.run_id, "held_out/sr")] == [k]
     assert rnd.data.tags["secl.frontier_admitted"] == child.name and child.name in rnd.data.tags["secl.boundary"]
     assert f"measure/sr/{child.name}" in rnd.data.metrics and f"collect/kept/{child.name}" in rnd.data.metrics
     grid = load_grid(client.download_artifacts(rnd.info.run_id, "grid.yaml"))
