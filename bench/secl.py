@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--final", choices=["dev", "test"], default="dev",
                     help="seed block of the final evaluation; 'test' is the sealed block, read once")
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
-    ov.add_arguments(ap, ["default", "smoke"])
+    ov.add_arguments(ap, ["default", "smoke", "frontier"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--write", default=None, metavar="PAGE.md",

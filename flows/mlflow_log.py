@@ -43,6 +43,18 @@ class MlflowRoundLog:
         self.rnd.info["seconds"][stage] = seconds
         self._metrics({f"stage_seconds/{stage}": seconds})
 
+    def scheduled(self, plan) -> None:
+        """The settings this round measures (`schedule.rotate`): `schedule/measured`, `schedule/skipped`,
+        `schedule/flagged` and `schedule.json` (which were watched, flagged, rotated in, skipped)."""
+        self._metrics({"schedule/measured": len(plan.active), "schedule/skipped": len(plan.skipped),
+                       "schedule/flagged": len(plan.flagged)})
+        self.client.log_dict(self.run_id, plan.as_dict(), "schedule.json")
+        self.rnd.info["schedule"] = {"measured": len(plan.active), "skipped": len(plan.skipped)}
+        if not plan.full:
+            print(f"schedule: measuring {len(plan.active)} of {len(plan.active) + len(plan.skipped)} settings "
+                  f"({len(plan.watched)} watched, {len(plan.flagged)} of them flagged; {len(plan.rotated)} rotated "
+                  f"in: {', '.join(plan.rotated) or 'none'})")
+
     def measured(self, before: list) -> None:
         describe(before)
         roundlog.log_results(self.client, [self.run_id], before, step=self.step, prefix="measure/sr")

@@ -29,3 +29,59 @@ def heatmap(matrix: pd.DataFrame, title: str = "success rate per setting and rou
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return fig
+
+
+def family_tree(tree: list[dict], sr_now: dict[str, float], title: str = "grid family tree"):
+    """A matplotlib Figure of the frontier's admissions (`frontier/tree.json` entries: name, parent,
+    knob, before, after, direction, round): grid settings at the left, each admitted setting one
+    column right of its parent, joined by its edit; every node coloured by its SR now (grey: never
+    measured) and labelled with it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kids: dict[str, list[dict]] = {}
+    for a in tree:
+        kids.setdefault(a["parent"], []).append(a)
+    admitted = {a["name"] for a in tree}
+    roots = [p for p in dict.fromkeys(a["parent"] for a in tree) if p not in admitted]
+    pos: dict[str, tuple[int, float]] = {}
+    row = [0.0]
+
+    def place(name: str, depth: int) -> float:
+        children = kids.get(name, [])
+        if not children:
+            y = row[0]
+            row[0] += 1
+        else:
+            y = sum(place(c["name"], depth + 1) for c in children) / len(children)
+        pos[name] = (depth, y)
+        return y
+
+    for r in roots:
+        place(r, 0)
+        row[0] += 0.4  # a gap between families
+    depth = max((d for d, _ in pos.values()), default=0)
+    fig, ax = plt.subplots(figsize=(3.0 + 3.2 * depth, max(2.0, 0.55 * row[0] + 1.0)))
+    cmap = plt.get_cmap("viridis")
+    for a in tree:
+        (x0, y0), (x1, y1) = pos[a["parent"]], pos[a["name"]]
+        ax.annotate("", xy=(x1, y1), xytext=(x0, y0), arrowprops=dict(arrowstyle="->", color="0.55", lw=1))
+        ax.text((x0 + x1) / 2, (y0 + y1) / 2 + 0.12, f"{a['knob']} {a['before']} -> {a['after']}, round {a['round']}",
+                fontsize=6.5, ha="center", va="top", color="0.3")
+    for name, (x, y) in pos.items():
+        sr = sr_now.get(name)
+        known = sr is not None and sr == sr
+        ax.scatter([x], [y], s=90, color=cmap(sr) if known else "0.8", edgecolors="black", linewidths=0.6,
+                   zorder=3)
+        label = name.split("__")[-1] if "__" in name else name
+        ax.text(x - 0.04, y - 0.2, f"{label}  {sr:.2f}" if known else label, fontsize=7, va="bottom", zorder=4)
+    ax.set_xlim(-0.1, depth + 0.9)
+    ax.set_ylim(row[0] - 0.4, -0.8)
+    ax.axis("off")
+    sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
+    fig.colorbar(sm, ax=ax, label="success rate now", fraction=0.025, pad=0.01)
+    ax.set_title(f"{title}: grid settings (left) and the settings the frontier admitted from them", fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -220,10 +220,12 @@ def _tree_html(lin: Lineage) -> str:
     for root in dict.fromkeys(a["parent"] for a in lin.tree):
         if root not in {a["name"] for a in lin.tree}:
             walk(root, 0)
+    picture = _img(figures.family_tree(lin.tree, {k: float(v) for k, v in now.items()},
+                                       f"{lin.model_name}"), f"grid family tree, {lin.model_name}")
     return (f"<p>{len(lin.tree)} setting(s) admitted by the frontier (<code>frontier.min_settings</code>), each one "
             "knob rung from its parent (<code>envs/frontier.py</code>), screened by the sequential test on the "
             "frontier seeds.</p>"
-            + _table(["setting", "parent", "edit", "admitted in round", "screening SR", "SR now"], rows))
+            + picture + _table(["setting", "parent", "edit", "admitted in round", "screening SR", "SR now"], rows))
 
 
 def _held_out_html(lin: Lineage) -> str:

@@ -385,6 +385,25 @@ class FrontierConfig(_Cfg):
     held_out_seed: int = Field(1, ge=0, lt=2**31, description="Seed of the held-out settings' draw.")
 
 
+class ScheduleConfig(_Cfg):
+    """Which settings a round measures (`sentinel/secl/schedule.py`): all of them, or, on a grid the
+    frontier keeps growing, the ones near the band plus a rotating sample of the rest."""
+
+    rotate: int = Field(0, ge=0, le=256, description="0: every round measures every setting. R > 0: a round "
+                        "measures the watched settings (never measured, last SR within `margin` of the band, or "
+                        "flagged) and the R least recently measured of the rest, so its cost stays bounded however "
+                        "far the grid grows; each of the rest is measured at least every ceil(rest / R) rounds.")
+    full_every: int = Field(0, ge=0, description="With `rotate` > 0: every round that is a multiple of this measures "
+                            "every setting. 0: never.")
+    margin: float = Field(0.1, ge=0, le=0.5, description="A setting whose last SR lies within this of "
+                          "[tau_low, tau_high] is watched: measured every round.")
+    flag_drop: float = Field(0.1, gt=0, le=1, description="A setting whose last SR is at least this far below the mean "
+                             "of its `reference` measurements before is flagged (forgetting): watched, so measured "
+                             "every round until it recovers.")
+    reference: int = Field(3, gt=0, le=64, description="Earlier measurements a setting's last SR is compared with "
+                           "(their mean) to flag a drop.")
+
+
 class LoopConfig(_Cfg):
     """One run of the SECL loop (flow `secl`, deployment `loop`)."""
 
@@ -415,6 +434,8 @@ class LoopConfig(_Cfg):
     collect: CollectConfig = Field(default_factory=CollectConfig, description="Boundary rollout collection.")
     frontier: FrontierConfig = Field(default_factory=FrontierConfig, description="New settings when the boundary "
                                      "runs dry.")
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig, description="Which settings a round "
+                                     "measures.")
     lora: LoraConfig = Field(default_factory=LoraConfig, description="Online adapter shape.")
     train: AdapterTrainConfig = Field(default_factory=AdapterTrainConfig, description="Online adapter training.")
     evaluate_online: bool = Field(
@@ -444,7 +465,7 @@ class LoopConfig(_Cfg):
 # Small checkpoint committed for tests and `make demo PROFILE=smoke` (regenerate: `make checkpoint`).
 SMOKE_CHECKPOINT = "tests/data/smoke_policy"
 
-ProfileName = Literal["smoke", "default", "paper"]
+ProfileName = Literal["smoke", "default", "paper", "frontier"]
 """The named profiles, as a type: the flows' `profile` parameter (the Prefect server validates it)."""
 
 # The paper's SECL (section 4.1): every success in a boundary setting, adapters on every layer, one row
@@ -476,6 +497,13 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
             "checkpoint": SMOKE_CHECKPOINT, "train.steps": 30, "train.batch_size": 64, "train.log_every": 10,
             "tracking.model_name": "secl-policy-smoke", "tracking.experiment": "secl-smoke",
         },
+    },
+    "frontier": {  # a nightly loop that does not run dry: its own lineage from the default W_base; the grid
+        # grows at the boundary's edges (frontier.min_settings), held-out settings measure generalisation, and a
+        # round measures the settings near the band plus a rotating sample of the rest (schedule.rotate)
+        "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "schedule.rotate": 6,
+                 "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
+        "pretrain": {},
     },
     "paper": {  # its own lineage from the default W_base
         "loop": {"variant": "paper", **PAPER_ALGORITHM,

@@ -7,6 +7,9 @@ setting names, values = success rate in [0, 1]. Definitions, for round k and set
 - mean SR:     mean_h SR_k(h)
 - forgetting:  F_k(h) = max(0, max_{j<k} SR_j(h) - SR_k(h))   (max-over-history; 0 at round 0)
 - BWT:         BWT_k = mean_h (SR_k(h) - SR_0(h))             (backward transfer vs round 0)
+A cell a round did not measure (`schedule.rotate`: the setting was not in that round's sample)
+counts, in these metrics, as the setting's last measured SR (`carried`); the matrix itself, its
+table and its heatmap keep it empty.
 """
 from __future__ import annotations
 
@@ -38,16 +41,22 @@ def grid_change(matrix: pd.DataFrame, settings: list[str]) -> dict[str, list[str
             "removed": sorted(set(matrix.columns) - set(settings))}
 
 
+def carried(matrix: pd.DataFrame) -> pd.DataFrame:
+    """The matrix with each unmeasured cell after a setting's first measure set to its last measured SR."""
+    return matrix.ffill()
+
+
 def forgetting(matrix: pd.DataFrame) -> pd.DataFrame:
-    best_before = matrix.cummax().shift(1)
-    return (best_before - matrix).clip(lower=0).fillna(0.0)
+    m = carried(matrix)
+    best_before = m.cummax().shift(1)
+    return (best_before - m).clip(lower=0).fillna(0.0)
 
 
 def round_metrics(matrix: pd.DataFrame) -> pd.DataFrame:
     """Per round: mean_sr, mean_forgetting, max_forgetting, bwt. A setting that joined the grid
     later (a grid change, or the frontier) counts from the round it was first measured: its own
     first SR is its baseline."""
-    f = forgetting(matrix)
+    f, matrix = forgetting(matrix), carried(matrix)
     base = matrix.bfill().iloc[0]
     return pd.DataFrame({
         "mean_sr": matrix.mean(axis=1),

@@ -5,6 +5,7 @@ in fuse -> a round whose alias move crashes -> the rerun that continues without 
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -239,13 +240,30 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     matrix, _ = tracking.load_matrix(client, mv.tags["matrix_run_id"])
     assert child.name in matrix.columns
     monkeypatch.undo()
-    again = secl("smoke", loop_cfg(store))  # the default grid_change 'refuse': the grown grid is the lineage's
+    from sentinel.secl import schedule
+
+    histories, plan = [], schedule.plan
+    monkeypatch.setattr(schedule, "plan", lambda settings, history, *a: histories.append(history) or plan(
+        settings, history, *a))
+    # the default grid_change 'refuse': the grown grid is the lineage's; the schedule sees its matrix
+    again = secl("smoke", loop_cfg(store, **{"schedule.rotate": 1}))
     nxt = runs(store, "round")[-1]
+    (seen,) = histories
+    assert child.name in seen.columns and seen.index.max() == out["rounds"][0]["round"]
+    planned = json.loads(Path(client.download_artifacts(nxt.info.run_id, "schedule.json", str(tmp_path))).read_text())
+    assert sorted(planned["measured"] + planned["skipped"]) == sorted([*parent_names(cfg), child.name])
+    assert {m[len("measure/sr/"):] for m in nxt.data.metrics if m.startswith("measure/sr/")} == set(planned["measured"])
     assert nxt.info.run_id != rnd.info.run_id and again["rounds"][0]["round"] == out["rounds"][0]["round"] + 1
     assert f"measure/sr/{child.name}" in nxt.data.metrics and "frontier/admitted" not in nxt.data.metrics
     assert tracking.load_frontier(client, nxt.info.run_id) == tracking.load_frontier(client, rnd.info.run_id)
-    page = Path(client.download_artifacts(again["parent_run_id"], "report/secl_report.html", str(tmp_path))).read_text()
+    path = Path(client.download_artifacts(again["parent_run_id"], "report/secl_report.html", str(tmp_path)))
+    page = path.read_text()
     assert "Grid family tree" in page and child.name in page and "spawn 0.1 -&gt; 0.05 (easier)" in page
+    from tests import browser
+
+    seen = browser.open_report(path, "report_frontier.png")  # as a person sees it: the tree drawn, nothing broken
+    assert {"Grid family tree", "Held-out settings"} <= set(seen["headings"]), seen["headings"]
+    assert seen["broken_images"] == 0 and 'alt="grid family tree' in page, seen
 
 
 def parent_names(cfg) -> list[str]:

@@ -1,6 +1,6 @@
 """One SECL round, as a plain function: the algorithm in order.
 
-    measure -> select -> [frontier] -> collect (+ the boundary's extra "before" episodes beside it)
+    [schedule] -> measure -> select -> [frontier] -> collect (+ the boundary's extra "before" episodes beside it)
             -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it) -> verdict
 
 `deployed` is the model the round starts from (the flow deploys it from the registry; a benchmark
@@ -14,10 +14,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pandas as pd
+
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.config import LoopConfig
-from sentinel.secl import adapt, collect, gate, measure, select, videos
+from sentinel.secl import adapt, collect, gate, measure, schedule, select, videos
 from sentinel.secl import frontier as frontier_
 from sentinel.secl.adapt import Candidate
 from sentinel.secl.collect import Dataset
@@ -40,28 +42,37 @@ class RoundResult:
     judgement: Judgement | None = None
     settings: list[Setting] = field(default_factory=list)  # the round's settings: the grid's and any admitted
     growth: frontier_.Growth | None = None                  # the frontier stage's, when it ran
+    plan: schedule.Plan | None = None                       # the settings it measured (`schedule.rotate`)
 
 
 def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_: int, work: Path,
               executor: Executor, log: RoundLog | None = None, attempt: int = 0,
-              before: list[SettingResult] | None = None, clock: Clock | None = None) -> RoundResult:
+              before: list[SettingResult] | None = None, clock: Clock | None = None,
+              history: pd.DataFrame | None = None) -> RoundResult:
     """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
     adapters and candidate go under `work`. `before`: the deployed model's measure, already run
     (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
     a new one on `log`). With `frontier.min_settings` above the boundary's size, the frontier stage
-    adds settings (`RoundResult.settings`: the grid's and the admitted ones)."""
+    adds settings (`RoundResult.settings`: the grid's and the admitted ones). `history`: the lineage's
+    matrix up to `deployed`; with `schedule.rotate` > 0 the round measures only the settings
+    `schedule.plan` picks from it (`RoundResult.plan`), the others keep their last cells."""
     log = log or NullLog()
     clock = clock or Clock(log)
     timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
 
-    growth = None
+    growth, grid = None, list(settings)
+    plan = schedule.plan(grid, history, round_, cfg)
+    settings = plan.active  # what this round measures; `grid` is every setting, admitted ones included
+    log.scheduled(plan)
 
     def end(status: str, reason: str, **parts) -> RoundResult:
-        return RoundResult(status, reason, clock.seconds, settings=list(settings), growth=growth, **parts)
+        return RoundResult(status, reason, clock.seconds, settings=grid, growth=growth, plan=plan, **parts)
 
     with clock("measure"):
         if before is None:
             before = measure.measure(executor, deployed, settings, timeout_s, rollout)
+        else:
+            before = [r for r in before if r.setting in {s.name for s in settings}]
         log.measured(before)
     held = frontier_.held_out_settings(cfg)
     if held and round_ == 1:  # the held-out settings' round 0: the deployed model before any round
@@ -71,11 +82,11 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         boundary = select.select(executor, deployed, before, settings, cfg, log)
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
-            growth = frontier_.grow(executor, deployed, before, settings, cfg, round_, timeout_s,
+            growth = frontier_.grow(executor, deployed, before, grid, cfg, round_, timeout_s,
                                     known=[s.name for s in held])
             admitted = measure.measure(executor, deployed, growth.admitted, timeout_s, rollout) if growth.admitted \
                 else []
-            before, settings = before + admitted, [*settings, *growth.admitted]
+            before, settings, grid = before + admitted, [*settings, *growth.admitted], [*grid, *growth.admitted]
             boundary = [*boundary, *(s.name for s in growth.admitted)]
             log.frontier(growth, admitted)
             if growth.admitted:
