@@ -381,6 +381,12 @@ class FrontierConfig(_Cfg):
                           "grid settings), measured on the evaluation seeds at round 1 (the deployed model) and "
                           "after every `held_out_every`-th promoted round (the new model): does evolving on the "
                           "frontier carry over to settings it never saw? 0: none.")
+    stall_rounds: int = Field(0, ge=0, le=16, description="A boundary setting trained in this many promoted rounds in "
+                              "a row whose SR rose by less than `stall_gain` over them is parked: left out of the "
+                              "boundary (and of the count `min_settings` is held to) for as many rounds, still "
+                              "measured, so collection goes where the policy still learns. 0: never.")
+    stall_gain: float = Field(0.05, ge=0, le=1, description="The SR rise over a streak of `stall_rounds` trained "
+                              "rounds below which its setting is parked.")
     held_out_every: int = Field(2, gt=0, description="Rounds between two measurements of the held-out settings.")
     held_out_seed: int = Field(1, ge=0, lt=2**31, description="Seed of the held-out settings' draw.")
 
@@ -501,7 +507,8 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "frontier": {  # a nightly loop that does not run dry: its own lineage from the default W_base; the grid
         # grows at the boundary's edges (frontier.min_settings), held-out settings measure generalisation, and a
         # round measures the settings near the band plus a rotating sample of the rest (schedule.rotate)
-        "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "schedule.rotate": 6,
+        "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "frontier.stall_rounds": 2,
+                 "schedule.rotate": 6,
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },

@@ -142,3 +142,31 @@ def test_a_fifteen_point_drop_is_flagged_within_two_cycles():
     assert out["detect_within"][out["cycle"]] >= 0.8, out
     assert out["false_flags_per_round"] <= 0.5, out
     assert out["measured_max"] <= math.ceil(0.6 * 40), out
+
+
+def test_a_setting_whose_training_stalled_is_parked_for_as_many_rounds(tmp_path):
+    """`frontier.stall_rounds` K = 2: trained in two promoted rounds in a row with SR up less than
+    `stall_gain`: parked for the next two rounds, then back; one that learns is never parked."""
+    from sentinel.secl import select
+
+    c = loop_config("default", {"frontier.stall_rounds": 2, "frontier.stall_gain": 0.05})
+    rows = {0: {"stuck": 0.30, "learns": 0.30, "new": None}, 1: {"stuck": 0.32, "learns": 0.40},
+            2: {"stuck": 0.33, "learns": 0.55}}
+    m = history({k: {n: v for n, v in r.items() if v is not None} for k, r in rows.items()})
+    trained = {1: ["stuck", "learns"], 2: ["stuck", "learns"]}
+    assert select.parked(m, trained, c) == ["stuck"]
+    m3 = forgetting.with_row(m, 3, {"stuck": 0.33, "learns": 0.6})  # round 3 left it out: parked one more round
+    assert select.parked(m3, {**trained, 3: ["learns"]}, c) == ["stuck"]
+    m4 = forgetting.with_row(m3, 4, {"learns": 0.7})                  # its parking is over (a skipped cell, too)
+    assert select.parked(m4, {**trained, 3: ["learns"], 4: ["learns"]}, c) == []
+    assert select.parked(m, {1: ["stuck"], 2: []}, c) == []          # no streak of two
+    assert select.parked(m, trained, loop_config("default")) == []    # off by default
+    # run_round leaves it out of the boundary
+    names = [s.name for s in GRID]
+    band = names[:3]
+    h = history({0: {n: (0.5 if n in band else 1.0) for n in names}, 1: {n: (0.5 if n in band else 1.0) for n in names},
+                 2: {n: (0.5 if n in band else 1.0) for n in names}})
+    out = run_round(loop_config("default", {"frontier.stall_rounds": 2, "selection.rule": "fixed"}), GRID,
+                    Model("ck", "d"), 3, tmp_path, Jobs(mastered=set(names) - set(band)), history=h,
+                    boundaries={1: band, 2: band[:2]})
+    assert out.boundary == [band[2]]

@@ -48,14 +48,16 @@ class RoundResult:
 def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_: int, work: Path,
               executor: Executor, log: RoundLog | None = None, attempt: int = 0,
               before: list[SettingResult] | None = None, clock: Clock | None = None,
-              history: pd.DataFrame | None = None) -> RoundResult:
+              history: pd.DataFrame | None = None, boundaries: dict[int, list[str]] | None = None) -> RoundResult:
     """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
     adapters and candidate go under `work`. `before`: the deployed model's measure, already run
     (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
     a new one on `log`). With `frontier.min_settings` above the boundary's size, the frontier stage
     adds settings (`RoundResult.settings`: the grid's and the admitted ones). `history`: the lineage's
     matrix up to `deployed`; with `schedule.rotate` > 0 the round measures only the settings
-    `schedule.plan` picks from it (`RoundResult.plan`), the others keep their last cells."""
+    `schedule.plan` picks from it (`RoundResult.plan`), the others keep their last cells; with
+    `frontier.stall_rounds`, `boundaries` (the lineage's boundary per promoted round) parks the
+    settings whose training stalled (`select.parked`)."""
     log = log or NullLog()
     clock = clock or Clock(log)
     timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
@@ -79,7 +81,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         with clock("held_out"):
             log.held_out(0, measure.measure(executor, deployed, held, timeout_s, rollout))
     with clock("select_boundary"):
-        boundary = select.select(executor, deployed, before, settings, cfg, log)
+        boundary = select.select(executor, deployed, before, settings, cfg, log,
+                                 select.parked(history, boundaries, cfg))
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
             growth = frontier_.grow(executor, deployed, before, grid, cfg, round_, timeout_s,

@@ -6,14 +6,40 @@ so the verdict's held-out seeds never choose the boundary. `fixed`: the SR of th
 """
 from __future__ import annotations
 
+import pandas as pd
+
 from envs import seeds
 from envs.settings import Setting
+from sentinel import forgetting
 from sentinel.boundary import SettingResult, select_boundary
 from sentinel.config import LoopConfig
 from sentinel.secl import measure
 from sentinel.secl.executor import Executor, Model
 from sentinel.secl.log import RoundLog
 from sentinel.sequential import sequential_boundary
+
+
+def parked(matrix: pd.DataFrame | None, boundaries: dict[int, list[str]] | None, cfg: LoopConfig) -> list[str]:
+    """Settings the next round leaves out of its boundary (`frontier.stall_rounds` K > 0): trained in
+    each of K promoted rounds in a row (`boundaries`: the lineage's boundary per promoted round) whose
+    SR (the matrix, a skipped cell carrying its last SR) rose by less than `frontier.stall_gain` from
+    the row before the first of them to the last, parked for the K promoted rounds after that streak.
+    The learning potential of PLR, as a rule: the frontier then proposes new settings in their place."""
+    k = cfg.frontier.stall_rounds
+    if not k or matrix is None or matrix.empty or not boundaries:
+        return []
+    m = forgetting.carried(matrix)
+    rounds = [r for r in m.index if r > 0]  # promoted rounds, oldest first; round 0 is W_base
+    out = []
+    for name in m.columns:
+        trained = [i for i, r in enumerate(rounds) if name in boundaries.get(int(r), [])]
+        if len(trained) < k or trained[-1] - trained[-k] != k - 1 or len(rounds) - 1 - trained[-1] >= k:
+            continue  # no streak of k, or its parking is over
+        first, last = rounds[trained[-k]], rounds[trained[-1]]
+        before = m.index[m.index.get_loc(first) - 1]
+        if pd.notna(m.at[before, name]) and m.at[last, name] - m.at[before, name] < cfg.frontier.stall_gain - 1e-9:
+            out.append(name)
+    return out
 
 
 def sequential_rule(cfg: LoopConfig) -> dict:
@@ -23,8 +49,8 @@ def sequential_rule(cfg: LoopConfig) -> dict:
 
 
 def select(executor: Executor, model: Model, before: list[SettingResult], settings: list[Setting],
-           cfg: LoopConfig, log: RoundLog) -> list[str]:
-    """The boundary settings' names, in grid order."""
+           cfg: LoopConfig, log: RoundLog, parked_: list[str] | tuple[str, ...] = ()) -> list[str]:
+    """The boundary settings' names, in grid order, less those in `parked_` (`parked`)."""
     lo, hi = cfg.secl.tau_low, cfg.secl.tau_high
     if cfg.selection.rule == "fixed":
         boundary = select_boundary(before, lo, hi)
@@ -35,5 +61,9 @@ def select(executor: Executor, model: Model, before: list[SettingResult], settin
         # the class its SPRT decided; the point estimate's only at the cap
         boundary = sequential_boundary(results, lo, hi, cfg.selection.delta, cfg.selection.alpha,
                                        {s.name: s.episodes for s in settings})
+    if parked_ and (left := [b for b in boundary if b in parked_]):
+        print(f"parked (trained {cfg.frontier.stall_rounds} rounds in a row, SR up less than "
+              f"{cfg.frontier.stall_gain}): {', '.join(left)}")
+        boundary = [b for b in boundary if b not in parked_]
     log.boundary(boundary, lo, hi)
     return boundary
