@@ -74,7 +74,7 @@ def _metric(metrics: dict[str, float], name: str, setting: str) -> float | None:
     return None
 
 
-def _table(client: MlflowClient, run_id: str, path: str, tmp: str) -> pd.DataFrame | None:
+def read_table(client: MlflowClient, run_id: str, path: str, tmp: str) -> pd.DataFrame | None:
     try:
         local = client.download_artifacts(run_id, path, tmp)
     except Exception:  # noqa: BLE001  (absent: a failed round, an empty boundary)
@@ -139,13 +139,13 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
                 run.info.run_id, run.info.run_name, int(t.get("secl.round", "0")), int(t.get("secl.attempt", "0")),
                 status, t.get("secl.reason") or t.get("secl.error", ""),
                 [] if boundary == "(empty)" else boundary.split(","),
-                _table(client, run.info.run_id, "evaluation/verdict.json", tmp),
-                _table(client, run.info.run_id, "evaluation/before_after.json", tmp),
-                episodes=_table(client, run.info.run_id, "evaluation/episodes.json", tmp), seconds=seconds))
+                read_table(client, run.info.run_id, "evaluation/verdict.json", tmp),
+                read_table(client, run.info.run_id, "evaluation/before_after.json", tmp),
+                episodes=read_table(client, run.info.run_id, "evaluation/episodes.json", tmp), seconds=seconds))
             if any(k.startswith("held_out/") for k in run.data.metrics):
                 for f in client.list_artifacts(run.info.run_id, "held_out"):
                     name = Path(f.path).stem  # episodes_<round>; a retried round 1 measures round 0 again, the same
-                    got = _table(client, run.info.run_id, f.path, tmp) if name.startswith("episodes_") else None
+                    got = read_table(client, run.info.run_id, f.path, tmp) if name.startswith("episodes_") else None
                     if got is not None:
                         held[int(name.split("_")[1])] = got
         # videos of the newest round that has them: the page stays small however many nights ran (older
@@ -183,7 +183,7 @@ def finals(client: MlflowClient, experiment_id: str) -> list[FinalTable]:
     with tempfile.TemporaryDirectory() as tmp:
         for run in client.search_runs([experiment_id], "tags.`secl.kind` = 'ablation'",
                                       order_by=["start_time DESC"], max_results=200):
-            t = _table(client, run.info.run_id, "ablation/final.json", tmp)
+            t = read_table(client, run.info.run_id, "ablation/final.json", tmp)
             if t is not None:
                 out.append(FinalTable(run.info.run_id, run.info.run_name, run.data.params.get("final", "dev"), t))
     return out

@@ -186,6 +186,7 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
     if not runs:
         return pd.DataFrame()
     held: dict[int, float] = {}
+    changes = held_out_changes(client, runs)
     rows = []
     for r in runs:
         m, status = r.data.metrics, r.data.tags.get("secl.status", r.info.status.lower())
@@ -213,7 +214,40 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
             out.loc[0, "measured"] = int(matrix.iloc[0].notna().sum())
     promoted = out["status"].isin(["W_base", "finished"])
     out["held_out"] = [held.get(k) if p else None for k, p in zip(out["round"], promoted)]
+    out["held_out_change"] = [changes.get(k) if p else None for k, p in zip(out["round"], promoted)]
     return out.drop(columns="run_id")
+
+
+def held_out_changes(client, runs) -> dict[int, object]:
+    """Per measured round k > 0: the held-out settings' pooled change from round 0 (`verdict.compare`,
+    paired on the same settings and seeds), from the round runs' `held_out/episodes_<k>.json`."""
+    import tempfile
+
+    from reports.gather import read_table
+    from sentinel import verdict
+
+    tables: dict[int, pd.DataFrame] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in runs:
+            if "held_out/sr" not in r.data.metrics:
+                continue
+            for f in client.list_artifacts(r.info.run_id, "held_out"):
+                stem = Path(f.path).stem
+                if stem.startswith("episodes_") and (t := read_table(client, r.info.run_id, f.path, tmp)) is not None:
+                    tables[int(stem.split("_")[1])] = t
+    base = tables.get(0)
+    out = {}
+    for k, t in tables.items():
+        if base is None or k == 0:
+            continue
+        pairs = base.merge(t, on=["setting", "seed"], suffixes=("_0", "_k"))
+        out[k] = verdict.compare(pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
+                                               "after": pairs["success_k"].astype(int)}), "held_out", boot=2000)
+    return out
+
+
+def _change(v) -> str:
+    return "" if v is None or _missing(v) else f"{v.diff:+.3f} [{v.ci_low:+.3f}, {v.ci_high:+.3f}], {v.n}"
 
 
 def lineage_rounds_table(rounds: pd.DataFrame) -> str:
@@ -221,11 +255,12 @@ def lineage_rounds_table(rounds: pd.DataFrame) -> str:
         return "" if _missing(v) else fmt.format(v)
 
     rows = [[str(r["round"]), r["status"], cell(r.get("grid")), cell(r["measured"]), cell(r["boundary"]),
-             cell(r["admitted"]), cell(r.get("mastered")), cell(r["held_out"], "{:.3f}"),
+             cell(r["admitted"]), cell(r.get("mastered")), cell(r["held_out"], "{:.3f}"), _change(r["held_out_change"]),
              cell(r.get("bwt"), "{:+.3f}"), cell(r.get("mean_forgetting"), "{:.3f}"),
              cell(r.get("max_forgetting"), "{:.3f}"), cell(r["minutes"], "{:.1f}")] for _, r in rounds.iterrows()]
     return markdown(["round", "status", "grid", "measured", "boundary", "admitted", "SR >= 0.8", "held-out SR",
-                     "BWT", "mean forgetting", "max forgetting", "minutes"], rows)
+                     "held-out change from round 0 (paired, 95% CI, pairs)", "BWT", "mean forgetting",
+                     "max forgetting", "minutes"], rows)
 
 
 def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figure: str | None,

@@ -259,6 +259,12 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     path = Path(client.download_artifacts(again["parent_run_id"], "report/secl_report.html", str(tmp_path)))
     page = path.read_text()
     assert "Grid family tree" in page and child.name in page and "spawn 0.1 -&gt; 0.05 (easier)" in page
+    from reports import results
+
+    rounds = results.lineage_rounds(client, rnd.info.experiment_id, "main")  # the results page's per-round table
+    row = rounds[rounds["round"] == out["rounds"][0]["round"]].iloc[0]
+    assert row["status"] == "finished" and row["admitted"] == 1 and row["grid"] == len(parent_names(cfg)) + 1
+    assert row["held_out"] is not None and rounds.iloc[0]["status"] == "W_base"
     from tests import browser
 
     seen = browser.open_report(path, "report_frontier.png")  # as a person sees it: the tree drawn, nothing broken
