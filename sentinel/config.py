@@ -240,6 +240,11 @@ class RolloutConfig(_Cfg):
                               "across resets: about 1e-4 at the first contact, sometimes another outcome).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
+    flow_steps: int | None = Field(None, gt=0, le=100, description="Integration steps of the action expert's "
+                                   "velocity field at inference (None: the checkpoint's `policy.flow_steps`).")
+    solver: Literal["euler", "midpoint", "heun"] = Field(
+        "euler", description="Integrator of the velocity field at inference: `euler` (what the flow is trained "
+        "for), or the second-order `midpoint` / `heun` (two evaluations a step).")
     stale_errors: int = Field(0, ge=0, le=64, description="Clear a row's memory after this many policy calls in a "
                               "row whose status is Error and whose thought left the memory as it was (a reflection "
                               "that repeats itself); the next call re-plans from the Initial status. 0: off "

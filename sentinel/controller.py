@@ -92,10 +92,12 @@ class SentinelController:
 
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
-                 drafts: bool = True, stale_errors: int = 0):
+                 drafts: bool = True, stale_errors: int = 0, flow_steps: int | None = None,
+                 solver: str = "euler"):
         if stale_errors < 0:
             raise ValueError(f"stale_errors must be >= 0 (0: off), got {stale_errors}")
         self.stale_errors = stale_errors
+        self.flow_steps, self.solver = flow_steps, solver  # the action expert's integration (None: the policy's)
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
         self.use_drafts = drafts
         self.dtype = torch.float64 if precision == "float64" else torch.float32
@@ -236,7 +238,8 @@ class SentinelController:
             self._mark_stale(status, rows, entering)
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)
-        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype)).float()
+        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype), self.flow_steps,
+                                     self.solver).float()
 
     def _stale_memories(self, rows: torch.Tensor) -> list[str]:
         """`stale_errors`: empty the memory of the rows marked stale by their last call (so this call

@@ -29,6 +29,7 @@ Inference is `sentinel.controller.SentinelController` (Algorithm 1). All linear 
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -190,6 +191,11 @@ class ResidualLinear(nn.Module):
         return h + F.silu(self.lin(self.norm(h)))
 
 
+Solver = Literal["euler", "midpoint", "heun"]
+SOLVER_EVALUATIONS = {"euler": 1, "midpoint": 2, "heun": 2}
+"""Velocity-field evaluations per integration step of each solver."""
+
+
 def time_embedding(t: torch.Tensor, dim: int = 32) -> torch.Tensor:
     half = dim // 2
     freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=t.dtype) / half)
@@ -215,23 +221,40 @@ class ActionExpert(nn.Module):
             h = blk(h)
         return self.head(h).view_as(x_t)
 
-    def integrate(self, ctx: torch.Tensor, x: torch.Tensor, steps: int) -> torch.Tensor:
-        """Euler integration t: 0 -> 1. With a plain (merged) input layer, the context and time
-        parts of its matmul are computed once instead of at every step (same function)."""
+    def integrate(self, ctx: torch.Tensor, x: torch.Tensor, steps: int, solver: Solver = "euler") -> torch.Tensor:
+        """Integrate the velocity field t: 0 -> 1 in `steps` steps of `solver` (`SOLVER_EVALUATIONS`
+        evaluations each): `euler` (the training schedule's), `midpoint` or `heun` (second order).
+        With a plain (merged) input layer, the context and time parts of its matmul are computed once
+        instead of at every evaluation (same function)."""
+        if solver not in SOLVER_EVALUATIONS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVER_EVALUATIONS)}, got {solver!r}")
         dt = 1.0 / steps
         ts = torch.arange(steps, dtype=ctx.dtype) * dt
+        # every time an evaluation may ask for: each step's start (Euler's only), middle and end
+        times = ts if solver == "euler" else torch.cat([ts, ts + dt / 2, ts + dt])
         if type(self.inp) is not nn.Linear:  # LoRA-wrapped during training: the generic path
-            for t in ts:
-                x = x + dt * self(ctx, x, t.expand(x.shape[0]))
-            return x
-        d = ctx.shape[1]
-        w, b = self.inp.weight, self.inp.bias
-        w_ctx, w_x, w_t = w[:, :d], w[:, d:d + self.flat], w[:, d + self.flat:]
-        base = F.linear(ctx, w_ctx, b)
-        t_parts = F.linear(time_embedding(ts), w_t)
+
+            def v(x_: torch.Tensor, j: int) -> torch.Tensor:
+                return self(ctx, x_, times[j].expand(x_.shape[0]))
+        else:
+            d = ctx.shape[1]
+            w, b = self.inp.weight, self.inp.bias
+            w_ctx, w_x, w_t = w[:, :d], w[:, d:d + self.flat], w[:, d + self.flat:]
+            base = F.linear(ctx, w_ctx, b)
+            t_parts = F.linear(time_embedding(times), w_t)
+
+            def v(x_: torch.Tensor, j: int) -> torch.Tensor:
+                return self._rest(base + F.linear(x_.flatten(1), w_x) + t_parts[j], x_)
+
         for i in range(steps):
-            h = base + F.linear(x.flatten(1), w_x) + t_parts[i]
-            x = x + dt * self._rest(h, x)
+            start, middle, end = i, steps + i, 2 * steps + i
+            if solver == "euler":
+                x = x + dt * v(x, start)
+            elif solver == "midpoint":
+                x = x + dt * v(x + (dt / 2) * v(x, start), middle)
+            else:  # heun
+                v0 = v(x, start)
+                x = x + (dt / 2) * (v0 + v(x + dt * v0, end))
         return x
 
 
@@ -287,9 +310,11 @@ class SentinelPolicy(nn.Module):
         x = temperature * torch.randn((ctx.shape[0], self.cfg.chunk, ACTION_DIM), generator=generator)
         return self.integrate(ctx, x.to(ctx.dtype))
 
-    def integrate(self, ctx: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Action chunk (B, chunk, 4) in [-1, 1] from initial noise x (B, chunk, 4)."""
-        return self.expert.integrate(ctx, x, self.cfg.flow_steps).clamp(-1.0, 1.0)
+    def integrate(self, ctx: torch.Tensor, x: torch.Tensor, steps: int | None = None,
+                  solver: Solver = "euler") -> torch.Tensor:
+        """Action chunk (B, chunk, 4) in [-1, 1] from initial noise x (B, chunk, 4), in `steps` steps
+        (None: `policy.flow_steps`) of `solver`."""
+        return self.expert.integrate(ctx, x, steps or self.cfg.flow_steps, solver).clamp(-1.0, 1.0)
 
     def thought_start(self, status: torch.Tensor) -> torch.Tensor:
         """First input tokens of a thought: the status token (after <think> in token mode)."""

@@ -92,7 +92,8 @@ def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
                temperature: float = 1.0) -> SentinelController:
     return SentinelController(policy, policy.cfg, setting.instruction, temperature=temperature,
                               precision=rollout.precision, thought_reuse=rollout.thought_reuse,
-                              stale_errors=rollout.stale_errors)
+                              stale_errors=rollout.stale_errors, flow_steps=rollout.flow_steps,
+                              solver=rollout.solver)
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,

@@ -504,3 +504,35 @@ def test_action_scope_finds_the_action_layers_in_a_later_round(tmp_path):
     model2, _ = train_online_adapter(r1, eps, lora, steps, beta=0.5, progress=None)   # round 2 trains
     assert {n.split("base_model.model.", 1)[1].split(".lora_A")[0] for n, p in model2.named_parameters()
             if p.requires_grad and "lora_A" in n} == expected
+
+
+def test_the_second_order_solvers_integrate_the_same_flow_closer_than_euler_at_equal_evaluations():
+    """`rollout.solver`: midpoint and Heun at 2 steps (4 evaluations) land nearer the flow's exact
+    end (Euler at 400 steps) than Euler at 4 steps; the merged-input fast path and the generic path
+    (a LoRA-wrapped input layer) integrate the same function; Euler is the training schedule."""
+    from sentinel.policy import SOLVER_EVALUATIONS, ActionExpert
+
+    torch.manual_seed(0)
+    expert = ActionExpert(CFG).double()
+    ctx = torch.randn(16, CFG.d_model, dtype=torch.float64)
+    x0 = torch.randn(16, CFG.chunk, ACTION_DIM, dtype=torch.float64)
+    exact = expert.integrate(ctx, x0, 400)
+    err = {s: float((expert.integrate(ctx, x0, 4 // SOLVER_EVALUATIONS[s], s) - exact).abs().max())
+           for s in SOLVER_EVALUATIONS}
+    assert err["midpoint"] < err["euler"] and err["heun"] < err["euler"], err
+
+    class Wrapped(torch.nn.Module):  # what a LoRA wrapper looks like to `integrate`: not a plain Linear
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, h):
+            return self.inner(h)
+
+    generic = ActionExpert(CFG).double()
+    generic.load_state_dict(expert.state_dict())
+    generic.inp = Wrapped(generic.inp)
+    for s in SOLVER_EVALUATIONS:
+        assert torch.allclose(generic.integrate(ctx, x0, 3, s), expert.integrate(ctx, x0, 3, s), atol=1e-12), s
+    with pytest.raises(ValueError, match="solver must be one of"):
+        expert.integrate(ctx, x0, 3, "rk4")
