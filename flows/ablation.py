@@ -295,8 +295,9 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 
 
 @flow(name="ablation", log_prints=True)
-def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3, profile: Literal["default", "smoke"] = "default",
-             overrides: dict[str, Any] | None = None, prefix: str | None = None, workers: int = 2,
+def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3,
+             profile: Literal["default", "smoke", "frontier"] = "default", overrides: dict[str, Any] | None = None,
+             prefix: str | None = None, workers: int = 2,
              replicates: int = 1, final: Literal["dev", "test"] = "dev", retries: int = 2,
              control_replicates: int | None = None) -> dict:
     """Run `rounds` rounds of every replicate of every arm (resuming), then the paired final
