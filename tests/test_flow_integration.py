@@ -262,7 +262,7 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     from reports import results
 
     rounds = results.lineage_rounds(client, rnd.info.experiment_id, "main")  # the results page's per-round table
-    row = rounds[rounds["round"] == out["rounds"][0]["round"]].iloc[0]
+    row = rounds[rounds["round"] == out["rounds"][0]["round"]].iloc[-1]  # earlier tests' rounds share the lineage
     assert row["status"] == "finished" and row["admitted"] == 1 and row["grid"] == len(parent_names(cfg)) + 1
     assert row["held_out"] is not None and rounds.iloc[0]["status"] == "W_base"
     from tests import browser
