@@ -96,6 +96,12 @@ class MlflowRoundLog:
                             or "(none)")
         self.rnd.info["frontier"] = [a.as_dict() for a in growth.admissions]
 
+    def held_out_measured(self) -> bool:
+        """Whether the lineage run already holds a held-out measurement (`held_out/sr`): its baseline."""
+        exp = self.client.get_run(self.run_id).info.experiment_id
+        lineage = lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
+        return lineage is not None and "held_out/sr" in self.client.get_run(lineage).data.metrics
+
     def held_out(self, step: int, results: list) -> None:
         """The held-out settings (`frontier.held_out`) of the model after round `step`: `held_out/sr/*`
         and the pooled `held_out/sr` at that step, and their episodes (`held_out/episodes_<step>.json`:

@@ -71,7 +71,7 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
         out = run_round(cfg, settings, deployed.model, rnd.round, runs.work_dir(cfg, f"from-v{deployed.version}"),
                         PrefectExecutor(cfg.timeouts.task_s, rnd.run_id, client.tracking_uri), mlog,
                         attempt=rnd.info["attempt"], clock=clock, history=deployed.matrix,
-                        boundaries=deployed.boundary_history)
+                        boundaries=deployed.boundary_history, held_out_base=not mlog.held_out_measured())
         runs.log_grid(client, rnd, cfg, out.settings, [*(tree or []), *rnd.info.get("frontier", [])])
         if out.status != "judged":  # an empty boundary, or nothing collected: nothing to register
             return runs.end_round(client, rnd, out.status, out.reason)

@@ -230,16 +230,18 @@ def _tree_html(lin: Lineage) -> str:
 
 def _held_out_html(lin: Lineage) -> str:
     """SR of the held-out settings (`frontier.held_out`: never trained on, never admitted) per
-    measured round, and each round's pooled change from round 0, paired on the same seeds."""
+    measured round, and each round's pooled change from the first (round 0, or the deployed model
+    when they were turned on), paired on the same seeds."""
     steps = list(lin.held_out)
     sr = {k: t.groupby("setting")["success"].mean() for k, t in lin.held_out.items()}
     names = sorted(set().union(*(v.index for v in sr.values())))
     rows = [[html.escape(n)] + [_f(sr[k].get(n)) for k in steps] for n in names]
     rows.append(["<b>pooled</b>"] + [_f(float(lin.held_out[k]["success"].mean())) for k in steps])
-    change = ["<b>change from round 0</b> (paired, 95% CI)"]
-    base = lin.held_out.get(0)
+    first = steps[0] if steps else 0  # the baseline: round 0, or the deployed model when they were turned on
+    change = [f"<b>change from round {first}</b> (paired, 95% CI)"]
+    base = lin.held_out.get(first)
     for k in steps:
-        if base is None or k == 0:
+        if base is None or k == first:
             change.append("")
             continue
         pairs = base.merge(lin.held_out[k], on=["setting", "seed"], suffixes=("_0", "_k"))

@@ -219,7 +219,8 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
 
 
 def held_out_changes(client, runs) -> dict[int, object]:
-    """Per measured round k > 0: the held-out settings' pooled change from round 0 (`verdict.compare`,
+    """Per measured round k after the first: the held-out settings' pooled change from their first
+    measurement (round 0, or when they were turned on; `verdict.compare`,
     paired on the same settings and seeds), from the round runs' `held_out/episodes_<k>.json`."""
     import tempfile
 
@@ -235,10 +236,11 @@ def held_out_changes(client, runs) -> dict[int, object]:
                 stem = Path(f.path).stem
                 if stem.startswith("episodes_") and (t := read_table(client, r.info.run_id, f.path, tmp)) is not None:
                     tables[int(stem.split("_")[1])] = t
-    base = tables.get(0)
+    first = min(tables, default=0)  # round 0, or the deployed model when the held-out settings were turned on
+    base = tables.get(first)
     out = {}
     for k, t in tables.items():
-        if base is None or k == 0:
+        if base is None or k == first:
             continue
         pairs = base.merge(t, on=["setting", "seed"], suffixes=("_0", "_k"))
         out[k] = verdict.compare(pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
@@ -259,7 +261,7 @@ def lineage_rounds_table(rounds: pd.DataFrame) -> str:
              cell(r.get("bwt"), "{:+.3f}"), cell(r.get("mean_forgetting"), "{:.3f}"),
              cell(r.get("max_forgetting"), "{:.3f}"), cell(r["minutes"], "{:.1f}")] for _, r in rounds.iterrows()]
     return markdown(["round", "status", "grid", "measured", "boundary", "admitted", "SR >= 0.8", "held-out SR",
-                     "held-out change from round 0 (paired, 95% CI, pairs)", "BWT", "mean forgetting",
+                     "held-out change from its first measure (paired, 95% CI, pairs)", "BWT", "mean forgetting",
                      "max forgetting", "minutes"], rows)
 
 

@@ -383,7 +383,8 @@ class FrontierConfig(_Cfg):
     seed: int = Field(0, ge=0, lt=2**31, description="Seed of the proposals' order (with the round number).")
     held_out: int = Field(0, ge=0, le=64, description="Settings no round trains on or admits, drawn from the same "
                           "edit space by their own random stream (`held_out_seed`: chains of one to three edits of "
-                          "grid settings), measured on the evaluation seeds at round 1 (the deployed model) and "
+                          "grid settings), measured on the evaluation seeds first when the lineage has no "
+                          "measurement of them yet (the deployed model: round 0 for a new lineage) and "
                           "after every `held_out_every`-th promoted round (the new model): does evolving on the "
                           "frontier carry over to settings it never saw? 0: none.")
     stall_rounds: int = Field(0, ge=0, le=16, description="A boundary setting trained in this many promoted rounds in "

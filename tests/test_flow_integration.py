@@ -228,9 +228,11 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     # held-out settings (every promoted round here): on the round run, its episodes, and the lineage run's chart
     k = out["rounds"][0]["round"]
     assert "held_out/sr" in rnd.data.metrics and len([m for m in rnd.data.metrics if m.startswith("held_out/sr/")]) == 2
-    assert {a.path for a in client.list_artifacts(rnd.info.run_id, "held_out")} == {f"held_out/episodes_{k}.json"}
+    # turned on at round k of a lineage: its baseline is the deployed model's (step k - 1), then the new model's
+    assert {a.path for a in client.list_artifacts(rnd.info.run_id, "held_out")} == {
+        f"held_out/episodes_{k - 1}.json", f"held_out/episodes_{k}.json"}
     (lineage,) = runs(store, "lineage")
-    assert [m.step for m in client.get_metric_history(lineage.info.run_id, "held_out/sr")] == [k]
+    assert [m.step for m in client.get_metric_history(lineage.info.run_id, "held_out/sr")] == [k - 1, k]
     assert rnd.data.tags["secl.frontier_admitted"] == child.name and child.name in rnd.data.tags["secl.boundary"]
     assert f"measure/sr/{child.name}" in rnd.data.metrics and f"collect/kept/{child.name}" in rnd.data.metrics
     grid = load_grid(client.download_artifacts(rnd.info.run_id, "grid.yaml"))
@@ -259,12 +261,13 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     path = Path(client.download_artifacts(again["parent_run_id"], "report/secl_report.html", str(tmp_path)))
     page = path.read_text()
     assert "Grid family tree" in page and child.name in page and "spawn 0.1 -&gt; 0.05 (easier)" in page
+    assert f"change from round {k - 1}</b>" in page and "pairs</td>" in page  # the held-out change, paired
     from reports import results
 
     rounds = results.lineage_rounds(client, rnd.info.experiment_id, "main")  # the results page's per-round table
     row = rounds[rounds["round"] == out["rounds"][0]["round"]].iloc[-1]  # earlier tests' rounds share the lineage
     assert row["status"] == "finished" and row["admitted"] == 1 and row["grid"] == len(parent_names(cfg)) + 1
-    assert row["held_out"] is not None and rounds.iloc[0]["status"] == "W_base"
+    assert row["held_out"] is not None and row["held_out_change"].n == 2 * 6 and rounds.iloc[0]["status"] == "W_base"
     from tests import browser
 
     seen = browser.open_report(path, "report_frontier.png")  # as a person sees it: the tree drawn, nothing broken

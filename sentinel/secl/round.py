@@ -48,7 +48,8 @@ class RoundResult:
 def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_: int, work: Path,
               executor: Executor, log: RoundLog | None = None, attempt: int = 0,
               before: list[SettingResult] | None = None, clock: Clock | None = None,
-              history: pd.DataFrame | None = None, boundaries: dict[int, list[str]] | None = None) -> RoundResult:
+              history: pd.DataFrame | None = None, boundaries: dict[int, list[str]] | None = None,
+              held_out_base: bool | None = None) -> RoundResult:
     """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
     adapters and candidate go under `work`. `before`: the deployed model's measure, already run
     (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
@@ -57,7 +58,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     matrix up to `deployed`; with `schedule.rotate` > 0 the round measures only the settings
     `schedule.plan` picks from it (`RoundResult.plan`), the others keep their last cells; with
     `frontier.stall_rounds`, `boundaries` (the lineage's boundary per promoted round) parks the
-    settings whose training stalled (`select.parked`)."""
+    settings whose training stalled (`select.parked`). `held_out_base`: whether the held-out
+    settings' baseline (the deployed model, at step `round_ - 1`) is still to be measured (None: at
+    round 1 only; the flow asks the lineage, so a lineage that turns them on later gets one too)."""
     log = log or NullLog()
     clock = clock or Clock(log)
     timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
@@ -77,9 +80,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             before = [r for r in before if r.setting in {s.name for s in settings}]
         log.measured(before)
     held = frontier_.held_out_settings(cfg)
-    if held and round_ == 1:  # the held-out settings' round 0: the deployed model before any round
+    if held and (round_ == 1 if held_out_base is None else held_out_base):  # their baseline: the deployed model
         with clock("held_out"):
-            log.held_out(0, measure.measure(executor, deployed, held, timeout_s, rollout))
+            log.held_out(round_ - 1, measure.measure(executor, deployed, held, timeout_s, rollout))
     with clock("select_boundary"):
         boundary = select.select(executor, deployed, before, settings, cfg, log,
                                  select.parked(history, boundaries, cfg))
