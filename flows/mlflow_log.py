@@ -98,6 +98,8 @@ class MlflowRoundLog:
 
     def held_out_measured(self) -> bool:
         """Whether the lineage run already holds a held-out measurement (`held_out/sr`): its baseline."""
+        if not self.cfg.frontier.held_out:  # none configured: nothing to ask the tracking server
+            return False
         exp = self.client.get_run(self.run_id).info.experiment_id
         lineage = lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
         return lineage is not None and "held_out/sr" in self.client.get_run(lineage).data.metrics
