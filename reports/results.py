@@ -189,7 +189,9 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
     changes = held_out_changes(client, runs)
     rows = []
     for r in runs:
-        m, status = r.data.metrics, r.data.tags.get("secl.status", r.info.status.lower())
+        # no `secl.status` yet: the round still running (or one a crash left, which the next flow run reconciles)
+        m, status = r.data.metrics, r.data.tags.get("secl.status") or (
+            "in progress" if r.info.status in ("RUNNING", "FINISHED") else r.info.status.lower())
         for h in client.get_metric_history(r.info.run_id, "held_out/sr"):
             held[int(h.step)] = h.value
         end = r.info.end_time or r.info.start_time
@@ -210,7 +212,7 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
         promoted = out["status"].isin(["W_base", "finished"])
         for col in per.columns:
             out[col] = [per[col].get(k) if p else None for k, p in zip(out["round"], promoted)]
-        if "measured" in out and out.loc[0, "measured"] is None:
+        if _missing(out.loc[0, "measured"]):
             out.loc[0, "measured"] = int(matrix.iloc[0].notna().sum())
     promoted = out["status"].isin(["W_base", "finished"])
     out["held_out"] = [held.get(k) if p else None for k, p in zip(out["round"], promoted)]

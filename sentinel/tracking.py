@@ -252,6 +252,9 @@ def log_policy(run_id: str, checkpoint: Path) -> str:
             name="policy", python_model=pyfunc.SentinelPyfunc(), artifacts={"checkpoint": str(checkpoint)},
             code_paths=pyfunc.code_paths(), signature=pyfunc.signature(), pip_requirements=pyfunc.pip_requirements(),
         )
+    # leaving `start_run` ended the run FINISHED; it is still open (a round logs its candidate mid-round), and a
+    # crash from here on must leave it RUNNING, which is what the next flow run's reconciliation marks FAILED
+    MlflowClient().update_run(run_id, status="RUNNING")
     return info.model_uri
 
 

@@ -27,6 +27,19 @@ def _register(root: Path, ckpt: Path, uri: str):
     return client, mv
 
 
+def test_logging_the_policy_leaves_its_run_open(tmp_path, sqlite_uri):
+    """A round logs its candidate mid-round: the run stays RUNNING (a crash after it is reconciled
+    as FAILED by the next flow run, `flows/recovery.py`), not FINISHED by `mlflow.start_run`'s exit."""
+    previous = mlflow.get_tracking_uri(), mlflow.get_registry_uri()
+    try:
+        client, _ = _register(tmp_path, CKPT, sqlite_uri(tmp_path))
+        (run,) = client.search_runs([client.get_experiment_by_name("cache").experiment_id])
+        assert run.info.status == "RUNNING"
+    finally:
+        mlflow.set_tracking_uri(previous[0])
+        mlflow.set_registry_uri(previous[1])
+
+
 def test_same_name_and_version_in_two_stores_get_their_own_weights(tmp_path, monkeypatch, sqlite_uri):
     monkeypatch.setenv("SECL_CACHE", str(tmp_path / "cache"))
     other = tmp_path / "other_policy"
