@@ -96,12 +96,15 @@ class MlflowRoundLog:
                             or "(none)")
         self.rnd.info["frontier"] = [a.as_dict() for a in growth.admissions]
 
+    def _lineage_run(self) -> str | None:
+        exp = self.client.get_run(self.run_id).info.experiment_id
+        return lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
+
     def held_out_measured(self) -> bool:
         """Whether the lineage run already holds a held-out measurement (`held_out/sr`): its baseline."""
         if not self.cfg.frontier.held_out:  # none configured: nothing to ask the tracking server
             return False
-        exp = self.client.get_run(self.run_id).info.experiment_id
-        lineage = lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
+        lineage = self._lineage_run()
         return lineage is not None and "held_out/sr" in self.client.get_run(lineage).data.metrics
 
     def held_out(self, step: int, results: list) -> None:
@@ -114,8 +117,7 @@ class MlflowRoundLog:
               f"{n} episodes")
         values = {f"held_out/sr/{r.setting}": r.sr for r in results} | {"held_out/sr": pooled}
         roundlog.log_step_metrics(self.client, self.run_id, values, step)
-        exp = self.client.get_run(self.run_id).info.experiment_id
-        lineage = lineagelog.find(self.client, exp, self.cfg.tracking.model_name)
+        lineage = self._lineage_run()
         if lineage is not None:  # the lineage run's chart: held-out SR over rounds beside sr/<setting>
             roundlog.log_step_metrics(self.client, lineage, values, step)
         self.client.log_table(self.run_id, data=verdict_.outcomes_table(results, f"round {step}"),

@@ -74,6 +74,16 @@ def _metric(metrics: dict[str, float], name: str, setting: str) -> float | None:
     return None
 
 
+def held_out_change(base: pd.DataFrame, later: pd.DataFrame):
+    """The held-out settings' pooled change from `base` to `later` (both `held_out/episodes_<k>.json`
+    tables), paired on the same settings and seeds (`verdict.compare`)."""
+    from sentinel import verdict
+
+    pairs = base.merge(later, on=["setting", "seed"], suffixes=("_0", "_k"))
+    return verdict.compare(pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
+                                         "after": pairs["success_k"].astype(int)}), "held_out", boot=2000)
+
+
 def read_table(client: MlflowClient, run_id: str, path: str, tmp: str) -> pd.DataFrame | None:
     try:
         local = client.download_artifacts(run_id, path, tmp)

@@ -10,8 +10,8 @@ import numpy as np
 import pandas as pd
 
 from reports import figures, table4
-from reports.gather import Lineage, Report, RoundRun
-from sentinel import forgetting, tracking, verdict
+from reports.gather import Lineage, Report, RoundRun, held_out_change
+from sentinel import forgetting, tracking
 
 SECTIONS = ("Variants", "Paired against round 0", "Success rate over rounds", "Round x setting matrix",  # headings
             "Forgetting and transfer", "Boundary history", "Rounds", "Definitions")
@@ -244,10 +244,7 @@ def _held_out_html(lin: Lineage) -> str:
         if base is None or k == first:
             change.append("")
             continue
-        pairs = base.merge(lin.held_out[k], on=["setting", "seed"], suffixes=("_0", "_k"))
-        pairs = pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
-                              "after": pairs["success_k"].astype(int)})
-        v = verdict.compare(pairs, "held_out", boot=2000)
+        v = held_out_change(base, lin.held_out[k])
         change.append(f"{_signed(v.diff)} [{v.ci_low:+.3f}, {v.ci_high:+.3f}], {v.n} pairs")
     rows.append(change)
     return ("<p>Settings no round trains on or admits (<code>frontier.held_out</code>: edit chains drawn by "

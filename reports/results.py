@@ -189,35 +189,33 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
     changes = held_out_changes(client, runs)
     rows = []
     for r in runs:
-        # no `secl.status` yet: the round still running (or one a crash left, which the next flow run reconciles)
-        m, status = r.data.metrics, r.data.tags.get("secl.status") or (
-            "in progress" if r.info.status in ("RUNNING", "FINISHED") else r.info.status.lower())
+        # no `secl.status` yet: the round is still running (or a crash left it, which the next flow run reconciles)
+        m, status = r.data.metrics, r.data.tags.get("secl.status") or r.info.status.lower()
         for h in client.get_metric_history(r.info.run_id, "held_out/sr"):
             held[int(h.step)] = h.value
         end = r.info.end_time or r.info.start_time
         rows.append({"round": int(r.data.params.get("round", r.data.tags.get("secl.round", -1))), "status": status,
                      "measured": m.get("schedule/measured"), "boundary": m.get("boundary_size"),
                      "admitted": m.get("frontier/admitted"), "minutes": (end - r.info.start_time) / 60000,
-                     "run_id": r.info.run_id})
-    last = [r for r in rows if r["status"] == "finished"]
+                     "run_id": r.info.run_id, "promoted": r.data.tags.get("secl.status") == "finished"})
+    last = [r for r in rows if r["promoted"]]  # by its tag: only a promoted round's run has the lineage's matrix
     matrix = tracking.load_matrix(client, last[-1]["run_id"])[0] if last else pd.DataFrame()
     out = pd.DataFrame([{"round": 0, "status": "W_base", "measured": None, "boundary": None, "admitted": None,
-                         "minutes": None, "run_id": None}, *rows])
+                         "minutes": None, "run_id": None, "promoted": True}, *rows])
+    promoted = out["promoted"]
     if not matrix.empty:
         carried = forgetting.carried(matrix)
         metrics = forgetting.round_metrics(matrix)
         per = pd.DataFrame({"grid": carried.notna().sum(axis=1), "mastered": (carried >= mastered).sum(axis=1),
                             "bwt": metrics["bwt"], "mean_forgetting": metrics["mean_forgetting"],
                             "max_forgetting": metrics["max_forgetting"]})
-        promoted = out["status"].isin(["W_base", "finished"])
         for col in per.columns:
             out[col] = [per[col].get(k) if p else None for k, p in zip(out["round"], promoted)]
         if _missing(out.loc[0, "measured"]):
             out.loc[0, "measured"] = int(matrix.iloc[0].notna().sum())
-    promoted = out["status"].isin(["W_base", "finished"])
     out["held_out"] = [held.get(k) if p else None for k, p in zip(out["round"], promoted)]
     out["held_out_change"] = [changes.get(k) if p else None for k, p in zip(out["round"], promoted)]
-    return out.drop(columns="run_id")
+    return out.drop(columns=["run_id", "promoted"])
 
 
 def held_out_changes(client, runs) -> dict[int, object]:
@@ -226,8 +224,7 @@ def held_out_changes(client, runs) -> dict[int, object]:
     paired on the same settings and seeds), from the round runs' `held_out/episodes_<k>.json`."""
     import tempfile
 
-    from reports.gather import read_table
-    from sentinel import verdict
+    from reports.gather import held_out_change, read_table
 
     tables: dict[int, pd.DataFrame] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -242,11 +239,8 @@ def held_out_changes(client, runs) -> dict[int, object]:
     base = tables.get(first)
     out = {}
     for k, t in tables.items():
-        if base is None or k == first:
-            continue
-        pairs = base.merge(t, on=["setting", "seed"], suffixes=("_0", "_k"))
-        out[k] = verdict.compare(pd.DataFrame({"setting": pairs["setting"], "before": pairs["success_0"].astype(int),
-                                               "after": pairs["success_k"].astype(int)}), "held_out", boot=2000)
+        if base is not None and k != first:
+            out[k] = held_out_change(base, t)
     return out
 
 

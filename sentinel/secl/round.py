@@ -77,7 +77,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         if before is None:
             before = measure.measure(executor, deployed, settings, timeout_s, rollout)
         else:
-            before = [r for r in before if r.setting in {s.name for s in settings}]
+            planned = {s.name for s in settings}
+            before = [r for r in before if r.setting in planned]
         log.measured(before)
     held = frontier_.held_out_settings(cfg)
     if held and (round_ == 1 if held_out_base is None else held_out_base):  # their baseline: the deployed model

@@ -36,7 +36,7 @@ class Plan:
 
     active: list[Setting]
     watched: list[str] = field(default_factory=list)   # unmeasured, near the band, or flagged
-    flagged: list[str] = field(default_factory=list)   # among the watched: dropped since their best
+    flagged: list[str] = field(default_factory=list)   # among the watched: dropped below their recent mean
     rotated: list[str] = field(default_factory=list)   # the rest's least recently measured
     skipped: list[str] = field(default_factory=list)   # not measured this round
     full: bool = True                                   # every setting (rotation off, or a full round)
