@@ -39,6 +39,9 @@ it was (the thought restates the correction already in memory), enters its next 
 empty memory, so it re-plans (counted in `cleared`). Without it a row can flag the same
 stale error to the end of its episode, the action expert conditioned on the same "back off" memory
 all along (stacking, docs/concepts.md).
+
+`engine='compiled'` runs action sampling and the token-by-token thought decoding as fixed-shape
+`torch.compile` kernels (`sentinel.engine`); the same function to float64 rounding.
 """
 from __future__ import annotations
 
@@ -54,6 +57,7 @@ from torch import nn
 from envs.thoughts import ERROR, INITIAL, NORMAL, STATUSES, Memory, apply_thought
 from sentinel.attention import Prefix
 from sentinel.config import PolicyConfig
+from sentinel.engine import ENGINES, Engine, kernels_for
 from sentinel.policy import SentinelPolicy, core_policy
 
 Precision = Literal["float32", "float64"]
@@ -93,12 +97,15 @@ class SentinelController:
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
                  drafts: bool = True, stale_errors: int = 0, flow_steps: int | None = None,
-                 solver: str = "euler"):
+                 solver: str = "euler", engine: Engine = "eager"):
         if stale_errors < 0:
             raise ValueError(f"stale_errors must be >= 0 (0: off), got {stale_errors}")
         self.stale_errors = stale_errors
         self.flow_steps, self.solver = flow_steps, solver  # the action expert's integration (None: the policy's)
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+        self.engine, self.kernels = engine, None
         self.use_drafts = drafts
         self.dtype = torch.float64 if precision == "float64" else torch.float32
         self.cfg, self.temperature, self.thought_reuse = cfg, temperature, thought_reuse
@@ -127,6 +134,8 @@ class SentinelController:
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = self.cleared = 0
         self.stale = [0] * n  # each row's policy calls in a row with an Error that left its memory as it was
         self._rows = torch.arange(n)
+        if self.engine == "compiled":  # fixed-shape kernels at K = this many rows (built once per process)
+            self.kernels = kernels_for(self.policy, n)
 
     def reseed(self, row: int, seed: int) -> None:
         """Draw row `row`'s sampler noise from a new generator from here on (a branch of its episode:
@@ -207,7 +216,8 @@ class SentinelController:
             gen_status = torch.where(status[sel] == NORMAL, torch.full_like(status[sel], INITIAL), status[sel])
             drafts = [self.drafts[int(rows[i])].get(int(g), self.shared_drafts.get(int(g)))
                       for i, g in zip(sel.tolist(), gen_status.tolist())] if self.use_drafts else None
-            ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status, drafts)
+            ids = self.policy.generate_thought([c.rows(sel) for c in context], gen_status, drafts,
+                                               decoder=self.kernels.decode if self.kernels else None)
             self.reasoning_calls += 1
             changed, applied = [], False  # rows whose memory text the thought changed: only they are re-encoded
             for i, tok, g in zip(sel.tolist(), ids, gen_status.tolist()):
@@ -238,8 +248,8 @@ class SentinelController:
             self._mark_stale(status, rows, entering)
         noise = torch.stack([torch.randn((self.cfg.chunk, 4), generator=self.generators[int(r)]) for r in rows])
         ctx = self.policy.act_context(feats, status)
-        return self.policy.integrate(ctx, (self.temperature * noise).to(self.dtype), self.flow_steps,
-                                     self.solver).float()
+        integrate = self.kernels.integrate if self.kernels else self.policy.integrate
+        return integrate(ctx, (self.temperature * noise).to(self.dtype), self.flow_steps, self.solver).float()
 
     def _stale_memories(self, rows: torch.Tensor) -> list[str]:
         """`stale_errors`: empty the memory of the rows marked stale by their last call (so this call

@@ -29,6 +29,7 @@ Inference is `sentinel.controller.SentinelController` (Algorithm 1). All linear 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -325,7 +326,8 @@ class SentinelPolicy(nn.Module):
 
     @torch.inference_mode()
     def generate_thought(self, context: list[Context], status: torch.Tensor,
-                         drafts: list[list[int] | None] | None = None) -> list[list[int]]:
+                         drafts: list[list[int] | None] | None = None,
+                         decoder: Decoder | None = None) -> list[list[int]]:
         """Greedy autoregressive thought per row, conditioned on its status; token ids without <eos>.
 
         `drafts` (one per row, or None): a guess of the row's thought, typically the one it generated
@@ -334,7 +336,8 @@ class SentinelPolicy(nn.Module):
         to the first position where greedy decoding disagrees, plus the greedy token there, so the
         result is the same as without drafts (greedy decoding is deterministic); a row whose whole
         draft and <eos> are confirmed needs no decoding step at all. The other rows decode on from
-        the shortest confirmed prefix among them."""
+        the shortest confirmed prefix among them. `decoder`: the token-by-token loop (`Decoder`;
+        default `decode_eager`)."""
         b, max_new = status.shape[0], self.cfg.thought_len
         out: list[list[int] | None] = [None] * b
         known: list[list[int]] = [[] for _ in range(b)]
@@ -360,7 +363,7 @@ class SentinelPolicy(nn.Module):
                 pre = (h[j, s - 1 + n_known: s + n_known], [(k[j, :, : s + n_known], v[j, :, : s + n_known])
                                                             for k, v in own])
             forced = torch.tensor([known[i][:n_known] for i in rest], dtype=torch.long).view(len(rest), n_known)
-            for i, ids in zip(rest, self._greedy(ctx, status[sub], forced, pre)):
+            for i, ids in zip(rest, self._greedy(ctx, status[sub], forced, pre, decoder)):
                 out[i] = ids
         return out
 
@@ -388,52 +391,18 @@ class SentinelPolicy(nn.Module):
         return confirmed, (idx, h, own)
 
     def _greedy(self, context: list[Context], status: torch.Tensor, forced: torch.Tensor,
-                pre: tuple[torch.Tensor, list] | None = None) -> list[list[int]]:
+                pre: tuple[torch.Tensor, list] | None = None, decoder: Decoder | None = None) -> list[list[int]]:
         """Greedy decoding after the start tokens and `forced` (B, n) known first tokens.
 
         Start and known tokens go through the encoder at once (or come as `pre`: the hidden state
-        at the last of them and their per-layer k/v); then one token per step, each
-        layer's keys/values kept in a preallocated cache (prefix, states, thought so far); a row
-        that has produced <eos> leaves the batch."""
+        at the last of them and their per-layer k/v); then one token per step by `decoder`
+        (default `decode_eager`), from each layer's keys/values so far (prefix, states, thought)."""
         start = self.thought_start(status)
-        pos, n_known = start.shape[1], forced.shape[1]  # the token of step i sits at position pos + i
         h, own = pre or self.encoder.thoughts(torch.cat([start, forced], 1), context)
-        b, max_new = start.shape[0], self.cfg.thought_len
-        caches = []
-        for c, (k, v) in zip(context, own):
-            parts_k, parts_v = [c.prefix.k[c.inverse], c.k, k], [c.prefix.v[c.inverse], c.v, v]
-            n0 = sum(p.shape[2] for p in parts_k)
-            keys = parts_k[0].new_empty(b, k.shape[1], n0 + max_new, k.shape[3])
-            vals = torch.empty_like(keys)
-            keys[:, :, :n0], vals[:, :, :n0] = torch.cat(parts_k, 2), torch.cat(parts_v, 2)
-            caches.append((keys, vals))
-        # padding of the prefix: -inf; every state / thought slot may be attended (causality is
-        # the slot order: a step only sees slots 0..n)
-        pad = torch.cat([context[0].prefix.pad[context[0].inverse],
-                         torch.zeros(b, n0 - context[0].prefix.pad.shape[1] + max_new, dtype=torch.bool)], 1)
-        heads = caches[0][0].shape[1]
-        bias = torch.zeros(pad.shape, dtype=h.dtype).masked_fill_(pad, float("-inf"))
-        bias = bias.repeat_interleave(heads, 0)[:, None]  # (B * heads, 1, S), the layout of decode's bmm
-        toks = torch.full((b, max_new), EOS, dtype=torch.long)
-        toks[:, :n_known] = forced
-        live = torch.arange(b)  # rows still decoding; a row leaves the batch at its <eos>
-        steps = n_known
-        for i in range(n_known, max_new):
-            nxt = self.lm_head(h[:, -1]).argmax(-1)
-            toks[live, i] = nxt
-            steps = i + 1
-            going = nxt != EOS
-            if not bool(going.any()) or pos + i >= self.encoder.thought_pos.shape[0]:
-                break
-            if not bool(going.all()):
-                keep = going.nonzero().flatten()
-                live, nxt = live[keep], nxt[keep]
-                caches = [(keys[keep], vals[keep]) for keys, vals in caches]
-                bias = bias.view(-1, heads, *bias.shape[1:])[keep].flatten(0, 1)
-            x = self.encoder.tok(nxt[:, None]) + self.encoder.thought_pos[pos + i]
-            for blk, (keys, vals) in zip(self.encoder.blocks, caches):
-                x = blk.decode(x, keys, vals, bias, n0 + i - n_known)
-            h = self.encoder.ln(x)
+        kv = [(torch.cat([c.prefix.k[c.inverse], c.k, k], 2), torch.cat([c.prefix.v[c.inverse], c.v, v], 2))
+              for c, (k, v) in zip(context, own)]
+        prefix_pad = context[0].prefix.pad[context[0].inverse]
+        toks, steps = (decoder or decode_eager)(self, h[:, -1], kv, prefix_pad, start.shape[1], forced)
         out = []
         for row in toks[:, :steps].tolist():  # a row's thought: its tokens before the first <eos>
             out.append(row[: row.index(EOS)] if EOS in row else row)
@@ -504,6 +473,54 @@ class SentinelPolicy(nn.Module):
         status = status if status is not None else torch.full((b,), NORMAL, dtype=torch.long)
         feats, _ = self.encode(state, self.prefix_tokens(instr, memory))
         return self.sample_actions(self.act_context(feats, status), generator, temperature)
+
+
+Decoder = Callable[..., tuple[torch.Tensor, int]]
+"""decoder(policy, h (B, d) hidden state at the last fed token, kv per layer (B, H, n0, dh) keys /
+values so far, prefix_pad (B, P) True at the prefix's padding, pos (position of the first token
+after the start tokens), forced (B, n_known)) -> (tokens (B, thought_len) with <eos> after a row's
+end, steps decoded). `decode_eager`, or `sentinel.engine.CompiledKernels.decode` (fixed shapes)."""
+
+
+def decode_eager(policy: SentinelPolicy, h: torch.Tensor, kv: list[tuple[torch.Tensor, torch.Tensor]],
+                 prefix_pad: torch.Tensor, pos: int, forced: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """The token-by-token loop of greedy decoding in eager PyTorch: each layer's keys/values in a
+    preallocated cache, a row that has produced <eos> leaves the batch."""
+    enc, (b, n_known), max_new = policy.encoder, forced.shape, policy.cfg.thought_len
+    n0 = kv[0][0].shape[2]
+    caches = []
+    for k, v in kv:
+        keys = k.new_empty(b, k.shape[1], n0 + max_new, k.shape[3])
+        vals = torch.empty_like(keys)
+        keys[:, :, :n0], vals[:, :, :n0] = k, v
+        caches.append((keys, vals))
+    # padding of the prefix: -inf; every state / thought slot may be attended (causality is
+    # the slot order: a step only sees slots 0..n)
+    pad = torch.cat([prefix_pad, torch.zeros(b, n0 - prefix_pad.shape[1] + max_new, dtype=torch.bool)], 1)
+    heads = caches[0][0].shape[1]
+    bias = torch.zeros(pad.shape, dtype=h.dtype).masked_fill_(pad, float("-inf"))
+    bias = bias.repeat_interleave(heads, 0)[:, None]  # (B * heads, 1, S), the layout of decode's bmm
+    toks = torch.full((b, max_new), EOS, dtype=torch.long)
+    toks[:, :n_known] = forced
+    live = torch.arange(b)  # rows still decoding; a row leaves the batch at its <eos>
+    steps = n_known
+    for i in range(n_known, max_new):
+        nxt = policy.lm_head(h).argmax(-1)
+        toks[live, i] = nxt
+        steps = i + 1
+        going = nxt != EOS
+        if not bool(going.any()) or pos + i >= enc.thought_pos.shape[0]:
+            break
+        if not bool(going.all()):
+            keep = going.nonzero().flatten()
+            live, nxt = live[keep], nxt[keep]
+            caches = [(keys[keep], vals[keep]) for keys, vals in caches]
+            bias = bias.view(-1, heads, *bias.shape[1:])[keep].flatten(0, 1)
+        x = enc.tok(nxt[:, None]) + enc.thought_pos[pos + i]
+        for blk, (keys, vals) in zip(enc.blocks, caches):
+            x = blk.decode(x, keys, vals, bias, n0 + i - n_known)
+        h = enc.ln(x)[:, -1]
+    return toks, steps
 
 
 def core_policy(policy: nn.Module) -> SentinelPolicy:

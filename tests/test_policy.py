@@ -166,7 +166,7 @@ def test_a_stale_error_empties_the_memory_after_k_calls_that_left_it_unchanged(k
         ctl = _controller(ERROR)
         ctl.stale_errors = stale
         plan, same = TOK.ids("now : reach"), TOK.ids("now : grasp cube")
-        ctl.policy.generate_thought = lambda ctx, status, drafts=None: [
+        ctl.policy.generate_thought = lambda ctx, status, drafts=None, decoder=None: [
             plan if ctl.memories[0].empty else same] * len(status)
         mem, chunks = [], []
         for _ in range(8):
