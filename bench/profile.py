@@ -1,13 +1,18 @@
 """Where the measure stage's rollout time goes, by component (docs/benchmarks.md).
 
     python -m bench.profile [--grid default] [--checkpoint DIR] [--episodes 8] [--envs 8] [--settings ...]
+                            [--engines eager,compiled]
 
 Runs `workers.measure_setting` (the Sentinel policy, `on_demand`, K envs side by side) on each
 setting in this process, with a timer around each component. Times are exclusive: a component's
 own time, without the tracked components it calls. `python, other` is the wall time no timer
 claims (the rollout loop, ManiSkill's own Python around its calls, wrappers, tensor glue).
 Prefect, Dask and MLflow are not in this process: `python -m bench.round` gives their share
-(`orchestration_fraction`). Last line: JSON with each component's seconds and share.
+(`orchestration_fraction`). With several `--engines` (`rollout.engine`), each runs the same
+episodes in turn, after a warm-up of K episodes that compiles its kernels (not timed; its time is
+`compile_s`), and `policy_ms_per_step` (the policy's components per env step) is compared:
+`policy_speedup` is the first engine's over each other's. Last line: JSON with each engine's
+components' seconds and shares.
 """
 from __future__ import annotations
 
@@ -66,7 +71,8 @@ COMPONENTS = {
     "policy: encoder (prefix + state tokens)": [("sentinel.controller:SentinelController", "_encode")],
     "policy: status monitor": [("sentinel.policy:SentinelPolicy", "status_logits")],
     "policy: thought tokens": [("sentinel.policy:SentinelPolicy", "generate_thought")],
-    "policy: action sampling (flow, 10 Euler steps)": [("sentinel.policy:SentinelPolicy", "integrate")],
+    "policy: action sampling (flow, 10 Euler steps)": [("sentinel.policy:SentinelPolicy", "integrate"),
+                                                       ("sentinel.engine:CompiledKernels", "integrate")],
     "policy: controller bookkeeping": [("sentinel.controller:SentinelController", "act")],
 }
 
@@ -87,6 +93,36 @@ def install(timers: Timers) -> None:
                 timers.wrap(obj, name, label, opaque=label.startswith("env construction"))
 
 
+def profile_engine(timers: Timers, checkpoint: str, settings: list, episodes: int, rollout: RolloutConfig) -> dict:
+    """Run the settings once under `rollout` (after an untimed warm-up episode); the timers' figures."""
+    from sentinel import engine, workers
+
+    t0 = time.perf_counter()
+    workers.measure_setting(checkpoint, settings[0], rollout.envs_per_worker, seed_offset=10_000,
+                            rollout=rollout)  # warm-up: K episodes, its kernels compiled
+    compile_s = sum(k.compile_s for _, k in engine._KERNELS.values()) if rollout.engine == "compiled" else 0.0
+    warm_s = time.perf_counter() - t0
+    timers.own.clear()
+    timers.calls.clear()
+    t0 = time.perf_counter()
+    steps = eps = 0
+    for s in settings:
+        r = workers.measure_setting(checkpoint, s, episodes, rollout=rollout)
+        steps += round(r.mean_steps * r.episodes)
+        eps += r.episodes
+        print(f"  [{rollout.engine}] {s.name:28s} SR {r.sr:.2f}  {r.mean_steps:5.1f} steps/episode  {r.seconds:6.1f} s",
+              flush=True)
+    wall = time.perf_counter() - t0
+    rows = dict(sorted(timers.own.items(), key=lambda kv: -kv[1]))
+    rows["python, other (rollout loop, wrappers, glue)"] = wall - sum(rows.values())
+    policy_s = sum(v for k, v in rows.items() if k.startswith("policy:"))
+    return {"engine": rollout.engine, "wall_s": round(wall, 2), "episodes": eps, "steps": steps,
+            "steps_per_s": round(steps / wall, 1), "warmup_s": round(warm_s, 1), "compile_s": round(compile_s, 1),
+            "policy_ms_per_step": round(1000 * policy_s / max(steps, 1), 3),
+            "components_s": {k: round(v, 2) for k, v in rows.items()},
+            "share": {k: round(v / wall, 3) for k, v in rows.items()}}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.profile", description=__doc__.split("\n\n")[0])
     ap.add_argument("--grid", default="default")
@@ -94,7 +130,14 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--episodes", type=int, default=30, help="episodes per setting (the default grid's budget)")
     ap.add_argument("--envs", type=int, default=RolloutConfig().envs_per_worker, help="K envs side by side")
     ap.add_argument("--settings", nargs="*", default=None, help="default: every setting of the grid")
+    ap.add_argument("--engines", default=RolloutConfig().engine,
+                    help="comma-separated rollout.engine values, run in turn on the same episodes")
     args = ap.parse_args(argv)
+    engines = [e for e in args.engines.split(",") if e]
+    from sentinel.engine import ENGINES
+
+    if not engines or any(e not in ENGINES for e in engines):
+        ap.error(f"--engines: each one of {', '.join(ENGINES)}, got {args.engines!r}")
     torch.set_num_threads(1)
     from sentinel import workers
 
@@ -102,28 +145,23 @@ def main(argv: list[str] | None = None) -> dict:
     install(timers)
     grid = load_grid(args.grid)
     settings = [grid[n] for n in args.settings] if args.settings else list(grid.settings)
-    rollout = RolloutConfig(envs_per_worker=args.envs)
     workers.deployed_policy(args.checkpoint)
-    t0 = time.perf_counter()
-    steps = episodes = 0
-    for s in settings:
-        r = workers.measure_setting(args.checkpoint, s, args.episodes, rollout=rollout)
-        steps += round(r.mean_steps * r.episodes)
-        episodes += r.episodes
-        print(f"  {s.name:28s} SR {r.sr:.2f}  {r.mean_steps:5.1f} steps/episode  {r.seconds:6.1f} s", flush=True)
-    wall = time.perf_counter() - t0
-    rows = dict(sorted(timers.own.items(), key=lambda kv: -kv[1]))
-    rows["python, other (rollout loop, wrappers, glue)"] = wall - sum(rows.values())
-    print(f"\n{episodes} episodes, {steps} env steps, {wall:.1f} s ({steps / wall:.1f} steps/s), K = {args.envs}, "
-          f"one process, one thread\n")
-    print("| component | seconds | share | per env step |")
-    print("|---|---|---|---|")
-    for label, sec in rows.items():
-        print(f"| {label} | {sec:.1f} | {sec / wall:.0%} | {1000 * sec / max(steps, 1):.2f} ms |")
-    out = {"wall_s": round(wall, 2), "episodes": episodes, "steps": steps, "envs": args.envs,
-           "steps_per_s": round(steps / wall, 1),
-           "components_s": {k: round(v, 2) for k, v in rows.items()},
-           "share": {k: round(v / wall, 3) for k, v in rows.items()}, "grid": args.grid}
+    runs = [profile_engine(timers, args.checkpoint, settings, args.episodes,
+                           RolloutConfig(envs_per_worker=args.envs, engine=e)) for e in engines]
+    for r in runs:
+        print(f"\n[{r['engine']}] {r['episodes']} episodes, {r['steps']} env steps, {r['wall_s']:.1f} s "
+              f"({r['steps_per_s']:.1f} steps/s), K = {args.envs}, one process, one thread; policy "
+              f"{r['policy_ms_per_step']:.2f} ms per env step; warm-up episode {r['warmup_s']:.1f} s "
+              f"(compiling {r['compile_s']:.1f} s)\n")
+        print("| component | seconds | share | per env step |")
+        print("|---|---|---|---|")
+        for label, sec in r["components_s"].items():
+            print(f"| {label} | {sec:.1f} | {sec / r['wall_s']:.0%} | {1000 * sec / max(r['steps'], 1):.2f} ms |")
+    first = runs[0]
+    out = dict(first)  # the first engine's figures at the top level, as before
+    out |= {"envs": args.envs, "grid": args.grid, "engines": runs,
+            "policy_speedup": {r["engine"]: round(first["policy_ms_per_step"] / r["policy_ms_per_step"], 2)
+                               for r in runs[1:] if r["policy_ms_per_step"] > 0}}
     print(json.dumps(out))
     return out
 

@@ -245,6 +245,10 @@ class RolloutConfig(_Cfg):
     solver: Literal["euler", "midpoint", "heun"] = Field(
         "euler", description="Integrator of the velocity field at inference: `euler` (what the flow is trained "
         "for), or the second-order `midpoint` / `heun` (two evaluations a step).")
+    engine: Literal["eager", "compiled"] = Field(
+        "eager", description="'compiled': action sampling and the token-by-token thought decoding run as fixed-shape "
+        "torch.compile kernels (sentinel/engine.py; compiled once per worker process, the generated code cached on "
+        "disk); the same function as 'eager' to float64 rounding. `python -m bench.engine` measures both.")
     stale_errors: int = Field(0, ge=0, le=64, description="Clear a row's memory after this many policy calls in a "
                               "row whose status is Error and whose thought left the memory as it was (a reflection "
                               "that repeats itself); the next call re-plans from the Initial status. 0: off "

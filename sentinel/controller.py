@@ -41,7 +41,8 @@ stale error to the end of its episode, the action expert conditioned on the same
 all along (stacking, docs/concepts.md).
 
 `engine='compiled'` runs action sampling and the token-by-token thought decoding as fixed-shape
-`torch.compile` kernels (`sentinel.engine`); the same function to float64 rounding.
+`torch.compile` kernels (`sentinel.engine`) at `batch_rows` rows (the K a worker steps; default:
+the rows of the first `reset`); the same function to float64 rounding.
 """
 from __future__ import annotations
 
@@ -97,7 +98,7 @@ class SentinelController:
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
                  drafts: bool = True, stale_errors: int = 0, flow_steps: int | None = None,
-                 solver: str = "euler", engine: Engine = "eager"):
+                 solver: str = "euler", engine: Engine = "eager", batch_rows: int | None = None):
         if stale_errors < 0:
             raise ValueError(f"stale_errors must be >= 0 (0: off), got {stale_errors}")
         self.stale_errors = stale_errors
@@ -105,7 +106,7 @@ class SentinelController:
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
-        self.engine, self.kernels = engine, None
+        self.engine, self.kernels, self.batch_rows = engine, None, batch_rows
         self.use_drafts = drafts
         self.dtype = torch.float64 if precision == "float64" else torch.float32
         self.cfg, self.temperature, self.thought_reuse = cfg, temperature, thought_reuse
@@ -134,8 +135,8 @@ class SentinelController:
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = self.cleared = 0
         self.stale = [0] * n  # each row's policy calls in a row with an Error that left its memory as it was
         self._rows = torch.arange(n)
-        if self.engine == "compiled":  # fixed-shape kernels at K = this many rows (built once per process)
-            self.kernels = kernels_for(self.policy, n)
+        if self.engine == "compiled":  # fixed-shape kernels at K rows (built once per process and K)
+            self.kernels = kernels_for(self.policy, self.batch_rows or n)
 
     def reseed(self, row: int, seed: int) -> None:
         """Draw row `row`'s sampler noise from a new generator from here on (a branch of its episode:

@@ -93,7 +93,7 @@ def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
     return SentinelController(policy, policy.cfg, setting.instruction, temperature=temperature,
                               precision=rollout.precision, thought_reuse=rollout.thought_reuse,
                               stale_errors=rollout.stale_errors, flow_steps=rollout.flow_steps,
-                              solver=rollout.solver)
+                              solver=rollout.solver, engine=rollout.engine, batch_rows=rollout.envs_per_worker)
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
