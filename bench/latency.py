@@ -13,10 +13,16 @@ flow sampling), not the simulator's. Modes:
 * sentinel_nodraft: `on_demand` with every thought decoded token by token (no drafts: plain
   greedy decoding); its thoughts and actions must equal the Sentinel's;
 * sentinel_reuse: `on_demand` with `thought_reuse` (a row whose status repeats its last
-  thought's, memory unchanged, re-applies that thought instead of generating it): not Algorithm 1.
+  thought's, memory unchanged, re-applies that thought instead of generating it): not Algorithm 1;
+* sentinel_compiled, base_compiled, always_compiled: the first three with `engine='compiled'`
+  (sentinel/engine.py; compiled during the warm-up episode, which is not counted).
 
 `draft_speedup` is sentinel_nodraft / sentinel per action, and `draft_mismatched_episodes` the
 episodes where the two differ in any thought, length or outcome (it must be 0).
+`compiled_speedup` is sentinel / sentinel_compiled per action, `overhead_ratio_compiled` and
+`speedup_vs_always_compiled` the two ratios below among the compiled modes, and
+`engine_mismatched_episodes` the episodes where sentinel and sentinel_compiled differ in any
+thought, length or outcome (float64 rounding differs between the engines, so it can be > 0).
 `thought_repeat_fraction` is the share of the Sentinel's generated thoughts that equal the same
 row's previous thought for the same status (what `thought_reuse` saves).
 
@@ -41,7 +47,8 @@ from sentinel.config import SMOKE_CHECKPOINT
 from sentinel.controller import SentinelController
 
 MODES = {"sentinel": "on_demand", "base": "never", "always": "always", "sentinel_reuse": "on_demand",
-         "sentinel_nodraft": "on_demand"}
+         "sentinel_nodraft": "on_demand", "sentinel_compiled": "on_demand", "base_compiled": "never",
+         "always_compiled": "always"}
 
 
 def run_episode(env, ctl: SentinelController, setting, seed: int) -> dict:
@@ -77,15 +84,17 @@ def main(argv: list[str] | None = None) -> dict:
     totals = {m: {"policy_s": 0.0, "steps": 0, "success": 0, "calls": 0, "reasoning_calls": 0, "tokens": 0,
                   "thinking_rows": 0, "repeats": 0} for m in MODES}
     example: list[str] = []
-    mismatched = 0  # episodes whose thoughts, length or outcome differ with and without drafts
+    mismatched = engine_mismatched = 0  # episodes whose thoughts, length or outcome differ: drafts, engines
     for setting in settings:
         env = make_env(setting)
         try:
             ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r,
                                           precision=args.precision, thought_reuse=m == "sentinel_reuse",
-                                          drafts=m != "sentinel_nodraft")
+                                          drafts=m != "sentinel_nodraft",
+                                          engine="compiled" if m.endswith("_compiled") else "eager", batch_rows=1)
                     for m, r in MODES.items()}
-            run_episode(env, ctls["sentinel"], setting, setting.seed)  # warm-up, not counted
+            for m in ("sentinel", *(m for m in MODES if m.endswith("_compiled"))):
+                run_episode(env, ctls[m], setting, setting.seed)  # warm-up (and compiling), not counted
             for i in range(args.episodes):
                 logs = {}
                 for m, ctl in ctls.items():
@@ -96,6 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
                     if m == "sentinel" and not example:
                         example = [f"{setting.name}: " + line for line in r["log"]]
                 mismatched += logs["sentinel"] != logs["sentinel_nodraft"]
+                engine_mismatched += logs["sentinel"] != logs["sentinel_compiled"]
         finally:
             env.close()
         ms = {m: 1000 * t["policy_s"] / max(t["steps"], 1) for m, t in totals.items()}
@@ -117,6 +127,12 @@ def main(argv: list[str] | None = None) -> dict:
         "reuse_overhead_ratio": round(ms["sentinel_reuse"] / ms["base"], 3),
         "reuse_thought_tokens_per_episode": round(
             totals["sentinel_reuse"]["tokens"] / (args.episodes * len(settings)), 1),
+        "compiled_ms": round(ms["sentinel_compiled"], 3), "base_compiled_ms": round(ms["base_compiled"], 3),
+        "always_compiled_ms": round(ms["always_compiled"], 3),
+        "compiled_speedup": round(ms["sentinel"] / ms["sentinel_compiled"], 2),
+        "overhead_ratio_compiled": round(ms["sentinel_compiled"] / ms["base_compiled"], 3),
+        "speedup_vs_always_compiled": round(ms["always_compiled"] / ms["sentinel_compiled"], 2),
+        "engine_mismatched_episodes": engine_mismatched,
         "success": {m: t["success"] for m, t in totals.items()},
         "episodes_per_mode": args.episodes * len(settings),
         "steps": {m: t["steps"] for m, t in totals.items()},

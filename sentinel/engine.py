@@ -148,8 +148,7 @@ class CompiledKernels:
             done |= nxt == EOS
             if bool(done.all()) or pos + i >= limit:
                 break
-            slot = torch.tensor([n0 + i - n_known])
-            key = ("decode", b, h.dtype)
-            nxt = self._timed(key, self._step, _pad_rows(toks[:, i], b), torch.tensor([pos + i]), slot, allowed,
-                              caches)[:n]
+            fed = _pad_rows(toks[:, i].contiguous(), b)
+            slot, at = torch.tensor([n0 + i - n_known]), torch.tensor([pos + i])
+            nxt = self._timed(("decode", b, h.dtype), self._step, fed, at, slot, allowed, caches)[:n]
         return toks, steps

@@ -87,3 +87,13 @@ def test_the_compiled_controller_acts_and_thinks_as_the_eager_one():
 def test_an_unknown_engine_is_refused_by_name():
     with pytest.raises(ValueError, match="engine must be one of eager, compiled, got 'jit'"):
         SentinelController(SentinelPolicy(CFG, TOK), CFG, "push the cube", engine="jit")
+
+
+def test_solver_variants_name_an_engine_or_are_refused_by_value():
+    from bench.solvers import label, parse_variants
+
+    vs = parse_variants("euler:10,euler:10,midpoint:2@compiled")
+    assert vs == [("euler", 10, "eager"), ("euler", 10, "eager"), ("midpoint", 2, "compiled")]
+    assert [label(v) for v in vs] == ["euler:10", "euler:10", "midpoint:2@compiled"]
+    with pytest.raises(ValueError, match="'euler:10@jit'"):
+        parse_variants("euler:10@jit")
