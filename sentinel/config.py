@@ -248,7 +248,9 @@ class RolloutConfig(_Cfg):
     engine: Literal["eager", "compiled"] = Field(
         "eager", description="'compiled': action sampling and the token-by-token thought decoding run as fixed-shape "
         "torch.compile kernels (sentinel/engine.py; compiled once per worker process, the generated code cached on "
-        "disk); the same function as 'eager' to float64 rounding. `python -m bench.engine` measures both.")
+        "disk); the same function as 'eager' to float64 rounding. `bench.profile --engines eager,compiled` and "
+        "`bench.latency` time both, `bench.solvers --variants euler:10,euler:10,euler:10@compiled` pairs their "
+        "outcomes.")
     stale_errors: int = Field(0, ge=0, le=64, description="Clear a row's memory after this many policy calls in a "
                               "row whose status is Error and whose thought left the memory as it was (a reflection "
                               "that repeats itself); the next call re-plans from the Initial status. 0: off "

@@ -91,6 +91,42 @@ def test_a_round_that_collects_nothing_ends_before_training(tmp_path):
     assert all(r.episodes == cfg.verdict.boundary_episodes for r in out.before)  # topped up to the verdict's count
 
 
+class Lazy(Future):
+    """A future that notes in `events` when its result is taken."""
+
+    def __init__(self, events, name, value):
+        super().__init__()
+        self.events, self.name = events, name
+        self.set_result(value)
+
+    def result(self, timeout=None):
+        self.events.append(("result", self.name))
+        return super().result(timeout)
+
+
+def test_collection_starts_in_a_boundary_setting_once_its_own_test_has_decided(tmp_path):
+    """The selection's results are taken longest first; a setting decided "inside" has its collection
+    job submitted before the next setting's result is taken, and the dataset keeps grid order."""
+    cfg = loop_config("smoke")
+    ss = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    events = []
+
+    class Ex(Recorder):
+        def submit(self, kind, **args):
+            events.append(("submit", kind, args["setting"].name))
+            return Lazy(events, args["setting"].name, fake_jobs(kind, args))
+
+    out = run_round(cfg, ss, Model("ck", "d"), 1, tmp_path, Ex())
+    assert out.boundary == [s.name for s in ss]
+    sel_from = [i for i, e in enumerate(events) if e[0] == "submit" and e[1] == "measure"][len(ss)]  # selection's first
+    taken = [e[1] for e in events[sel_from:] if e[0] == "result"][: len(ss)]
+    collects = [i for i, e in enumerate(events) if e[:2] == ("submit", "collect")]
+    assert len(collects) == len(ss)
+    last_taken = max(i for i, e in enumerate(events) if e == ("result", taken[-1]) and i > sel_from)
+    assert collects[0] < last_taken  # the first setting collects while the last test's result is still to come
+    assert [events[i][2] for i in collects] == taken  # each as soon as its own test decided
+
+
 def test_an_empty_boundary_ends_the_round_after_selection(tmp_path):
     cfg = loop_config("smoke", {"secl.tau_low": 0.9, "secl.tau_high": 0.95, "selection.rule": "fixed"})
     ss = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)

@@ -1,7 +1,9 @@
 """One SECL round, as a plain function: the algorithm in order.
 
-    [schedule] -> measure -> select -> [frontier] -> collect (+ the boundary's extra "before" episodes beside it)
-            -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it) -> verdict
+    [schedule] -> measure -> select (+ collection in each setting its test has put in the boundary, beside
+            the tests still running) -> [frontier] -> collect (the rest, + the boundary's extra "before"
+            episodes beside it) -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it)
+            -> verdict
 
 `deployed` is the model the round starts from (the flow deploys it from the registry; a benchmark
 names a checkpoint). Fan-out jobs go to `executor` (sentinel/secl/executor.py), results to `log`
@@ -84,9 +86,14 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     if held and (round_ == 1 if held_out_base is None else held_out_base):  # their baseline: the deployed model
         with clock("held_out"):
             log.held_out(round_ - 1, measure.measure(executor, deployed, held, timeout_s, rollout))
-    with clock("select_boundary"):
+    early: dict[str, object] = {}  # boundary setting -> its collection job, submitted once its test said "inside"
+
+    def start_collecting(s: Setting) -> None:
+        (early[s.name],) = collect.submit(executor, deployed, [s], cfg, round_, attempt, log)
+
+    with clock("select_boundary"):  # and, beside what is left of it, collection where it has decided
         boundary = select.select(executor, deployed, before, settings, cfg, log,
-                                 select.parked(history, boundaries, cfg))
+                                 select.parked(history, boundaries, cfg), on_inside=start_collecting)
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
             growth = frontier_.grow(executor, deployed, before, grid, cfg, round_, timeout_s,
@@ -103,7 +110,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
                    "nothing to learn", before=before)
     chosen = [s for s in settings if s.name in boundary]
     with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
-        pending = collect.submit(executor, deployed, chosen, cfg, round_, attempt, log)
+        rest = [s for s in chosen if s.name not in early]
+        more = dict(zip([s.name for s in rest], collect.submit(executor, deployed, rest, cfg, round_, attempt, log)))
+        pending = [early[s.name] if s.name in early else more[s.name] for s in chosen]  # grid order: the dataset's
         topup = measure.submit_topup(executor, deployed, before, settings, boundary, extra, rollout)
         dataset = collect.finish(pending, Path(work) / "boundary_successes.npz", timeout_s, log)
         before = measure.merge_extensions(before, gather(topup, timeout_s))

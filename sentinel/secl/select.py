@@ -6,6 +6,8 @@ so the verdict's held-out seeds never choose the boundary. `fixed`: the SR of th
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pandas as pd
 
 from envs import seeds
@@ -14,7 +16,7 @@ from sentinel import forgetting
 from sentinel.boundary import SettingResult, select_boundary
 from sentinel.config import LoopConfig
 from sentinel.secl import measure
-from sentinel.secl.executor import Executor, Model
+from sentinel.secl.executor import Executor, Model, cost, gather
 from sentinel.secl.log import RoundLog
 from sentinel.sequential import sequential_boundary
 
@@ -49,18 +51,29 @@ def sequential_rule(cfg: LoopConfig) -> dict:
 
 
 def select(executor: Executor, model: Model, before: list[SettingResult], settings: list[Setting],
-           cfg: LoopConfig, log: RoundLog, parked_: list[str] | tuple[str, ...] = ()) -> list[str]:
-    """The boundary settings' names, in grid order, less those in `parked_` (`parked`)."""
+           cfg: LoopConfig, log: RoundLog, parked_: list[str] | tuple[str, ...] = (),
+           on_inside: Callable[[Setting], None] | None = None) -> list[str]:
+    """The boundary settings' names, in grid order, less those in `parked_` (`parked`).
+
+    `on_inside(setting)` (sequential rule): called for each boundary setting as soon as its own
+    test has decided "inside", while the others are still measured (the round starts collecting
+    there); results are taken in the order they were submitted (longest first)."""
     lo, hi = cfg.secl.tau_low, cfg.secl.tau_high
     if cfg.selection.rule == "fixed":
         boundary = select_boundary(before, lo, hi)
     else:
-        results = measure.measure(executor, model, settings, cfg.timeouts.task_s, cfg.rollout, sequential_rule(cfg),
-                                  seeds.SELECTION.offset(0, max(s.episodes for s in settings)))
-        log.selection_measured(results, sum(s.episodes for s in settings))
+        budgets = {s.name: s.episodes for s in settings}
+        futures = measure.submit(executor, model, [(s, seeds.SELECTION.offset(0, max(budgets.values())))
+                                                   for s in settings], cfg.rollout, sequential_rule(cfg))
+        results: list[SettingResult | None] = [None] * len(settings)
+        for i in sorted(range(len(settings)), key=lambda i: -cost({"setting": settings[i]})):  # submission order
+            (results[i],) = gather([futures[i]], cfg.timeouts.task_s)
+            if on_inside is not None and settings[i].name not in parked_ and sequential_boundary(
+                    [results[i]], lo, hi, cfg.selection.delta, cfg.selection.alpha, budgets):
+                on_inside(settings[i])
+        log.selection_measured(results, sum(budgets.values()))
         # the class its SPRT decided; the point estimate's only at the cap
-        boundary = sequential_boundary(results, lo, hi, cfg.selection.delta, cfg.selection.alpha,
-                                       {s.name: s.episodes for s in settings})
+        boundary = sequential_boundary(results, lo, hi, cfg.selection.delta, cfg.selection.alpha, budgets)
     if parked_ and (left := [b for b in boundary if b in parked_]):
         print(f"parked (trained {cfg.frontier.stall_rounds} rounds in a row, SR up less than "
               f"{cfg.frontier.stall_gain}): {', '.join(left)}")
