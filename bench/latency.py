@@ -43,7 +43,7 @@ import torch
 from envs.factory import make_env
 from envs.settings import load_grid
 from sentinel.checkpoint import load_deployed
-from sentinel.config import SMOKE_CHECKPOINT
+from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
 from sentinel.controller import SentinelController
 
 MODES = {"sentinel": "on_demand", "base": "never", "always": "always", "sentinel_reuse": "on_demand",
@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> dict:
             ctls = {m: SentinelController(policy, policy.cfg, setting.instruction, reasoning=r,
                                           precision=args.precision, thought_reuse=m == "sentinel_reuse",
                                           drafts=m != "sentinel_nodraft",
-                                          engine="compiled" if m.endswith("_compiled") else "eager", batch_rows=1)
+                                          engine="compiled" if m.endswith("_compiled") else "eager", batch_rows=1,
+                                          flow_steps=RolloutConfig().flow_steps)
                     for m, r in MODES.items()}
             for m in ("sentinel", *(m for m in MODES if m.endswith("_compiled"))):
                 run_episode(env, ctls[m], setting, setting.seed)  # warm-up (and compiling), not counted

@@ -71,7 +71,7 @@ COMPONENTS = {
     "policy: encoder (prefix + state tokens)": [("sentinel.controller:SentinelController", "_encode")],
     "policy: status monitor": [("sentinel.policy:SentinelPolicy", "status_logits")],
     "policy: thought tokens": [("sentinel.policy:SentinelPolicy", "generate_thought")],
-    "policy: action sampling (flow, 10 Euler steps)": [("sentinel.policy:SentinelPolicy", "integrate"),
+    "policy: action sampling (flow integration)": [("sentinel.policy:SentinelPolicy", "integrate"),
                                                        ("sentinel.engine:CompiledKernels", "integrate")],
     "policy: controller bookkeeping": [("sentinel.controller:SentinelController", "act")],
 }

@@ -34,7 +34,7 @@ def policy_episodes(policy, setting, episodes: int, k: int):
     try:
         for e in envs:
             e.reset(seed=setting.seed)
-        ctl = SentinelController(policy, policy.cfg, setting.instruction)
+        ctl = SentinelController(policy, policy.cfg, setting.instruction, flow_steps=RolloutConfig().flow_steps)
         t0 = time.perf_counter()
         rolls = run_episodes(envs, ctl, setting, [setting.seed + i for i in range(episodes)])
         return rolls, time.perf_counter() - t0

@@ -240,8 +240,11 @@ class RolloutConfig(_Cfg):
                               "across resets: about 1e-4 at the first contact, sometimes another outcome).")
     thought_reuse: bool = Field(False, description="Re-apply a row's last thought when its status repeats with the "
                                 "memory unchanged, instead of generating it again (not Algorithm 1; fewer tokens).")
-    flow_steps: int | None = Field(None, gt=0, le=100, description="Integration steps of the action expert's "
-                                   "velocity field at inference (None: the checkpoint's `policy.flow_steps`).")
+    flow_steps: int | None = Field(
+        2, gt=0, le=100, description="Integration steps of the action expert's velocity field at inference (None: the "
+        "checkpoint's `policy.flow_steps`, the 10 of training). 2 Euler steps: chosen by `python -m bench.solvers` on "
+        "the dev seeds as the cheapest integration whose paired SR change against 10 steps has its 95% interval above "
+        "-0.02 (docs/benchmarks.md).")
     solver: Literal["euler", "midpoint", "heun"] = Field(
         "euler", description="Integrator of the velocity field at inference: `euler` (what the flow is trained "
         "for), or the second-order `midpoint` / `heun` (two evaluations a step).")

@@ -64,13 +64,16 @@ class SentinelPyfunc(mlflow.pyfunc.PythonModel):
 
     def predict(self, context, model_input: pd.DataFrame, params=None) -> pd.DataFrame:
         from envs.thoughts import STATUSES, Memory, parse_thought
+        from sentinel.config import RolloutConfig
         from sentinel.controller import SentinelController
 
+        rollout = RolloutConfig()  # the loop's inference defaults (action integration)
         seed = int((params or {}).get("seed", 0))
         memories = model_input["memory"] if "memory" in model_input else [""] * len(model_input)
         rows = []
         for state, instruction, memory in zip(model_input["state"], model_input["instruction"], memories):
-            ctl = SentinelController(self.policy, self.policy.cfg, str(instruction))
+            ctl = SentinelController(self.policy, self.policy.cfg, str(instruction), flow_steps=rollout.flow_steps,
+                                     solver=rollout.solver)
             ctl.reset(seed)
             ctl.memories = [Memory(**parse_thought(str(memory or "")))]
             with torch.inference_mode():
