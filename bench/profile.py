@@ -9,8 +9,8 @@ own time, without the tracked components it calls. `python, other` is the wall t
 claims (the rollout loop, ManiSkill's own Python around its calls, wrappers, tensor glue).
 Prefect, Dask and MLflow are not in this process: `python -m bench.round` gives their share
 (`orchestration_fraction`). With several `--engines` (`rollout.engine`), each runs the same
-episodes in turn, after a warm-up of K episodes that compiles its kernels (not timed; its time is
-`compile_s`), and `policy_ms_per_step` (the policy's components per env step) is compared:
+episodes, setting by setting in turn, after a warm-up of K episodes that compiles its kernels
+(not timed; its time is `compile_s`), and `policy_ms_per_step` (the policy's components per env step) is compared:
 `policy_speedup` is the first engine's over each other's. Last line: JSON with each engine's
 components' seconds and shares.
 """
@@ -93,34 +93,45 @@ def install(timers: Timers) -> None:
                 timers.wrap(obj, name, label, opaque=label.startswith("env construction"))
 
 
-def profile_engine(timers: Timers, checkpoint: str, settings: list, episodes: int, rollout: RolloutConfig) -> dict:
-    """Run the settings once under `rollout` (after an untimed warm-up episode); the timers' figures."""
+def profile_engines(timers: Timers, checkpoint: str, settings: list, episodes: int,
+                    rollouts: list[RolloutConfig]) -> list[dict]:
+    """Each setting under each rollout config in turn (interleaved, so the machine's drift hits all
+    alike), after an untimed warm-up of K episodes per config; each config's timer figures."""
     from sentinel import engine, workers
 
-    t0 = time.perf_counter()
-    workers.measure_setting(checkpoint, settings[0], rollout.envs_per_worker, seed_offset=10_000,
-                            rollout=rollout)  # warm-up: K episodes, its kernels compiled
-    compile_s = sum(k.compile_s for _, k in engine._KERNELS.values()) if rollout.engine == "compiled" else 0.0
-    warm_s = time.perf_counter() - t0
-    timers.own.clear()
-    timers.calls.clear()
-    t0 = time.perf_counter()
-    steps = eps = 0
+    warm, compile_s = [], []
+    for rollout in rollouts:
+        t0 = time.perf_counter()
+        before = sum(k.compile_s for _, k in engine._KERNELS.values())
+        workers.measure_setting(checkpoint, settings[0], rollout.envs_per_worker, seed_offset=10_000,
+                                rollout=rollout)  # warm-up: K episodes, its kernels compiled
+        warm.append(time.perf_counter() - t0)
+        compile_s.append(sum(k.compile_s for _, k in engine._KERNELS.values()) - before)
+    own = [defaultdict(float) for _ in rollouts]
+    calls = [defaultdict(int) for _ in rollouts]
+    wall, steps, eps = [0.0] * len(rollouts), [0] * len(rollouts), [0] * len(rollouts)
     for s in settings:
-        r = workers.measure_setting(checkpoint, s, episodes, rollout=rollout)
-        steps += round(r.mean_steps * r.episodes)
-        eps += r.episodes
-        print(f"  [{rollout.engine}] {s.name:28s} SR {r.sr:.2f}  {r.mean_steps:5.1f} steps/episode  {r.seconds:6.1f} s",
-              flush=True)
-    wall = time.perf_counter() - t0
-    rows = dict(sorted(timers.own.items(), key=lambda kv: -kv[1]))
-    rows["python, other (rollout loop, wrappers, glue)"] = wall - sum(rows.values())
-    policy_s = sum(v for k, v in rows.items() if k.startswith("policy:"))
-    return {"engine": rollout.engine, "wall_s": round(wall, 2), "episodes": eps, "steps": steps,
-            "steps_per_s": round(steps / wall, 1), "warmup_s": round(warm_s, 1), "compile_s": round(compile_s, 1),
-            "policy_ms_per_step": round(1000 * policy_s / max(steps, 1), 3),
-            "components_s": {k: round(v, 2) for k, v in rows.items()},
-            "share": {k: round(v / wall, 3) for k, v in rows.items()}}
+        for i, rollout in enumerate(rollouts):
+            timers.own, timers.calls = own[i], calls[i]
+            t0 = time.perf_counter()
+            r = workers.measure_setting(checkpoint, s, episodes, rollout=rollout)
+            wall[i] += time.perf_counter() - t0
+            steps[i] += round(r.mean_steps * r.episodes)
+            eps[i] += r.episodes
+            print(f"  [{rollout.engine}] {s.name:28s} SR {r.sr:.2f}  {r.mean_steps:5.1f} steps/episode  "
+                  f"{r.seconds:6.1f} s", flush=True)
+    out = []
+    for i, rollout in enumerate(rollouts):
+        rows = dict(sorted(own[i].items(), key=lambda kv: -kv[1]))
+        rows["python, other (rollout loop, wrappers, glue)"] = wall[i] - sum(rows.values())
+        policy_s = sum(v for k, v in rows.items() if k.startswith("policy:"))
+        out.append({"engine": rollout.engine, "wall_s": round(wall[i], 2), "episodes": eps[i], "steps": steps[i],
+                    "steps_per_s": round(steps[i] / wall[i], 1), "warmup_s": round(warm[i], 1),
+                    "compile_s": round(compile_s[i], 1),
+                    "policy_ms_per_step": round(1000 * policy_s / max(steps[i], 1), 3),
+                    "components_s": {k: round(v, 2) for k, v in rows.items()},
+                    "share": {k: round(v / wall[i], 3) for k, v in rows.items()}})
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -146,8 +157,8 @@ def main(argv: list[str] | None = None) -> dict:
     grid = load_grid(args.grid)
     settings = [grid[n] for n in args.settings] if args.settings else list(grid.settings)
     workers.deployed_policy(args.checkpoint)
-    runs = [profile_engine(timers, args.checkpoint, settings, args.episodes,
-                           RolloutConfig(envs_per_worker=args.envs, engine=e)) for e in engines]
+    runs = profile_engines(timers, args.checkpoint, settings, args.episodes,
+                           [RolloutConfig(envs_per_worker=args.envs, engine=e) for e in engines])
     for r in runs:
         print(f"\n[{r['engine']}] {r['episodes']} episodes, {r['steps']} env steps, {r['wall_s']:.1f} s "
               f"({r['steps_per_s']:.1f} steps/s), K = {args.envs}, one process, one thread; policy "
