@@ -180,7 +180,6 @@ def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoi
     """K = 1 (one env, episodes in turn) and K = 8 (eight envs, one batched policy call per step,
     finished episodes leaving the batch) give the same episodes, bit for bit, on the same seeds."""
     from envs.factory import make_env
-    from sentinel.controller import SentinelController
     from sentinel.rollout import run_episodes
 
     setting = load_grid("default")[setting_name]
@@ -190,7 +189,7 @@ def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoi
     for k in (1, 8):
         envs = [make_env(setting) for _ in range(k)]
         try:
-            ctl = SentinelController(policy, policy.cfg, setting.instruction)
+            ctl = workers.controller(policy, setting, RolloutConfig())  # as the loop integrates
             runs[k] = run_episodes(envs, ctl, setting, seeds, record=True, fresh_scene=True)
         finally:
             for e in envs:
@@ -208,7 +207,6 @@ def test_episodes_do_not_depend_on_how_many_envs_run_side_by_side(smoke_checkpoi
 def test_sequential_measurement_stops_at_the_first_look_that_decides(smoke_checkpoint):
     from envs.factory import make_env
     from sentinel.config import RolloutConfig
-    from sentinel.controller import SentinelController
     from sentinel.rollout import run_episodes
     from sentinel.sequential import SequentialRule
 
@@ -220,7 +218,7 @@ def test_sequential_measurement_stops_at_the_first_look_that_decides(smoke_check
     envs = [make_env(setting) for _ in range(6)]
     try:
         policy = workers.deployed_policy(smoke_checkpoint)
-        full = run_episodes(envs, SentinelController(policy, policy.cfg, setting.instruction), setting,
+        full = run_episodes(envs, workers.controller(policy, setting, RolloutConfig()), setting,
                             [setting.seed + i for i in range(24)], fresh_scene=True)
     finally:
         for e in envs:
