@@ -102,11 +102,11 @@ def profile_engines(timers: Timers, checkpoint: str, settings: list, episodes: i
     warm, compile_s = [], []
     for rollout in rollouts:
         t0 = time.perf_counter()
-        before = sum(k.compile_s for _, k in engine._KERNELS.values())
+        before = engine.compile_seconds()
         workers.measure_setting(checkpoint, settings[0], rollout.envs_per_worker, seed_offset=10_000,
                                 rollout=rollout)  # warm-up: K episodes, its kernels compiled
         warm.append(time.perf_counter() - t0)
-        compile_s.append(sum(k.compile_s for _, k in engine._KERNELS.values()) - before)
+        compile_s.append(engine.compile_seconds() - before)
     own = [defaultdict(float) for _ in rollouts]
     calls = [defaultdict(int) for _ in rollouts]
     wall, steps, eps = [0.0] * len(rollouts), [0] * len(rollouts), [0] * len(rollouts)

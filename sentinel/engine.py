@@ -14,9 +14,10 @@ every new shape, so each kernel here runs at one shape:
 The prefill of a thought, the encoder over a new memory and the monitor stay eager (their shapes
 follow the memory). Padding rows are copies of row 0; no row's result depends on another's (row-
 wise ops only), but fused kernels round differently from eager, so compiled and eager agree to
-float64 rounding, not bit for bit: `bench.engine` measures what that does to episodes beside the
-simulator's own A/A. Compilation happens at a kernel's first call in a process (inductor caches
-the generated code on disk, so a later process loads it); `compile_s` counts that time. Compiled
+float64 rounding, not bit for bit: `bench.solvers --variants euler:2,euler:2,euler:2@compiled`
+measures what that does to episodes beside the simulator's own A/A. Compilation happens at a
+kernel's first call in a process (inductor caches the generated code on disk, so a later process
+loads it); `compile_s` counts that time (`compile_seconds()`: all of a process's kernels). Compiled
 code is never part of a checkpoint or a cache key: a kernel set is built per (policy object, K).
 """
 from __future__ import annotations
@@ -42,6 +43,11 @@ def bucket(n: int, rows: int) -> int:
 
 def _pad_rows(x: torch.Tensor, b: int) -> torch.Tensor:
     return x if x.shape[0] == b else torch.cat([x, x[:1].expand(b - x.shape[0], *x.shape[1:])])
+
+
+def compile_seconds() -> float:
+    """Time this process's kernels spent compiling (or loading from inductor's cache) so far."""
+    return sum(k.compile_s for _, k in _KERNELS.values())
 
 
 def kernels_for(policy: SentinelPolicy, rows: int) -> CompiledKernels:

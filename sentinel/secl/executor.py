@@ -186,11 +186,15 @@ def cost(args: dict) -> int:
     return s.max_episode_steps * args.get("episodes", s.episodes)
 
 
+def longest_first(jobs: list[dict]) -> list[int]:
+    """The jobs' indices in submission order: most env steps first (`cost`), ties in job order."""
+    return sorted(range(len(jobs)), key=lambda i: -cost(jobs[i]))
+
+
 def submit_all(executor: Executor, kind: str, jobs: list[dict]) -> list:
     """Every job of `kind` (each the keyword arguments of one), submitted longest first; the
     futures, in job order."""
-    order = sorted(range(len(jobs)), key=lambda i: -cost(jobs[i]))
-    futures = {i: executor.submit(kind, **jobs[i]) for i in order}
+    futures = {i: executor.submit(kind, **jobs[i]) for i in longest_first(jobs)}
     return [futures[i] for i in range(len(jobs))]
 
 

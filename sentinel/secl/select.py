@@ -16,7 +16,7 @@ from sentinel import forgetting
 from sentinel.boundary import SettingResult, select_boundary
 from sentinel.config import LoopConfig
 from sentinel.secl import measure
-from sentinel.secl.executor import Executor, Model, cost, gather
+from sentinel.secl.executor import Executor, Model, gather, longest_first
 from sentinel.secl.log import RoundLog
 from sentinel.sequential import sequential_boundary
 
@@ -66,7 +66,7 @@ def select(executor: Executor, model: Model, before: list[SettingResult], settin
         futures = measure.submit(executor, model, [(s, seeds.SELECTION.offset(0, max(budgets.values())))
                                                    for s in settings], cfg.rollout, sequential_rule(cfg))
         results: list[SettingResult | None] = [None] * len(settings)
-        for i in sorted(range(len(settings)), key=lambda i: -cost({"setting": settings[i]})):  # submission order
+        for i in longest_first([{"setting": s} for s in settings]):  # the order they were submitted in
             (results[i],) = gather([futures[i]], cfg.timeouts.task_s)
             if on_inside is not None and settings[i].name not in parked_ and sequential_boundary(
                     [results[i]], lo, hi, cfg.selection.delta, cfg.selection.alpha, budgets):
