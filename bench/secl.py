@@ -96,9 +96,7 @@ def main(argv: list[str] | None = None) -> dict:
     if args.write:
         from reports import results
 
-        given = list(sys.argv[1:] if argv is None else argv)
-        command = " ".join(["python -m bench.secl", *(results.store_name(Path(a)) if given[i - 1:i] in (["--work"],
-                                                      ["--write"]) else a for i, a in enumerate(given))])
+        command = results.command_line("python -m bench.secl", sys.argv[1:] if argv is None else argv)
         page = results.write(out, client, Path(args.write),
                              results.provenance(command, work, out["config_digest"], out["minutes"]))
         print(f"results page: {page}")

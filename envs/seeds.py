@@ -12,6 +12,8 @@ make two stages meet. Setting seeds are below `SETTING_SEED_LIMIT`, so an env se
     dev         [0, 50,000)                      the round's measure, the verdict, the gate's extensions,
                                                  videos, the final evaluation's dev column: all that decides
     selection   [50,000, 100,000)                the sequential boundary selection
+    confirm     [100,000, 200,000)               re-measures that confirm a finding selected on dev seeds
+                                                 (bench.forgetting: each setting's best round against the last)
     demos       [1,000,000, 2,000,000)           scripted expert demos (envs/demos.py)
     ecgen       [2,000,000, 12,000,000)          EC-Gen pretraining: 100,000 per ECGenConfig.seed (< 100)
     frontier    [12,000,000, 20,000,000)         reserved: screening proposed settings
@@ -27,8 +29,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-__all__ = ["ATTEMPTS", "BLOCKS", "COLLECTION", "COLLECT_BLOCK", "DEMOS", "DEV", "ECGEN", "FRONTIER", "LAYOUT",
-           "MAX_EPISODES", "REPLICATES", "ROUNDS", "SELECTION", "SETTING_SEED_LIMIT", "TEST", "Namespace",
+__all__ = ["ATTEMPTS", "BLOCKS", "COLLECTION", "COLLECT_BLOCK", "CONFIRM", "DEMOS", "DEV", "ECGEN", "FRONTIER",
+           "LAYOUT", "MAX_EPISODES", "REPLICATES", "ROUNDS", "SELECTION", "SETTING_SEED_LIMIT", "TEST", "Namespace",
            "SeedRangeError", "block", "block_offset", "check_layout", "collection_block", "collection_offset",
            "ecgen_offset", "namespace_of", "train_seed"]
 
@@ -75,12 +77,13 @@ class Namespace(NamedTuple):
 
 DEV = Namespace("dev", 0, 50_000)
 SELECTION = Namespace("selection", 50_000, 50_000)
+CONFIRM = Namespace("confirm", 100_000, 100_000)
 DEMOS = Namespace("demos", 1_000_000, 1_000_000)
 ECGEN = Namespace("ecgen", 2_000_000, ECGEN_SEEDS * ECGEN_STRIDE)
 FRONTIER = Namespace("frontier", 12_000_000, 8_000_000)
 COLLECTION = Namespace("collection", 20_000_000, REPLICATES * ROUNDS * ATTEMPTS * COLLECT_BLOCK)
 TEST = Namespace("test", 2_000_000_000, 100_000)
-LAYOUT: tuple[Namespace, ...] = (DEV, SELECTION, DEMOS, ECGEN, FRONTIER, COLLECTION, TEST)
+LAYOUT: tuple[Namespace, ...] = (DEV, SELECTION, CONFIRM, DEMOS, ECGEN, FRONTIER, COLLECTION, TEST)
 BY_NAME = {ns.name: ns for ns in LAYOUT}
 BLOCKS = ("dev", "test")
 """The blocks a final evaluation can read."""

@@ -160,6 +160,14 @@ def store_name(work: Path) -> str:
     return rel if not rel.startswith("..") else Path(work).name
 
 
+def command_line(prog: str, argv: list[str]) -> str:
+    """`prog` and `argv` as one command, the values of `--work` and `--write` as `store_name` gives
+    them (no path of this machine on a committed page)."""
+    given = list(argv)
+    return " ".join([prog, *(store_name(Path(a)) if given[i - 1:i] in (["--work"], ["--write"]) else a
+                             for i, a in enumerate(given))])
+
+
 def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[str, str]:
     """What regenerates the page (no path of this machine: the store relative to the working directory)."""
     from sentinel import codeversion

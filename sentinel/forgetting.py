@@ -115,3 +115,35 @@ def transfer(matrix: pd.DataFrame, history: dict[int, list[str]]) -> pd.DataFram
                      "bwt": float(col.dropna().iloc[-1] - at) if pd.notna(at) else None})
     return pd.DataFrame(rows, columns=["setting", "first_round", "sr_round0", "sr_after", "fwt", "pre", "nbt",
                                        "auc", "bwt"])
+
+
+def best_rounds(matrix: pd.DataFrame, mastered: float) -> pd.DataFrame:
+    """Per setting measured at or above `mastered` at some round: the round with its highest
+    measured SR (the earliest on ties), that SR, and its last measured round and SR. These are the
+    candidates of "mastered at some round, forgotten by the last" (`bench.forgetting` confirms each
+    on fresh seeds: choosing the best of many noisy measures and testing on the same seeds flatters
+    the best, so the logged drop alone overstates forgetting). Unmeasured cells are skipped, not
+    carried."""
+    rows = []
+    for s in matrix.columns:
+        col = matrix[s].dropna()
+        if col.empty or col.max() < mastered:
+            continue
+        best = int(col.idxmax())  # idxmax: the first index of the maximum
+        rows.append({"setting": s, "best_round": best, "sr_best": float(col.max()),
+                     "last_round": int(col.index[-1]), "sr_last": float(col.iloc[-1])})
+    return pd.DataFrame(rows, columns=["setting", "best_round", "sr_best", "last_round", "sr_last"])
+
+
+def forgetting_class(diff: float, ci_low: float, ci_high: float, margin: float) -> str:
+    """One paired comparison (last model - best round's model, 95% CI) against a forgetting margin:
+    "kept" when the interval's lower end is above -margin (a loss of `margin` or more is ruled out),
+    "forgot" when the whole interval lies below 0 and the estimate below -margin (a loss of more
+    than `margin`, and one that is not noise), else "undecided" (more episodes would tell)."""
+    if not 0 < margin < 1:
+        raise ValueError(f"forgetting margin must be in (0, 1), got {margin}")
+    if ci_low > -margin:
+        return "kept"
+    if ci_high < 0 and diff < -margin:
+        return "forgot"
+    return "undecided"
