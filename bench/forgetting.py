@@ -3,7 +3,7 @@ against the lineage's last, paired on fresh seeds.
 
     python -m bench.forgetting --work DIR [--lineage bench-default] [--experiment bench-secl]
                                [--profile default] [--set KEY=VALUE ...] [--episodes 60]
-                               [--margin 0.10] [--workers 2] [--write PAGE.md]
+                               [--margin 0.10] [--workers 2] [--trace] [--write PAGE.md]
 
 `--work` is a `bench.secl` store (its `mlflow.db`). From the lineage's success-rate matrix (each
 round's model on the dev seeds) it takes every setting whose measured SR reached `gate.mastered`
@@ -16,7 +16,8 @@ gets a paired verdict (`sentinel.verdict`): the change, its 95% interval, McNema
 Holm adjustment over the settings tested. Its class at `--margin`
 (`sentinel.forgetting.forgetting_class`): kept (a loss of `margin` ruled out), forgot (a loss
 above `margin` whose interval excludes 0) or undecided. A setting whose best round is the last
-has nothing to forget and is listed without episodes.
+has nothing to forget and is listed without episodes. `--trace` also runs every round's model on
+the same starts of each setting not kept: when the loss happened.
 
 The rollout is the profile's with `--set` on top; where it differs from the rollout the lineage
 logged (e.g. a run made before a default changed) the differences are printed and kept in the
@@ -104,6 +105,25 @@ def confirm(best: pd.DataFrame, ckpts: dict[int, str], settings: dict, executor,
     return table, episodes_
 
 
+def trace(names: list[str], ckpts: dict[int, str], settings: dict, executor, rollout, episodes: int,
+          cache: Path | None) -> pd.DataFrame:
+    """SR of every round's model (`ckpts`: round -> checkpoint) in each setting of `names`, on the
+    same confirm starts as `confirm`: when a loss happened. Index: round; columns: settings."""
+    from envs import seeds
+    from sentinel.secl.measure import measure_budget
+
+    offset = seeds.CONFIRM.offset(0, episodes)
+    rows = {}
+    for rnd, ckpt in sorted(ckpts.items()):
+        print(f"trace: round {rnd}'s model on {len(names)} setting(s) x {episodes} episodes", flush=True)
+        got = measure_budget(executor, ckpt, [settings[n] for n in names], {n: episodes for n in names}, rollout,
+                             seed_offset=offset, cache=cache)
+        rows[rnd] = {r.setting: r.sr for r in got}
+    out = pd.DataFrame.from_dict(rows, orient="index")[names]
+    out.index.name = "round"
+    return out
+
+
 def summary(table: pd.DataFrame, margin: float) -> dict:
     tested = table[table["n"] > 0]
     counts = tested["class"].value_counts()
@@ -128,7 +148,7 @@ def markdown_table(table: pd.DataFrame) -> str:
                      "SR last", "change", "95% CI", "gained / lost", "Holm p", "class"], rows)
 
 
-def page(out: dict, table: pd.DataFrame, prov: dict[str, str]) -> str:
+def page(out: dict, table: pd.DataFrame, prov: dict[str, str], traced: pd.DataFrame | None = None) -> str:
     lines = [f"# Forgetting, confirmed on fresh seeds: lineage `{out['lineage']}`", "",
              "Every setting the lineage measured at or above `gate.mastered` "
              f"({out['mastered']}) at some round: the round where its dev SR was highest, that round's model "
@@ -142,6 +162,13 @@ def page(out: dict, table: pd.DataFrame, prov: dict[str, str]) -> str:
              f"undecided; {out['best_at_last']} at their best in the last round. Largest estimated loss "
              f"{out['worst_drop']:.3f}; no estimate below -{out['margin']}: "
              f"{'yes' if out['criterion_met'] else 'no'}.", ""]
+    if traced is not None:
+        from reports.results import markdown
+
+        lines += [f"SR of every round's model on the same {out['episodes']} confirm starts, in the settings not kept "
+                  "(`--trace`):", "",
+                  markdown(["round", *traced.columns], [[str(r), *(f"{v:.3f}" for v in row)]
+                                                        for r, row in zip(traced.index, traced.to_numpy())]), ""]
     if out["rollout_differs"]:
         lines += ["Rollout fields that differ from what the lineage logged (logged -> used): " + ", ".join(
             f"`{k}` {a} -> {b}" for k, (a, b) in out["rollout_differs"].items()) + ".", ""]
@@ -162,6 +189,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--episodes", type=int, default=60, help="confirm starts per setting")
     ap.add_argument("--margin", type=float, default=0.10, help="forgetting margin (SR points as a fraction)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--trace", action="store_true",
+                    help="also run every round's model on the settings not kept (when did the loss happen?)")
     ap.add_argument("--write", default=None, metavar="PAGE.md", help="write the table and its provenance as a page")
     args = ap.parse_args(argv)
     work = Path(args.work).resolve()
@@ -218,7 +247,7 @@ def main(argv: list[str] | None = None) -> dict:
     if missing:
         ap.error(f"settings {missing} are in the lineage's matrix but not in grid '{loop.grid}' or its family tree "
                  f"(pass the profile the lineage ran with)")
-    need = sorted({*best.best_round.tolist(), last})
+    need = sorted(versions) if args.trace else sorted({*best.best_round.tolist(), last})
     ckpts = {r: str(tracking.download_checkpoint(client, versions[r])) for r in need if r in versions}
     absent = [r for r in need if r not in ckpts]
     if absent:
@@ -226,12 +255,21 @@ def main(argv: list[str] | None = None) -> dict:
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         table, episodes = confirm(best, ckpts, settings, Pool(pool), loop.rollout, args.episodes, args.margin,
                                   work / "work" / "forgetting-confirm")
+        traced = None
+        flagged = table[(table["n"] > 0) & (table["class"] != "kept")].setting.tolist()
+        if args.trace and flagged:
+            traced = trace(flagged, ckpts, settings, Pool(pool), loop.rollout, args.episodes,
+                           work / "work" / "forgetting-confirm")
     minutes = round((time.perf_counter() - t0) / 60, 1)
     out = {"lineage": args.lineage, "last_round": last, "mastered": loop.gate.mastered, "episodes": args.episodes,
            "seed_namespace": "confirm", **summary(table, args.margin), "rollout_differs": differs,
+           "trace": None if traced is None else {str(k): v for k, v in traced.round(4).to_dict().items()},
            "minutes": minutes}
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(table.drop(columns=["p_value"]).round(3).to_string(index=False))
+        if traced is not None:
+            print("SR on the confirm starts, by round (settings not kept):")
+            print(traced.round(3).to_string())
     run = client.create_run(exp.experiment_id, run_name=f"forgetting-{args.lineage}",
                             tags={"secl.kind": "forgetting", "secl.model_name": args.lineage})
     try:
@@ -254,7 +292,7 @@ def main(argv: list[str] | None = None) -> dict:
         prov = results.provenance(command, work, results.config_digest(loop), minutes)
         dest = Path(args.write)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_text(page(out, table, prov))
+        dest.write_text(page(out, table, prov, traced))
         print(f"page: {dest}")
     print(json.dumps(out))
     return out

@@ -6,6 +6,7 @@ before any compute."""
 from __future__ import annotations
 
 from concurrent.futures import Future
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -91,3 +92,28 @@ def test_bad_input_is_refused_before_any_compute(tmp_path, capsys):
         with pytest.raises(SystemExit):
             bench.main(argv)
         assert needle in capsys.readouterr().err
+
+
+def test_the_grown_grid_round_benchmark_refuses_bad_input_before_any_compute(tmp_path, capsys, sqlite_uri):
+    from mlflow.tracking import MlflowClient
+
+    from bench import grown
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit):
+        grown.main(["--work", str(tmp_path / "empty")])
+    assert "no mlflow.db" in capsys.readouterr().err
+    uri = sqlite_uri(tmp_path)                                    # a store with an experiment, no lineage
+    MlflowClient(uri, uri).create_experiment("bench-secl", artifact_location=str(tmp_path / "artifacts"))
+    store = Path(uri.removeprefix("sqlite:///")).parent
+    with pytest.raises(SystemExit):
+        grown.main(["--work", str(store), "--lineage", "nowhere"])
+    assert "'nowhere' has no run" in capsys.readouterr().err
+
+
+def test_trace_runs_every_rounds_model_on_the_same_confirm_starts():
+    settings = {"a": Setting(name="a", family="pick_cube", seed=7)}
+    pool = ModelPool({"r0": lambda i: True, "r1": lambda i: i % 4 != 0, "r2": lambda i: i % 2 == 0})
+    got = bench.trace(["a"], {0: "r0", 1: "r1", 2: "r2"}, settings, pool, None, 20, None)
+    assert list(got.index) == [0, 1, 2] and list(got["a"]) == [1.0, 0.75, 0.5]
+    assert {c[3] for c in pool.calls} == {seeds.CONFIRM.start}
