@@ -46,6 +46,7 @@ class Lineage:
     lineage_run_id: str | None = None
     tree: list[dict] = field(default_factory=list)  # the frontier's admissions (`frontier/tree.json`), oldest first
     held_out: dict[int, pd.DataFrame] = field(default_factory=dict)  # model round -> its held-out episodes
+    confirmed: pd.DataFrame | None = None  # the newest `bench.forgetting` run's forgetting/confirm.json
 
 
 @dataclass
@@ -164,8 +165,13 @@ def lineage(client: MlflowClient, experiment_id: str, model_name: str, variant: 
             rr.videos = _videos(client, rr.run_id, tmp)
             if rr.videos:
                 break
+        confirmed = None
+        for run in client.search_runs([experiment_id], f"tags.`secl.kind` = 'forgetting' and tags.`secl.model_name` "
+                                      f"= '{model_name}' and attributes.status = 'FINISHED'",
+                                      order_by=["start_time DESC"], max_results=1):
+            confirmed = read_table(client, run.info.run_id, "forgetting/confirm.json", tmp)
     return Lineage(model_name, variant, mv, matrix, history, ci, rounds,
-                   lineagelog.find(client, experiment_id, model_name), tree, dict(sorted(held.items())))
+                   lineagelog.find(client, experiment_id, model_name), tree, dict(sorted(held.items())), confirmed)
 
 
 def gather(client: MlflowClient, experiment: str, alias: str = "deployed", models: list[str] | None = None,

@@ -135,6 +135,8 @@ def _forgetting_html(lin: Lineage) -> str:
         out.append("<h4>Forgetting per setting and round</h4>")
         out.append(_table(["setting", *[f"round {r}" for r in f.index]],
                           [[s, *[_f(f.at[r, s]) for r in f.index]] for s in f.columns]))
+    if lin.confirmed is not None and len(lin.confirmed):
+        out.append(_confirmed_html(lin.confirmed))
     t = forgetting.transfer(m, lin.history)
     out.append("<h4>Transfer of the trained settings</h4>")
     if t.empty:
@@ -147,6 +149,25 @@ def _forgetting_html(lin: Lineage) -> str:
         out.append(f"<p>Mean over trained settings: FWT {_signed(t.fwt.mean())}, NBT "
                    f"{_f(t.nbt.mean(), '{:+.3f}')}, AUC {_f(t.auc.mean(), '{:.3f}')}.</p>")
     return "".join(out)
+
+
+def _confirmed_html(t: pd.DataFrame) -> str:
+    """The newest `bench.forgetting` table: each setting mastered at some round, its best round's
+    model against the last, paired on fresh (confirm) seeds."""
+    tested = t[t["n"] > 0]
+    rows = [[r.setting, str(r.best_round), _f(r.sr_best_logged), _f(r.sr_last_logged), f"{int(r.n)}",
+             _f(r.sr_best), _f(r.sr_last), _signed(r.diff), f"[{r.ci_low:+.3f}, {r.ci_high:+.3f}]",
+             f"{int(r.gained)} / {int(r.lost)}", _f(r.p_holm, "{:.3g}"), html.escape(str(r[-1]))]
+            for r in tested.itertuples(index=False)]
+    return ("<h4>Forgetting confirmed on fresh seeds</h4><p>Each setting measured at or above the mastered "
+            "threshold at some round: the model of its best round against the lineage's last, paired on starts "
+            "of the <code>confirm</code> seed namespace, which no decision reads (<code>python -m "
+            "bench.forgetting</code>). Columns 3 and 4 are the matrix's own measures (dev seeds); the best of "
+            "many noisy measures is flattered, so the matrix's forgetting overstates the loss.</p>"
+            + _table(["setting", "best round", "SR best (dev)", "SR last (dev)", "pairs", "SR best", "SR last",
+                      "change", "95% CI", "gained / lost", "Holm p", "class"], rows)
+            + f"<p>{len(tested)} tested: " + ", ".join(f"{n} {c}" for c, n in tested["class"].value_counts().items())
+            + f"; {int((t['n'] == 0).sum())} at their best in the last round.</p>")
 
 
 def _boundary_html(lin: Lineage) -> str:

@@ -71,3 +71,18 @@ def test_the_held_out_section_pairs_each_round_with_round_0():
     assert "round 0" in out and "round 2" in out and "a__spawn_0p2" in out
     assert "0.35" in out and "0.55" in out  # pooled: 7 of 20, then 11 of 20
     assert "+0.200" in out and "20 pairs" in out  # 4 pairs gained, none lost, of 20
+
+
+def test_the_forgetting_section_shows_the_newest_confirmation():
+    confirmed = pd.DataFrame([
+        {"setting": "m", "best_round": 0, "last_round": 1, "sr_best_logged": 1.0, "sr_last_logged": 0.95, "n": 60,
+         "sr_best": 0.983, "sr_last": 0.733, "diff": -0.25, "ci_low": -0.367, "ci_high": -0.15, "gained": 0,
+         "lost": 15, "p_value": 6e-5, "p_holm": 0.001, "class": "forgot"},
+        {"setting": "b", "best_round": 1, "last_round": 1, "sr_best_logged": 0.8, "sr_last_logged": 0.8, "n": 0,
+         "class": "best at last round"}])
+    lin = lineage([rnd(1, "finished", {"b": [1] * 20, "m": [1] * 20})])
+    assert "Forgetting confirmed" not in html._forgetting_html(lin)
+    lin.confirmed = confirmed
+    out = html._forgetting_html(lin)
+    assert "Forgetting confirmed on fresh seeds" in out and "[-0.367, -0.150]" in out and "0 / 15" in out
+    assert "1 tested: 1 forgot; 1 at their best in the last round" in out
