@@ -1,7 +1,7 @@
 """Arms x rounds of the SECL loop through the real flows, judged paired on held-out seeds.
 
     python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--control-replicates R]
-                         [--final dev|test]
+                         [--final dev|confirm|test]
                          [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
                          [--work DIR] [--workers 2] [--write docs/results/secl.md]
 
@@ -12,8 +12,11 @@ evaluation is not simulated again). W_base is `--checkpoint`, registered once th
 pretrain flow as `bench-base`; arm lineages are `bench-<arm>`.
 
 The final evaluation reads the dev seed block (`--final dev`, the default: the seeds every default
-was chosen on) or the sealed test block (`--final test`: read by nothing else, `envs/seeds.py`);
-run it once, for the final table. `--replicates R` runs each arm R times from the same W_base,
+was chosen on), the confirm block (`--final confirm`: fresh starts that no decision reads, to check
+during development that a dev result holds off the seeds it was chosen on) or the sealed test
+block (`--final test`: read by nothing else, `envs/seeds.py`); run that once, for the final table.
+On a finished store, rerunning with another `--final` runs only the final evaluation.
+`--replicates R` runs each arm R times from the same W_base,
 each replicate with its own collection seeds and training seed and its own lineage
 (`--control-replicates` gives the arms after the first fewer). Arms compare
 at equal learning rounds: `--rounds` counts promoted rounds, a rejected one retried on fresh
@@ -38,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from envs import seeds
 from flows.ablation import ARMS, check_arms
 from sentinel import overrides as ov
 from sentinel.config import loop_config
@@ -52,8 +56,9 @@ def main(argv: list[str] | None = None) -> dict:
                     help="replicates of the arms after the first (default: --replicates)")
     ap.add_argument("--retries", type=int, default=2, help="a rejected round is retried up to this many times "
                     "(arms compare at equal promoted rounds; 0: a rejected round counts)")
-    ap.add_argument("--final", choices=["dev", "test"], default="dev",
-                    help="seed block of the final evaluation; 'test' is the sealed block, read once")
+    ap.add_argument("--final", choices=list(seeds.BLOCKS), default="dev",
+                    help="seed block of the final evaluation: 'dev' (what decided), 'confirm' (fresh starts no "
+                         "decision reads) or 'test' (the sealed block, read once)")
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
     ov.add_arguments(ap, ["default", "smoke", "frontier"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")

@@ -13,7 +13,8 @@ make two stages meet. Setting seeds are below `SETTING_SEED_LIMIT`, so an env se
                                                  videos, the final evaluation's dev column: all that decides
     selection   [50,000, 100,000)                the sequential boundary selection
     confirm     [100,000, 200,000)               re-measures that confirm a finding selected on dev seeds
-                                                 (bench.forgetting: each setting's best round against the last)
+                                                 (bench.forgetting: each setting's best round against the last;
+                                                 a final evaluation `--final confirm`); decides nothing
     demos       [1,000,000, 2,000,000)           scripted expert demos (envs/demos.py)
     ecgen       [2,000,000, 12,000,000)          EC-Gen pretraining: 100,000 per ECGenConfig.seed (< 100)
     frontier    [12,000,000, 20,000,000)         reserved: screening proposed settings
@@ -85,8 +86,9 @@ COLLECTION = Namespace("collection", 20_000_000, REPLICATES * ROUNDS * ATTEMPTS 
 TEST = Namespace("test", 2_000_000_000, 100_000)
 LAYOUT: tuple[Namespace, ...] = (DEV, SELECTION, CONFIRM, DEMOS, ECGEN, FRONTIER, COLLECTION, TEST)
 BY_NAME = {ns.name: ns for ns in LAYOUT}
-BLOCKS = ("dev", "test")
-"""The blocks a final evaluation can read."""
+BLOCKS = ("dev", "confirm", "test")
+"""The blocks a final evaluation can read: dev (what decided), confirm (fresh starts that no decision
+reads, for checking a dev finding during development) and the sealed test block (read once)."""
 
 
 def check_layout(layout: tuple[Namespace, ...] = LAYOUT) -> None:
@@ -112,7 +114,7 @@ def namespace_of(offset: int) -> str:
 
 
 def block(name: str) -> Namespace:
-    """The final evaluation's block by name ('dev' or 'test')."""
+    """The final evaluation's block by name ('dev', 'confirm' or 'test')."""
     if name not in BLOCKS:
         raise ValueError(f"final evaluation block must be one of {', '.join(BLOCKS)}, got {name!r}")
     return BY_NAME[name]

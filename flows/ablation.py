@@ -298,10 +298,10 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3,
              profile: Literal["default", "smoke", "frontier"] = "default", overrides: dict[str, Any] | None = None,
              prefix: str | None = None, workers: int = 2,
-             replicates: int = 1, final: Literal["dev", "test"] = "dev", retries: int = 2,
+             replicates: int = 1, final: Literal["dev", "confirm", "test"] = "dev", retries: int = 2,
              control_replicates: int | None = None) -> dict:
     """Run `rounds` rounds of every replicate of every arm (resuming), then the paired final
-    evaluation on the `final` seed block (dev, or the sealed test block: `envs.seeds`) and Table 4.
+    evaluation on the `final` seed block (dev, confirm, or the sealed test block: `envs.seeds`) and Table 4.
     `overrides` (dotted keys) change the profile for every arm; each arm's own changes come on top
     (`ARM_CHANGES`); replicate k > 0 of an arm is the lineage `<prefix>-<arm>-r<k>`. Arms compare at
     equal learning rounds: each runs until `rounds` rounds are promoted, a rejected round retried up

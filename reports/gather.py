@@ -55,7 +55,7 @@ class FinalTable:
 
     run_id: str
     name: str
-    block: str  # dev | test (the sealed block, `envs/seeds.py`)
+    block: str  # dev | confirm | test (the sealed block, `envs/seeds.py`)
     table: pd.DataFrame
 
 

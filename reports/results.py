@@ -5,7 +5,7 @@ The page and its figure come from the ablation run's MLflow tables (`flows/ablat
 never from hand-copied numbers, with what regenerates them: the command, the commit (and whether
 the tree was dirty), a digest of the loop config, the store, the machine's cores and the wall time.
 
-- the final evaluation per model against W_base on the final seed block (dev or the sealed test
+- the final evaluation per model against W_base on the final seed block (dev, confirm or the sealed test
   block), with the rounds behind it (promoted, rejected);
 - per arm over its replicates: the mean change with the hierarchical interval;
 - the re-collect A/A (replicate against replicate) beside the simulator A/A (`none`);

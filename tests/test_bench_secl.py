@@ -84,7 +84,7 @@ def test_a_replicate_is_its_own_lineage_with_its_own_seeds_and_bad_replicates_or
     assert (r2.replicate, r2.variant, r2.tracking.model_name) == (2, "default-r2", "secl-policy-default-r2")
     assert r2.tracking.base_model == "secl-policy" and r2.train.seed == r0.train.seed  # the seed moves in envs.seeds
     for kw, needle in [({"replicates": 0}, "replicates must be in"), ({"replicates": 99}, "replicates must be in"),
-                       ({"final": "collection"}, "final must be one of dev, test")]:
+                       ({"final": "collection"}, "final must be one of dev, confirm, test")]:
         with pytest.raises(ValueError, match=needle):
             ablation.check_arms(["default"], 3, **kw)
 

@@ -75,8 +75,9 @@ def test_the_config_bounds_what_the_dev_and_selection_namespaces_must_hold():
         Setting(name="x", family="pick_cube", seed=seeds.SETTING_SEED_LIMIT)
 
 
-def test_a_final_evaluation_reads_the_dev_or_the_sealed_test_block_only():
+def test_a_final_evaluation_reads_the_dev_confirm_or_sealed_test_block_only():
     assert seeds.block("dev") is seeds.DEV and seeds.block("test") is seeds.TEST
+    assert seeds.block("confirm") is seeds.CONFIRM
     with pytest.raises(ValueError, match="'collection'"):
         seeds.block("collection")
 
