@@ -423,6 +423,17 @@ class ScheduleConfig(_Cfg):
                              "every round until it recovers.")
     reference: int = Field(3, gt=0, le=64, description="Earlier measurements a setting's last SR is compared with "
                            "(their mean) to flag a drop.")
+    max_measured: int = Field(0, ge=0, le=1024, description="With `rotate` > 0: most settings one round measures "
+                              "(the R rotated, then the watched: flagged, never measured, then the near-band ones "
+                              "least recently measured first). The frontier admits settings near the band, so "
+                              "without a cap the watched set grows with the grid. 0: no cap. Must exceed `rotate`.")
+
+    @model_validator(mode="after")
+    def _cap_above_rotation(self):
+        if self.max_measured and self.max_measured <= self.rotate:
+            raise ValueError(f"schedule.max_measured ({self.max_measured}) must exceed schedule.rotate "
+                             f"({self.rotate}), or be 0 (no cap)")
+        return self
 
 
 class LoopConfig(_Cfg):
@@ -523,7 +534,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # grows at the boundary's edges (frontier.min_settings), held-out settings measure generalisation, and a
         # round measures the settings near the band plus a rotating sample of the rest (schedule.rotate)
         "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "frontier.stall_rounds": 2,
-                 "schedule.rotate": 6,
+                 "schedule.rotate": 6, "schedule.max_measured": 20,
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },

@@ -39,6 +39,26 @@ def test_off_measures_every_setting_every_round():
         assert p.full and [s.name for s in p.active] == [s.name for s in GRID] and not p.skipped
 
 
+def test_a_capped_round_measures_the_rotated_then_flagged_new_and_least_recently_measured():
+    names = [s.name for s in GRID]
+    sr = {n: 1.0 for n in names}
+    band = names[:8]
+    for n in band:
+        sr[n] = 0.5                                  # eight near-band settings: all watched without a cap
+    rows = {0: dict(sr), 1: dict(sr), 2: {n: v for n, v in sr.items() if n not in band[:3]}}
+    rows[2][names[10]] = 0.7                         # a mastered setting that dropped: flagged
+    rows[0].pop(names[11]), rows[1].pop(names[11])   # never measured
+    rows[2].pop(names[11])
+    p = schedule.plan(GRID, history(rows), 3, cfg(**{"schedule.max_measured": 8}))
+    assert len(p.active) == 8 and len(p.rotated) == 3   # the cap holds; the rotation keeps its share
+    # 5 watched kept: the flagged, the never measured, then band[:3] (last measured at round 1, the others at 2)
+    assert set(p.watched) == {names[10], names[11], *band[:3]}
+    uncapped = schedule.plan(GRID, history(rows), 3, cfg())
+    assert len(uncapped.watched) == 10 and set(p.watched) < set(uncapped.watched)
+    with pytest.raises(ValueError, match=r"schedule.max_measured \(3\) must exceed schedule.rotate \(3\)"):
+        cfg(**{"schedule.max_measured": 3})
+
+
 def test_watched_rotated_and_skipped_settings():
     names = [s.name for s in GRID]
     sr = {n: 1.0 for n in names}

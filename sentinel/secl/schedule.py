@@ -10,7 +10,10 @@ With R > 0 a round measures
   grid order),
 every setting when the round is a multiple of `schedule.full_every` (> 0). A setting of the rest is
 so measured at least once every ceil(rest / R) rounds, and a round measures at most
-watched + R settings however many the frontier has admitted. Measured means: the deployed
+watched + R settings. The frontier admits settings at the band's edges, so the watched set grows
+with the grid; `schedule.max_measured` (> R) caps the round at that many settings: the R rotated,
+then the flagged, the never measured and the near-band ones least recently measured first
+(`capped`), so a near-band setting waits a round or more when there are too many. Measured means: the deployed
 model's SR before and the candidate's after on the evaluation seeds, the selection test, and the
 gate's mastered set. A setting not measured in a round has no cell in that round's matrix row;
 the matrix's metrics carry its last SR forward (`sentinel/forgetting.py`).
@@ -85,10 +88,27 @@ def plan(settings: list[Setting], history: pd.DataFrame | None, round_: int, cfg
         else:
             rest.append((when, i, s.name))
     rotated = {name for _, _, name in sorted(rest)[: sc.rotate]}
+    if sc.max_measured and len(watched) + len(rotated) > sc.max_measured:
+        watched = capped(watched, flagged, seen, settings, sc.max_measured - len(rotated))
     chosen = set(watched) | rotated
     return Plan([s for s in settings if s.name in chosen], watched, flagged,
                 [s.name for s in settings if s.name in rotated],
                 skipped := [s.name for s in settings if s.name not in chosen], full=not skipped)
+
+
+def capped(watched: list[str], flagged: list[str], seen: dict[str, tuple[int, float, float]],
+           settings: list[Setting], budget: int) -> list[str]:
+    """The `budget` watched settings a capped round measures (`schedule.max_measured`): the flagged
+    first (forgetting), then those never measured, then the near-band ones least recently measured
+    (ties in grid order); a near-band setting left out is so measured in a later round. Grid order."""
+    order = {s.name: i for i, s in enumerate(settings)}
+
+    def rank(name: str) -> tuple:
+        tier = 0 if name in flagged else 1 if name not in seen else 2
+        return tier, seen[name][0] if name in seen else -1, order[name]
+
+    kept = set(sorted(watched, key=rank)[:max(budget, 0)])
+    return [n for n in watched if n in kept]
 
 
 def cycle(rest: int, rotate: int) -> int:
