@@ -270,6 +270,11 @@ class SelectionConfig(_Cfg):
         "evaluation seeds (no new episodes, but the verdict then judges on the seeds that chose the boundary).")
     delta: float = Field(0.15, gt=0, lt=0.5, description="Half-width of the SPRT's indifference zone at each edge.")
     alpha: float = Field(0.05, gt=0, lt=0.5, description="Error rate of each one-sided SPRT.")
+    max_boundary: int = Field(0, ge=0, le=1024, description="Most boundary settings one round trains on (the "
+                              "frontier's admissions included): the never trained first, then the least recently "
+                              "trained (ties in grid order); the rest wait for a later round. A round's cost follows "
+                              "its boundary (collection, the verdict's extra episodes), so this bounds it on a grid "
+                              "that keeps growing. 0: no cap. At least `frontier.min_settings`.")
 
 
 class VerdictConfig(_Cfg):
@@ -491,6 +496,9 @@ class LoopConfig(_Cfg):
         if self.collect.strategy == "advantage" and self.lora.scope != "action":
             raise ValueError(f"collect.strategy 'advantage' trains the action expert on frozen contexts and needs "
                              f"lora.scope 'action', got lora.scope={self.lora.scope!r}")
+        if self.selection.max_boundary and self.selection.max_boundary < self.frontier.min_settings:
+            raise ValueError(f"selection.max_boundary ({self.selection.max_boundary}) must be at least "
+                             f"frontier.min_settings ({self.frontier.min_settings}), or 0 (no cap)")
         return self
 
 
@@ -534,7 +542,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # grows at the boundary's edges (frontier.min_settings), held-out settings measure generalisation, and a
         # round measures the settings near the band plus a rotating sample of the rest (schedule.rotate)
         "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "frontier.stall_rounds": 2,
-                 "schedule.rotate": 6, "schedule.max_measured": 20,
+                 "schedule.rotate": 6, "schedule.max_measured": 20, "selection.max_boundary": 9,
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },

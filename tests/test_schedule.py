@@ -190,3 +190,15 @@ def test_a_setting_whose_training_stalled_is_parked_for_as_many_rounds(tmp_path)
                     Model("ck", "d"), 3, tmp_path, Jobs(mastered=set(names) - set(band)), history=h,
                     boundaries={1: band, 2: band[:2]})
     assert out.boundary == [band[2]]
+
+
+def test_a_capped_boundary_keeps_what_is_collecting_then_the_never_and_least_recently_trained():
+    from sentinel.secl import select
+
+    boundary = ["a", "b", "c", "d", "e"]
+    trained = {1: ["a", "b"], 2: ["b", "c"], 3: ["a"]}            # last trained: a 3, b 2, c 2; d, e never
+    assert select.capped(boundary, trained, 3) == ["b", "d", "e"]  # d, e never; then b (2, before c in order)
+    assert select.capped(boundary, trained, 3, keep=["a"]) == ["a", "d", "e"]
+    assert select.capped(boundary, trained, 0) == boundary and select.capped(boundary, trained, 5) == boundary
+    with pytest.raises(ValueError, match=r"selection.max_boundary \(4\) must be at least frontier.min_settings \(9\)"):
+        loop_config("frontier", {"selection.max_boundary": 4})

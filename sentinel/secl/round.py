@@ -88,8 +88,13 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             log.held_out(round_ - 1, measure.measure(executor, deployed, held, timeout_s, rollout))
     early: dict[str, object] = {}  # boundary setting -> its collection job, submitted once its test said "inside"
 
+    cap = cfg.selection.max_boundary
+    # with a cap, collection starts early only where the setting is kept whatever the others decide
+    sure = set(select.capped([s.name for s in settings], boundaries, cap)) if cap else None
+
     def start_collecting(s: Setting) -> None:
-        (early[s.name],) = collect.submit(executor, deployed, [s], cfg, round_, attempt, log)
+        if sure is None or s.name in sure:
+            (early[s.name],) = collect.submit(executor, deployed, [s], cfg, round_, attempt, log)
 
     with clock("select_boundary"):  # and, beside what is left of it, collection where it has decided
         boundary = select.select(executor, deployed, before, settings, cfg, log,
@@ -105,6 +110,10 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             log.frontier(growth, admitted)
             if growth.admitted:
                 log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
+    if cap and len(boundary) > cap:  # the rest wait for a later round
+        boundary = select.capped(boundary, boundaries, cap, keep=list(early))
+        print(f"boundary capped at selection.max_boundary = {cap}: {', '.join(boundary)}")
+        log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
     if not boundary:
         return end("empty-boundary", f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; "
                    "nothing to learn", before=before)

@@ -44,6 +44,19 @@ def parked(matrix: pd.DataFrame | None, boundaries: dict[int, list[str]] | None,
     return out
 
 
+def capped(boundary: list[str], boundaries: dict[int, list[str]] | None, cap: int,
+           keep: list[str] | tuple[str, ...] = ()) -> list[str]:
+    """At most `cap` (> 0) of `boundary` (its order kept; `selection.max_boundary`): those in `keep`
+    (already collecting), then the never trained, then the least recently trained (`boundaries`:
+    the lineage's boundary per promoted round), ties in `boundary`'s order."""
+    if not cap or len(boundary) <= cap:
+        return list(boundary)
+    last = {name: int(r) for r, names in sorted((boundaries or {}).items()) for name in names}
+    order = {name: i for i, name in enumerate(boundary)}
+    kept = set(sorted(boundary, key=lambda n: (n not in keep, last.get(n, -1), order[n]))[:cap])
+    return [n for n in boundary if n in kept]
+
+
 def sequential_rule(cfg: LoopConfig) -> dict:
     """The SPRT's fields for a measure job (its batch is the worker's K)."""
     return {"tau_low": cfg.secl.tau_low, "tau_high": cfg.secl.tau_high, "delta": cfg.selection.delta,
