@@ -192,3 +192,23 @@ def test_the_gates_extension_runs_the_next_seeds_for_both_models_and_merges_them
     with pytest.raises(ValueError, match="other episode counts"):
         measure.extend_pairs(ex, [Model("deployed"), Model("candidate")], [before, first], settings,
                              ["pick_nominal"], 3, 60)
+
+
+def test_a_capped_boundary_collects_only_in_the_settings_it_keeps(tmp_path):
+    """`selection.max_boundary`: the never trained first, then the least recently trained; collection
+    is submitted (early or after selection) in the kept settings only, and the dataset is theirs."""
+    cfg = loop_config("smoke", {"selection.max_boundary": 2})
+    ss = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    assert len(ss) == 3
+    events = []
+
+    class Ex(Recorder):
+        def submit(self, kind, **args):
+            events.append(("submit", kind, args["setting"].name))
+            return Lazy(events, args["setting"].name, fake_jobs(kind, args))
+
+    trained = {1: [ss[0].name, ss[1].name], 2: [ss[1].name]}  # ss[0] last trained at round 1, ss[1] at 2
+    keep = [ss[2].name, ss[0].name]  # never trained, then the least recently trained; ss[1] waits
+    out = run_round(cfg, ss, Model("ck", "d"), 3, tmp_path, Ex(), boundaries=trained)
+    assert out.boundary == [n for n in (s.name for s in ss) if n in keep]
+    assert sorted(e[2] for e in events if e[:2] == ("submit", "collect")) == sorted(keep)
