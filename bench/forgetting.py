@@ -21,8 +21,8 @@ the same starts of each setting not kept: when the loss happened.
 
 The rollout is the profile's with `--set` on top; where it differs from the rollout the lineage
 logged (e.g. a run made before a default changed) the differences are printed and kept in the
-JSON, and `--set` makes them agree. Evaluations are cached in the store
-(`<work>/work/forgetting-confirm`), so a rerun simulates nothing it has run. The verdicts are
+JSON, and `--set` makes them agree. Evaluations are cached in the store (its directory
+`work/forgetting-confirm`), so a rerun simulates nothing it has run. The verdicts are
 logged to the store's experiment as a run (`secl.kind = forgetting`, table
 `forgetting/confirm.json`, the episodes in `forgetting/episodes.json`). Last line: JSON with
 `settings` (one row per setting), `worst_drop`, `kept` / `forgot` / `undecided` counts,
@@ -32,12 +32,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
 import pandas as pd
+
+from bench import store
 
 COLUMNS = ["setting", "best_round", "last_round", "sr_best_logged", "sr_last_logged", "n", "sr_best", "sr_last",
            "diff", "ci_low", "ci_high", "gained", "lost", "p_value", "p_holm", "class"]
@@ -198,42 +199,29 @@ def main(argv: list[str] | None = None) -> dict:
         from sentinel.config import loop_config
 
         loop = loop_config(args.profile, args.overrides)
-        if not (work / "mlflow.db").is_file():
-            raise ValueError(f"--work: {work} holds no mlflow.db (pass a bench.secl --work directory)")
         if not 1 <= args.episodes <= seeds.MAX_EPISODES:
             raise ValueError(f"--episodes must be in [1, {seeds.MAX_EPISODES}], got {args.episodes}")
         if not 0 < args.margin < 1:
             raise ValueError(f"--margin must be in (0, 1), got {args.margin}")
         if args.workers < 1:
             raise ValueError(f"--workers must be at least 1, got {args.workers}")
+        client = store.open_store(work)
     except ValueError as e:
         ap.error(str(e))
-    uri = f"sqlite:///{work}/mlflow.db"
-    os.environ.update(MLFLOW_TRACKING_URI=uri, MLFLOW_REGISTRY_URI=uri, MLFLOW_DISABLE_TELEMETRY="true",
-                      SECL_CACHE=str(work / "cache"))  # the store's own download cache, as bench.secl's
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from mlflow.tracking import MlflowClient
-
     from envs.frontier import replay
     from envs.settings import load_grid
-    from reports import gather
     from sentinel import forgetting, tracking
     from sentinel.secl.executor import Pool
     from sentinel.secl.measure import grid_settings
 
     t0 = time.perf_counter()
-    client = MlflowClient(uri, uri)
-    exp = client.get_experiment_by_name(args.experiment)
-    if exp is None:
-        ap.error(f"--experiment: no experiment '{args.experiment}' in {work / 'mlflow.db'}")
-    names = dict(gather.lineage_names(client, exp.experiment_id))
-    if args.lineage not in names:
-        ap.error(f"--lineage: '{args.lineage}' has no run in '{args.experiment}' (lineages: {', '.join(names)})")
-    lin = gather.lineage(client, exp.experiment_id, args.lineage, names[args.lineage], "deployed", videos=False)
-    versions = {int(v.tags["round"]): v for v in client.search_model_versions(f"name = '{args.lineage}'")
-                if "round" in v.tags and v.tags.get("secl.rejected") != "true"}
+    try:
+        exp_id, lin, versions = store.read_lineage(client, args.experiment, args.lineage)
+    except ValueError as e:
+        ap.error(str(e))
     if lin.matrix.empty or not versions:
         ap.error(f"--lineage: '{args.lineage}' has no deployed version with a matrix")
     last = max(versions)
@@ -252,14 +240,15 @@ def main(argv: list[str] | None = None) -> dict:
     absent = [r for r in need if r not in ckpts]
     if absent:
         ap.error(f"rounds {absent} of '{args.lineage}' have no registered version to evaluate")
+    cache = work / "work" / "forgetting-confirm"
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         table, episodes = confirm(best, ckpts, settings, Pool(pool), loop.rollout, args.episodes, args.margin,
-                                  work / "work" / "forgetting-confirm")
+                                  cache)
         traced = None
         flagged = table[(table["n"] > 0) & (table["class"] != "kept")].setting.tolist()
         if args.trace and flagged:
             traced = trace(flagged, ckpts, settings, Pool(pool), loop.rollout, args.episodes,
-                           work / "work" / "forgetting-confirm")
+                           cache)
     minutes = round((time.perf_counter() - t0) / 60, 1)
     out = {"lineage": args.lineage, "last_round": last, "mastered": loop.gate.mastered, "episodes": args.episodes,
            "seed_namespace": "confirm", **summary(table, args.margin), "rollout_differs": differs,
@@ -270,7 +259,7 @@ def main(argv: list[str] | None = None) -> dict:
         if traced is not None:
             print("SR on the confirm starts, by round (settings not kept):")
             print(traced.round(3).to_string())
-    run = client.create_run(exp.experiment_id, run_name=f"forgetting-{args.lineage}",
+    run = client.create_run(exp_id, run_name=f"forgetting-{args.lineage}",
                             tags={"secl.kind": "forgetting", "secl.model_name": args.lineage})
     try:
         client.log_table(run.info.run_id, data=table, artifact_file="forgetting/confirm.json")

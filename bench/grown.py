@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench import store
+
 STAGES = ["measure", "select_boundary", "frontier", "collect", "train_adapter", "fuse", "evaluate", "videos",
           "verdict"]
 
@@ -37,19 +39,10 @@ def lineage_inputs(client, experiment: str, lineage: str, loop) -> dict:
     checkpoints, the grid and the grown grid, the matrix and the boundaries per round."""
     from envs.frontier import replay
     from envs.settings import load_grid
-    from reports import gather
     from sentinel import tracking
     from sentinel.secl.measure import grid_settings
 
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        raise ValueError(f"--experiment: no experiment '{experiment}' in the store")
-    names = dict(gather.lineage_names(client, exp.experiment_id))
-    if lineage not in names:
-        raise ValueError(f"--lineage: '{lineage}' has no run in '{experiment}' (lineages: {', '.join(names)})")
-    lin = gather.lineage(client, exp.experiment_id, lineage, names[lineage], "deployed", videos=False)
-    versions = {int(v.tags["round"]): v for v in client.search_model_versions(f"name = '{lineage}'")
-                if "round" in v.tags and v.tags.get("secl.rejected") != "true"}
+    _, lin, versions = store.read_lineage(client, experiment, lineage)
     last = max(versions, default=0)
     if 0 not in versions or last == 0 or lin.matrix.empty:
         raise ValueError(f"--lineage: '{lineage}' needs a round-0 version and at least one promoted round")
@@ -64,19 +57,16 @@ def lineage_inputs(client, experiment: str, lineage: str, loop) -> dict:
 def one_round(loop, checkpoint: str, settings, round_: int, history, boundaries, work: Path) -> dict:
     """One bare, cold round on a fresh local cluster (workers warmed: imports and the policy, no
     env pools), timed by stage."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    from bench.round import cpu_times, steal_fraction
-    from sentinel import workers
+    from bench.round import cpu_times, local_cluster, steal_fraction, warm
     from sentinel.checkpoint import checkpoint_digest
     from sentinel.secl.executor import DaskClient, Model
     from sentinel.secl.log import NullLog
     from sentinel.secl.round import run_round
 
-    with LocalCluster(n_workers=loop.runner.n_workers, threads_per_worker=1, processes=True,
-                      dashboard_address=None, host="127.0.0.1") as c, Client(c) as dask:
-        dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
-                     for w in dask.scheduler_info()["workers"]])
+    with local_cluster(loop.runner.n_workers) as c, Client(c) as dask:
+        warm(dask, checkpoint)
         cpu0, t0 = cpu_times(), time.perf_counter()
         done = run_round(loop, settings, Model(checkpoint, checkpoint_digest(checkpoint)), round_, work,
                          DaskClient(dask), NullLog(), history=history, boundaries=boundaries, held_out_base=False)
@@ -102,20 +92,12 @@ def main(argv: list[str] | None = None) -> dict:
     work = Path(args.work).resolve()
     try:
         loop = loop_config(args.profile, {**ov.as_mapping(args.overrides), "evaluate_online": False})
-        if not (work / "mlflow.db").is_file():
-            raise ValueError(f"--work: {work} holds no mlflow.db (pass a bench.secl --work directory)")
+        client = store.open_store(work)
+        got = lineage_inputs(client, args.experiment, args.lineage, loop)
     except ValueError as e:
         ap.error(str(e))
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-grown-"))
-    uri = f"sqlite:///{work}/mlflow.db"
-    os.environ.update(MLFLOW_TRACKING_URI=uri, MLFLOW_REGISTRY_URI=uri, MLFLOW_DISABLE_TELEMETRY="true",
-                      SECL_CACHE=str(work / "cache"), SECL_WORK_DIR=str(tmp / "work"))
-    from mlflow.tracking import MlflowClient
-
-    try:
-        got = lineage_inputs(MlflowClient(uri, uri), args.experiment, args.lineage, loop)
-    except ValueError as e:
-        ap.error(str(e))
+    os.environ["SECL_WORK_DIR"] = str(tmp / "work")
     t0 = time.perf_counter()
     rounds = {"a": (got["w_base"], got["grid"], 1, got["history"].loc[[0], [s.name for s in got["grid"]]], {}),
               "b": (got["last_model"], got["grown"], got["last_round"] + 1, got["history"], got["boundaries"])}

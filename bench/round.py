@@ -78,6 +78,22 @@ def cpu_used(before: dict[str, float], after: dict[str, float]) -> dict[str, flo
     return {k: round(after[k] - before[k], 1) for k in before}
 
 
+def local_cluster(n_workers: int):
+    """A fresh local Dask cluster, one per round, as each flow run starts its own: env pools start empty."""
+    from distributed import LocalCluster
+
+    return LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                        host="127.0.0.1")
+
+
+def warm(dask, checkpoint: str) -> None:
+    """Imports and the policy in every worker (not timed in any round); no env pools."""
+    from sentinel import workers
+
+    dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
+                 for w in dask.scheduler_info()["workers"]])
+
+
 def bare_round(client, cfg, checkpoint: str, settings, work: Path, before=None):
     """The flow's round as plain calls: `sentinel.secl.round.run_round`, the function the flow
     wraps, on the Dask `client` (the same jobs, submitted in the same order) with the no-op logger
@@ -121,14 +137,13 @@ def main(argv: list[str] | None = None) -> dict:
                       # cold: no cache hits, every stage really runs; steady: the store starts empty, so only
                       # what this run itself cached (W_base's round-0 measure, by the pretrain flow) is reused
                       PREFECT_TASKS_REFRESH_CACHE="true" if args.cold else "false")
-    from distributed import Client, LocalCluster
+    from distributed import Client
     from mlflow.tracking import MlflowClient
     from prefect.testing.utilities import prefect_test_harness
 
     from envs.settings import load_grid
     from flows.pretrain import pretrain
     from flows.secl import secl
-    from sentinel import workers
     from sentinel.config import SMOKE_CHECKPOINT, TrackingConfig
     from sentinel.secl.executor import DaskClient, Model
     from sentinel.secl.measure import grid_settings, measure
@@ -143,21 +158,14 @@ def main(argv: list[str] | None = None) -> dict:
     checkpoint = str(Path(args.checkpoint or SMOKE_CHECKPOINT).resolve())
 
     def cluster():
-        # a fresh cluster per round, as each flow run starts its own: env pools start empty
-        return LocalCluster(n_workers=loop.runner.n_workers, threads_per_worker=1, processes=True,
-                            dashboard_address=None, host="127.0.0.1")
-
-    def warm(dask) -> None:
-        # imports and the policy in every worker (not timed in either round); no env pools
-        dask.gather([dask.submit(workers.deployed_policy, checkpoint, workers=[w], pure=False)
-                     for w in dask.scheduler_info()["workers"]])
+        return local_cluster(loop.runner.n_workers)
 
     roles: dict[str, dict[str, float]] = {}  # "bare" / "flow" -> `cpu_used` by process role
     gates: dict[str, dict | None] = {}       # "bare" / "flow" -> the gate's decision
 
     def run_bare() -> tuple[dict[str, float], float | None, float | None]:
         with cluster() as c, Client(c) as dask:
-            warm(dask)
+            warm(dask, checkpoint)
             before, measure_s = None, None
             if not args.cold:  # W_base's measure, which the steady-state round reuses (timed, not in the round)
                 t0 = time.perf_counter()
@@ -177,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
                 pretrain(profile=args.profile, overrides={"tracking": tracking, "checkpoint": checkpoint,
                                                           "runner.address": c.scheduler_address})
             with cluster() as c, Client(c) as dask:
-                warm(dask)
+                warm(dask, checkpoint)
                 cpu0, pids = cpu_times(), set(dask.run(os.getpid).values())
                 proc0 = process_cpu(pids)
                 result = secl(profile=args.profile,
