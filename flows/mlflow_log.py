@@ -160,6 +160,27 @@ class MlflowRoundLog:
         self.client.log_artifact(self.run_id, dataset.path, "dataset")
         print(f"dataset: {dataset.episodes} trajectories, {dataset.transitions} transitions, digest {digest}")
 
+    def replayed(self, replayed) -> None:
+        """What replay added (`collect/replayed/<setting>`, `collect/replay.json`: counts and source files), and
+        the training set (fresh + replayed) as the run's input and artifact `dataset/training_set.npz`."""
+        from sentinel import workers
+
+        ds = replayed.dataset
+        self._metrics({f"collect/replayed/{k}": v for k, v in replayed.per_setting.items()}
+                      | {"collect/replayed": sum(replayed.per_setting.values()), "collect/trained_on": ds.episodes})
+        self.client.log_dict(self.run_id, {"per_setting": replayed.per_setting,
+                                           "sources": {k: Path(v).parent.parent.name for k, v in
+                                                       replayed.sources.items()}}, "collect/replay.json")
+        self.rnd.info["replayed"] = replayed.per_setting
+        if not replayed.per_setting:
+            return
+        tracking.log_dataset(self.client, self.run_id, features(workers.load_rollouts(ds.path)),
+                             name=f"training-set-round-{self.step}", source=str(Path(ds.path).resolve()),
+                             digest=ds.digest)
+        self.client.log_artifact(self.run_id, ds.path, "dataset")
+        print(f"replay: {sum(replayed.per_setting.values())} trajectories of {len(replayed.per_setting)} earlier "
+              f"setting(s) beside the round's own; training set {ds.episodes} trajectories, digest {ds.digest}")
+
     def trained(self, history: list) -> None:
         """A cached adapter (a rerun, or the same data and code in another run): its curves, logged here too."""
         if any(k.startswith("train/") for k in self.client.get_run(self.run_id).data.metrics):

@@ -68,10 +68,13 @@ def secl_round(cfg: LoopConfig, settings: list[Setting], parent_run_id: str,
                                   f"candidates of v{deployed.version}; a round has {seeds.ATTEMPTS} collection "
                                   "blocks (envs/seeds.py)")
         runs.record_grid_change(client, rnd, grid_change)
+        replay_from = tracking.lineage_datasets(client, cfg.tracking.model_name, deployed.version,
+                                                runs.work_dir(cfg, "replay")) if cfg.collect.replay else None
         out = run_round(cfg, settings, deployed.model, rnd.round, runs.work_dir(cfg, f"from-v{deployed.version}"),
                         PrefectExecutor(cfg.timeouts.task_s, rnd.run_id, client.tracking_uri), mlog,
                         attempt=rnd.info["attempt"], clock=clock, history=deployed.matrix,
-                        boundaries=deployed.boundary_history, held_out_base=not mlog.held_out_measured())
+                        boundaries=deployed.boundary_history, held_out_base=not mlog.held_out_measured(),
+                        replay_from=replay_from)
         runs.log_grid(client, rnd, cfg, out.settings, [*(tree or []), *rnd.info.get("frontier", [])])
         if out.status != "judged":  # an empty boundary, or nothing collected: nothing to register
             return runs.end_round(client, rnd, out.status, out.reason)

@@ -188,6 +188,10 @@ class CollectConfig(_Cfg):
                                  "`branch_families`. 0: off.")
     branch_families: list[Family] = Field(["stack_cube"], description="Families the reverse curriculum "
                                           "(`reverse_starts`) and the failure branches (`branch_failures`) apply to.")
+    replay: int = Field(0, ge=0, le=256, description="Experience replay (`sentinel/secl/replay.py`): for each "
+                        "setting an earlier promoted round of the lineage collected in and this round does not, up "
+                        "to this many of its kept rollouts (from the newest such round) join the round's training "
+                        "set. No episode is run for them. 0: off. Only 'successes' and 'multi_attempt'.")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -209,6 +213,10 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.branch_failures continues the policy's own failed attempts, attempts times "
                              f"each; it needs strategy 'multi_attempt', got strategy={self.strategy!r}, "
                              f"branch_failures={self.branch_failures}")
+        if self.replay and self.strategy not in ("successes", "multi_attempt"):
+            raise ValueError(f"collect.replay adds earlier rounds' kept successes to the training set; it needs "
+                             f"strategy 'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
+                             f"replay={self.replay}")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")
@@ -543,6 +551,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         # round measures the settings near the band plus a rotating sample of the rest (schedule.rotate)
         "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "frontier.stall_rounds": 2,
                  "schedule.rotate": 6, "schedule.max_measured": 20, "selection.max_boundary": 9,
+                 "collect.replay": 16,  # every setting trained before stays in the training set (bench.forgetting)
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },

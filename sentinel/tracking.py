@@ -349,6 +349,34 @@ def load_frontier(client: MlflowClient, run_id: str) -> list[dict]:
         return json.loads(Path(client.download_artifacts(run_id, FRONTIER_JSON, tmp)).read_text())["admitted"]
 
 
+DATASET_NPZ = "dataset/boundary_successes.npz"  # a round's fresh collection (its training set may add replay)
+
+
+def lineage_datasets(client: MlflowClient, model_name: str, version: str, dst: Path) -> list[str]:
+    """The fresh collections of `model_name` v`version` and of the promoted versions it descends
+    from (`parent_version` tags, back to round 0), newest first, downloaded under `dst` (kept by
+    round run, so a later round reuses them): what `collect.replay` draws from."""
+    out: list[str] = []
+    while True:
+        mv = client.get_model_version(model_name, version)
+        if int(mv.tags.get("round", "0")) == 0 or "parent_version" not in mv.tags:
+            return out
+        run_id = mv.tags["matrix_run_id"]
+        local = Path(dst) / run_id / DATASET_NPZ
+        if not local.exists():
+            if any(a.path == DATASET_NPZ for a in client.list_artifacts(run_id, "dataset")):
+                tmp = Path(dst) / f"{run_id}.partial"
+                shutil.rmtree(tmp, ignore_errors=True)
+                tmp.mkdir(parents=True)
+                got = client.download_artifacts(run_id, DATASET_NPZ, str(tmp))
+                local.parent.mkdir(parents=True, exist_ok=True)
+                Path(got).replace(local)  # a partial download is never taken for a whole one
+                shutil.rmtree(tmp, ignore_errors=True)
+        if local.exists():
+            out.append(str(local))
+        version = mv.tags["parent_version"]
+
+
 def flat_params(cfg, prefix: str = "") -> dict[str, str]:
     """Every config value as a string (nested keys joined by '.')."""
     def flat(d: dict, pre: str) -> dict[str, str]:

@@ -138,3 +138,23 @@ def test_log_dataset_defaults_to_the_full_digest_of_its_features(store):
     assert digest == arrays_digest(feats)
     (inp,) = client.get_run(run_id).inputs.dataset_inputs
     assert inp.dataset.digest == digest and inp.dataset.name == "ec-gen"
+
+
+def test_a_replayed_training_set_is_logged_beside_the_fresh_collection(store):
+    """`collect.replay`: the round's MLflow run keeps its fresh collection as `dataset/boundary_successes.npz`
+    (what later rounds replay from) and adds the training set, its own input and digest, and the counts."""
+    from sentinel.secl import replay
+
+    client, exp, root = store
+    earlier, _ = collect(store, [dataclasses.replace(r, setting="pull_cube-default") for r in rollouts()], 1)
+    fresh, run_id = collect(store, rollouts(), 2)
+    log = MlflowRoundLog(client, Round(run_id, 2, run_id), Deployed("1", 0, "ckpt", "ckpt-digest", "models:/pol/1",
+                                                                    pd.DataFrame(), {}), LoopConfig())
+    mixed = replay.mix(fresh, [earlier.path], 3, 0, Path(fresh.path).parent / "training_set.npz")
+    log.replayed(mixed)
+    run = client.get_run(run_id)
+    assert run.data.metrics["collect/replayed/pull_cube-default"] == 3 and run.data.metrics["collect/trained_on"] == 7
+    assert sorted(a.path for a in client.list_artifacts(run_id, "dataset")) == [
+        "dataset/boundary_successes.npz", "dataset/training_set.npz"]
+    assert {i.dataset.digest for i in run.inputs.dataset_inputs} == {fresh.digest, mixed.dataset.digest}
+    assert fresh.digest != mixed.dataset.digest

@@ -2,7 +2,7 @@
 
     [schedule] -> measure -> select (+ collection in each setting its test has put in the boundary, beside
             the tests still running) -> [frontier] -> collect (the rest, + the boundary's extra "before"
-            episodes beside it) -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it)
+            episodes beside it) -> [replay] -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it)
             -> verdict
 
 `deployed` is the model the round starts from (the flow deploys it from the registry; a benchmark
@@ -21,7 +21,7 @@ import pandas as pd
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.config import LoopConfig
-from sentinel.secl import adapt, collect, gate, measure, schedule, select, videos
+from sentinel.secl import adapt, collect, gate, measure, replay, schedule, select, videos
 from sentinel.secl import frontier as frontier_
 from sentinel.secl.adapt import Candidate
 from sentinel.secl.collect import Dataset
@@ -51,7 +51,7 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
               executor: Executor, log: RoundLog | None = None, attempt: int = 0,
               before: list[SettingResult] | None = None, clock: Clock | None = None,
               history: pd.DataFrame | None = None, boundaries: dict[int, list[str]] | None = None,
-              held_out_base: bool | None = None) -> RoundResult:
+              held_out_base: bool | None = None, replay_from: list[str] | None = None) -> RoundResult:
     """Round `round_` (attempt `attempt` after rejected candidates) from `deployed`; its dataset,
     adapters and candidate go under `work`. `before`: the deployed model's measure, already run
     (a benchmark's steady state); None: measure it. `clock`: where the stages' seconds go (default:
@@ -62,7 +62,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     `frontier.stall_rounds`, `boundaries` (the lineage's boundary per promoted round) parks the
     settings whose training stalled (`select.parked`). `held_out_base`: whether the held-out
     settings' baseline (the deployed model, at step `round_ - 1`) is still to be measured (None: at
-    round 1 only; the flow asks the lineage, so a lineage that turns them on later gets one too)."""
+    round 1 only; the flow asks the lineage, so a lineage that turns them on later gets one too).
+    `replay_from`: the lineage's earlier fresh collections, newest first; with `collect.replay` the
+    round trains on its own and up to that many of theirs per setting it did not collect in."""
     log = log or NullLog()
     clock = clock or Clock(log)
     timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
@@ -128,6 +130,12 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     if dataset.episodes == 0:
         return end("no-successes", "collection kept no successful rollout", before=before, boundary=boundary,
                    dataset=dataset)
+    if cfg.collect.replay and replay_from:
+        with clock("replay"):
+            mixed = replay.mix(dataset, replay_from, cfg.collect.replay, [cfg.train.seed, cfg.replicate, round_,
+                                                                         attempt], Path(work) / "training_set.npz")
+            log.replayed(mixed)
+            dataset = mixed.dataset
     with clock("train_adapter"):
         online_dir = adapt.train(executor, deployed, dataset, cfg, work, log)
     online = None
