@@ -86,3 +86,32 @@ def test_the_forgetting_section_shows_the_newest_confirmation():
     out = html._forgetting_html(lin)
     assert "Forgetting confirmed on fresh seeds" in out and "[-0.367, -0.150]" in out and "0 / 15" in out
     assert "1 tested: 1 forgot; 1 at their best in the last round" in out
+
+
+def test_the_confirmed_forgetting_table_shows_in_a_browser(tmp_path):
+    """The report page with a lineage's confirmation, as a person sees it in Chromium: the table's
+    heading is there, its figures are on screen, and no image is broken."""
+    from playwright.sync_api import sync_playwright
+
+    from tests import browser
+
+    lin = lineage([rnd(1, "finished", {"b": [1] * 20, "m": [1] * 20})])
+    lin.confirmed = pd.DataFrame([
+        {"setting": "m", "best_round": 0, "last_round": 1, "sr_best_logged": 1.0, "sr_last_logged": 0.95, "n": 60,
+         "sr_best": 0.983, "sr_last": 0.733, "diff": -0.25, "ci_low": -0.367, "ci_high": -0.15, "gained": 0,
+         "lost": 15, "p_value": 6e-5, "p_holm": 0.001, "class": "forgot"}])
+    path = tmp_path / "report.html"
+    path.write_text(html.render(Report("exp", "1", "http://127.0.0.1:5000", [lin])))
+    seen = browser.open_report(path, "report_forgetting_confirmed.png")
+    assert "Forgetting confirmed on fresh seeds" in seen["headings"] and seen["broken_images"] == 0, seen
+    with sync_playwright() as p:
+        chrome = p.chromium.launch(executable_path=browser.chromium_path(), args=["--no-sandbox"])
+        try:
+            page = chrome.new_page()
+            page.goto(path.resolve().as_uri(), wait_until="load")
+            table = page.locator("h4:has-text('Forgetting confirmed') ~ table").first
+            assert table.is_visible()
+            text = table.inner_text()
+            assert "[-0.367, -0.150]" in text and "0 / 15" in text and "forgot" in text, text
+        finally:
+            chrome.close()
