@@ -275,6 +275,46 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     assert seen["broken_images"] == 0 and 'alt="grid family tree' in page, seen
 
 
+def test_replay_trains_on_the_rounds_collection_and_the_lineages_earlier_settings(harness, store, monkeypatch,
+                                                                                  tmp_path):
+    """`collect.replay` through the flow: the round run keeps its fresh collection, logs what replay drew
+    from the lineage's earlier round runs (settings this round did not collect, at most `replay` each), and
+    the registered version's dataset digest is the training set's."""
+    from collections import Counter
+
+    import numpy as np
+
+    from flows.secl import secl
+    from sentinel import workers
+    from sentinel.data import arrays_digest
+    from sentinel.secl import gate
+
+    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(True, "injected promotion", test))
+    out = secl("smoke", loop_cfg(store, **{"collect.replay": 2, "selection.max_boundary": 2}))
+    assert out["rounds"][0]["status"] == "finished", out
+    client = MlflowClient(store.tracking_uri, store.tracking_uri)
+    earlier, rnd = runs(store, "round")[:-1], runs(store, "round")[-1]
+
+    def artifact(path: str) -> str:
+        return client.download_artifacts(rnd.info.run_id, path, str(tmp_path / path.replace("/", "_")))
+
+    fresh = workers.load_rollouts(artifact(tracking.DATASET_NPZ))
+    replay = json.loads(Path(artifact("collect/replay.json")).read_text())
+    drawn = replay["per_setting"]
+    assert drawn and not set(drawn) & {r.setting for r in fresh}, (drawn, {r.setting for r in fresh})
+    assert all(1 <= n <= 2 for n in drawn.values()) and set(replay["sources"].values()) <= {
+        r.info.run_id for r in earlier}
+    train_path = artifact("dataset/training_set.npz")
+    train = workers.load_rollouts(train_path)
+    assert [r.env_seed for r in train[:len(fresh)]] == [r.env_seed for r in fresh]
+    assert Counter(r.setting for r in train[len(fresh):]) == Counter(drawn)
+    assert rnd.data.metrics["collect/trained_on"] == len(train) and rnd.data.metrics["collect/replayed"] == sum(
+        drawn.values())
+    mv = client.get_model_version_by_alias(store.model_name, "deployed")
+    with np.load(train_path) as arrays:
+        assert mv.tags["dataset_digest"] == arrays_digest(arrays)
+
+
 def parent_names(cfg) -> list[str]:
     from envs.settings import load_grid
 
