@@ -399,20 +399,21 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
 
 
 def load_rollouts(path: str | Path) -> list[Rollout]:
-    z = np.load(path)
+    with np.load(path) as f:  # each array read once: an NpzFile decompresses an array again at every lookup
+        z = {k: f[k] for k in f.files}
     out, o, a = [], 0, 0
     for i, T in enumerate(z["steps"]):
         T = int(T)
-        adv = float(z["advantage"][i]) if "advantage" in z.files else float("nan")
+        adv = float(z["advantage"][i]) if "advantage" in z else float("nan")
         out.append(Rollout(str(z["setting"][i]), str(z["instruction"][i]), int(z["env_seed"][i]),
-                           int(z["sampler_seed"][i]), bool(z["success"][i]) if "success" in z.files else True, T,
+                           int(z["sampler_seed"][i]), bool(z["success"][i]) if "success" in z else True, T,
                            z["obs"][o:o + T + 1], z["actions"][a:a + T],
                            z["status"][a:a + T], tuple(json.loads(str(z["step_memory"][i]))),
                            tuple(json.loads(str(z["thoughts"][i]))),
-                           z["action_mask"][a:a + T] if "action_mask" in z.files else None,
+                           z["action_mask"][a:a + T] if "action_mask" in z else None,
                            None if np.isnan(adv) else adv,
-                           bool(z["relabelled"][i]) if "relabelled" in z.files else False,
-                           start_step=int(z["start_step"][i]) if "start_step" in z.files else 0))
+                           bool(z["relabelled"][i]) if "relabelled" in z else False,
+                           start_step=int(z["start_step"][i]) if "start_step" in z else 0))
         o, a = o + T + 1, a + T
     return out
 
