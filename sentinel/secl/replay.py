@@ -7,7 +7,8 @@ every setting the lineage trained on in the training set: for each setting that 
 round collected in and this round does not, up to `collect.replay` of its kept rollouts, from the
 newest round that has it (experience replay, as in continual learning's rehearsal baselines).
 
-    sources: the earlier rounds' datasets (paths, newest first), from the flow (`flows.registry`)
+    sources: the earlier rounds' fresh collections (paths, newest first): the flow downloads them
+             from their round runs (`sentinel.tracking.lineage_datasets`)
     mix:     the round's dataset + the replayed rollouts, saved beside it; its digest keys training
 
 Replay runs no episode: it reads files the lineage logged. The replayed rollouts were kept by the
