@@ -116,7 +116,8 @@ def test_the_lineage_datasets_follow_the_promoted_parents_back_to_round_0(tmp_pa
 
     from sentinel import tracking
 
-    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    client = MlflowClient(uri, uri)  # the registry too: the suite points the default one at a dead server
     exp = client.create_experiment("replay", artifact_location=str(tmp_path / "artifacts"))
     client.create_registered_model("m")
     parent = None
