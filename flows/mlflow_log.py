@@ -163,8 +163,6 @@ class MlflowRoundLog:
     def replayed(self, replayed) -> None:
         """What replay added (`collect/replayed/<setting>`, `collect/replay.json`: counts and source files), and
         the training set (fresh + replayed) as the run's input and artifact `dataset/training_set.npz`."""
-        from sentinel import workers
-
         ds = replayed.dataset
         self._metrics({f"collect/replayed/{k}": v for k, v in replayed.per_setting.items()}
                       | {"collect/replayed": sum(replayed.per_setting.values()), "collect/trained_on": ds.episodes})
@@ -174,7 +172,7 @@ class MlflowRoundLog:
         self.rnd.info["replayed"] = replayed.per_setting
         if not replayed.per_setting:
             return
-        tracking.log_dataset(self.client, self.run_id, features(workers.load_rollouts(ds.path)),
+        tracking.log_dataset(self.client, self.run_id, features(replayed.rollouts),
                              name=f"training-set-round-{self.step}", source=str(Path(ds.path).resolve()),
                              digest=ds.digest)
         self.client.log_artifact(self.run_id, ds.path, "dataset")

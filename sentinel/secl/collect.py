@@ -41,20 +41,23 @@ def submit(executor: Executor, model: Model, settings: list[Setting], cfg: LoopC
                                                  seed_offset=offset) for s in settings])
 
 
-def finish(futures: list, path: Path, timeout_s: float, log: RoundLog) -> Dataset:
-    """The kept rollouts of `submit`'s jobs, saved as the round's dataset at `path`."""
+def save(rollouts: list, path: Path) -> Dataset:
+    """`rollouts` saved as a dataset at `path`, with the digest that keys its adapter training."""
     from sentinel import workers
     from sentinel.data import arrays_digest
 
-    stats = gather(futures, timeout_s)
-    rollouts = [r for st in stats for r in st.rollouts]
     saved = workers.save_rollouts(rollouts, path)
     if not rollouts:
-        dataset = Dataset(str(saved), "", 0, 0)
-    else:
-        with np.load(saved) as arrays:  # the training cache key: every element of every array train_adapter reads
-            digest = arrays_digest(arrays)
-        dataset = Dataset(str(saved), digest, len(rollouts), int(sum(r.steps for r in rollouts)))
+        return Dataset(str(saved), "", 0, 0)
+    with np.load(saved) as arrays:  # the training cache key: every element of every array train_adapter reads
+        digest = arrays_digest(arrays)
+    return Dataset(str(saved), digest, len(rollouts), int(sum(r.steps for r in rollouts)))
+
+
+def finish(futures: list, path: Path, timeout_s: float, log: RoundLog) -> Dataset:
+    """The kept rollouts of `submit`'s jobs, saved as the round's dataset at `path`."""
+    stats = gather(futures, timeout_s)
+    dataset = save([r for st in stats for r in st.rollouts], path)
     log.collected(stats, dataset)
     return dataset
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sentinel.secl import collect
 from sentinel.secl.collect import Dataset
 
 
@@ -30,6 +31,7 @@ class Replayed:
     dataset: Dataset                                     # what the round trains on: fresh + replayed
     per_setting: dict[str, int] = field(default_factory=dict)  # setting -> rollouts replayed
     sources: dict[str, str] = field(default_factory=dict)      # setting -> the file they came from
+    rollouts: list = field(default_factory=list, repr=False)   # the training set's rollouts (empty: unchanged)
 
 
 def pick(sources: list[str], fresh_settings: set[str], per_setting: int,
@@ -61,15 +63,10 @@ def mix(dataset: Dataset, sources: list[str], per_setting: int, seed: int | list
     """`dataset` with up to `per_setting` rollouts of every earlier setting it lacks (`pick`),
     saved at `path`; unchanged (the same file) when there is nothing to replay."""
     from sentinel import workers
-    from sentinel.data import arrays_digest
 
     fresh = workers.load_rollouts(dataset.path) if dataset.episodes else []
     taken, counts, origin = pick(sources, {r.setting for r in fresh}, per_setting, seed) if per_setting else \
         ([], {}, {})
     if not taken:
         return Replayed(dataset)
-    saved = workers.save_rollouts(fresh + taken, path)
-    with np.load(saved) as arrays:
-        digest = arrays_digest(arrays)
-    both = Dataset(str(saved), digest, len(fresh) + len(taken), int(sum(r.steps for r in fresh + taken)))
-    return Replayed(both, counts, origin)
+    return Replayed(collect.save(fresh + taken, path), counts, origin, fresh + taken)
