@@ -1,6 +1,6 @@
 """Wall time of one smoke round, by stage, and the fraction spent in Prefect + MLflow.
 
-    python -m bench.round [--profile smoke] [--set KEY=VALUE ...] [--checkpoint DIR] [--cold] [--flow-first]
+    python -m bench.round [--profile smoke] [--set KEY=VALUE ...] [--checkpoint DIR] [--cold] [--order ab|ba|abba]
 
 By default the round is the loop's steady state: the deployed model's measure stage is served
 from its earlier evaluation (here W_base's round-0 row, which the pretrain flow measures and
@@ -19,24 +19,32 @@ loaded in every worker first, env pools empty, as in a flow run):
 2. the same round through the `secl` flow (Prefect test server, MLflow SQLite store, a fresh
    task cache: only what this run cached itself is reused), timed by stage inside the flow.
 orchestration_fraction = (flow round - bare round) / flow round. The two rounds run one after
-the other, bare first (`--flow-first`: the flow first), so a host whose speed drifts between them
-biases the fraction; the JSON's `order` says which ran first, and a fraction is worth reporting
-only where both orders agree. `steal_bare` / `steal_flow`: the share of CPU time the hypervisor
+the other, bare first (`--order ab`, the default; `ba`: the flow first), so a host whose speed
+drifts between them biases the fraction. `--order abba` runs bare, flow, flow, bare, each round
+in its own process with its own store, cache and cluster (`--only`), and reports the mean of
+each kind, so a linear drift cancels; `pair_fractions` are the two orders' own fractions
+(bare-flow, then flow-bare), and the fraction is worth reporting where they agree.
+`steal_bare` / `steal_flow`: the share of CPU time the hypervisor
 gave to other guests during each (/proc/stat), the mark of a noisy host: compare rounds only
 where it is low. `cpu_s_bare` / `cpu_s_flow`: CPU seconds each round used, by process: `driver`
 (this process: the flow engine, MLflow's client and SQLite store, the Dask scheduler and nannies),
 `workers` (the Dask workers, where the episodes run) and `server` (the Prefect test server): on a
 2-core host whatever the driver and server use beside the workers is taken from them.
-Last line: JSON with `round_s` (the flow round) and `orchestration_fraction`.
+Last line: JSON with `round_s` (the flow round; with `abba` the mean of the two) and
+`orchestration_fraction`.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
+
+ABBA = ["bare", "flow", "flow", "bare"]
 
 
 def cpu_times() -> list[int] | None:
@@ -113,6 +121,63 @@ def gate_summary(promote: bool, reason: str, test: dict | None) -> dict:
     return {"promote": promote, "pairs": test and test["n"], "capped": test and test["capped"], "reason": reason}
 
 
+def combine(rounds: list[dict]) -> dict:
+    """The `abba` figures from its four rounds (`--only`'s JSON lines, in the order run): each
+    kind's mean round and stages, the fraction of the means, and each order's own fraction."""
+    by = {kind: [r for r in rounds if r["role"] == kind] for kind in ("bare", "flow")}
+    mean = {kind: sum(r["round_s"] for r in rs) / len(rs) for kind, rs in by.items()}
+
+    def stages(rs: list[dict]) -> dict[str, float]:
+        keys = sorted({k for r in rs for k in r["stages_s"]})
+        return {k: round(sum(r["stages_s"].get(k, 0.0) for r in rs) / len(rs), 2) for k in keys}
+
+    def fraction(bare: float, flow: float) -> float:
+        return round((flow - bare) / flow, 3)
+
+    pairs = [rounds[i:i + 2] for i in range(0, len(rounds), 2)]
+    return {"round_s": round(mean["flow"], 2), "bare_round_s": round(mean["bare"], 2),
+            "orchestration_fraction": fraction(mean["bare"], mean["flow"]),
+            "pair_fractions": [fraction(*(next(r["round_s"] for r in p if r["role"] == k) for k in ("bare", "flow")))
+                               for p in pairs],
+            "order": ", ".join(r["role"] for r in rounds), "rounds_s": [r["round_s"] for r in rounds],
+            "steal": [r["steal"] for r in rounds], "cpu_s": [r["cpu_s"] for r in rounds],
+            "stages_flow_s": stages(by["flow"]), "stages_bare_s": stages(by["bare"]),
+            "status_flow": [r.get("status") for r in by["flow"]], "gates": [r["gate"] for r in rounds]}
+
+
+def abba(argv: list[str], profile: str) -> dict:
+    """Bare, flow, flow, bare: each `python -m bench.round ... --only KIND` in its own process (its
+    own temporary store, task cache and clusters), its output passed through; `combine`d."""
+    rest, skip = [], False
+    for a in argv:  # everything but --order
+        if skip or a.startswith("--order="):
+            skip = False
+            continue
+        if a == "--order":
+            skip = True
+            continue
+        rest.append(a)
+    rounds, t0 = [], time.perf_counter()
+    for i, kind in enumerate(ABBA):
+        print(f"== round {i + 1} of {len(ABBA)}: {kind}", flush=True)
+        proc = subprocess.Popen([sys.executable, "-m", "bench.round", *rest, "--only", kind], stdout=subprocess.PIPE,
+                                text=True)
+        last = ""
+        for line in proc.stdout:
+            print(line, end="", flush=True)
+            last = line if line.strip() else last
+        if proc.wait() != 0:
+            raise SystemExit(f"bench.round: the {kind} round ({i + 1} of {len(ABBA)}) failed (exit {proc.returncode})")
+        rounds.append(json.loads(last))
+    out = {**combine(rounds), "mode": rounds[0]["mode"], "profile": profile,
+           "minutes": round((time.perf_counter() - t0) / 60, 1)}
+    print(f"bare {out['bare_round_s']:.2f} s, flow {out['round_s']:.2f} s (means of two each, {out['order']}); "
+          f"orchestration_fraction {out['orchestration_fraction']:.3f} (bare-flow {out['pair_fractions'][0]:.3f}, "
+          f"flow-bare {out['pair_fractions'][1]:.3f})")
+    print(json.dumps(out))
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     from sentinel import overrides as ov
     from sentinel.config import loop_config, profile_names
@@ -122,14 +187,17 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--checkpoint", default=None, help="W_base to start from (default: the committed smoke policy)")
     ap.add_argument("--cold", action="store_true",
                     help="read no cache: the round's measure runs too (default: served from W_base's round-0 row)")
-    ap.add_argument("--flow-first", action="store_true",
-                    help="run the flow round before the bare one (default: bare first); on a host whose speed drifts, "
-                         "run both orders and compare `orchestration_fraction`")
+    ap.add_argument("--order", choices=["ab", "ba", "abba"], default="ab",
+                    help="ab: the bare round, then the flow's; ba: the flow's first; abba: bare, flow, flow, bare, "
+                         "each in its own process, the means reported (a drift of the host's speed cancels)")
+    ap.add_argument("--only", choices=["bare", "flow"], default=None, help=argparse.SUPPRESS)  # one round of abba's
     args = ap.parse_args(argv)
     try:
         loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
         ap.error(str(e))
+    if args.order == "abba" and args.only is None:
+        return abba(sys.argv[1:] if argv is None else list(argv), args.profile)
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
                       SECL_CACHE=str(tmp / "cache"), SECL_WORK_DIR=str(tmp / "work"),
@@ -195,7 +263,21 @@ def main(argv: list[str] | None = None) -> dict:
                 gates["flow"] = g and gate_summary(g["promote"], g["reason"], g["test"])
                 return result, steal_fraction(cpu0, cpu_times())
 
-    if args.flow_first:
+    if args.only == "bare":  # one round of `abba`'s, in its own process: its JSON line
+        bare, measure_s, bare_steal = run_bare()
+        one = {"role": "bare", "round_s": round(sum(bare.values()), 2), "stages_s": {k: round(v, 2) for k, v in
+               bare.items()}, "steal": bare_steal, "cpu_s": roles["bare"], "gate": gates["bare"],
+               "mode": "cold" if args.cold else "steady", "measure_s": measure_s and round(measure_s, 2)}
+        print(json.dumps(one))
+        return one
+    if args.only == "flow":
+        out, flow_steal = run_flow()
+        one = {"role": "flow", "round_s": round(out["round_seconds"], 2), "stages_s": {k: round(v, 2) for k, v in
+               out["seconds"].items()}, "steal": flow_steal, "cpu_s": roles["flow"], "gate": gates["flow"],
+               "mode": "cold" if args.cold else "steady", "status": out["status"]}
+        print(json.dumps(one))
+        return one
+    if args.order == "ba":
         out, flow_steal = run_flow()
         bare, measure_s, bare_steal = run_bare()
     else:
@@ -223,7 +305,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = {"round_s": round(round_s, 2), "bare_round_s": round(bare_s, 2),
               "orchestration_fraction": round((round_s - bare_s) / round_s, 3),
               "mode": "cold" if args.cold else "steady",
-              "order": "flow, bare" if args.flow_first else "bare, flow",
+              "order": "flow, bare" if args.order == "ba" else "bare, flow",
               "measure_s": None if measure_s is None else round(measure_s, 2), "cold_round_s": round(cold_s, 2),
               "steal_bare": bare_steal, "steal_flow": flow_steal,
               "cpu_s_bare": roles.get("bare"), "cpu_s_flow": roles.get("flow"),
