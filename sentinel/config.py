@@ -298,6 +298,12 @@ class VerdictConfig(_Cfg):
                                    "after (the others keep the grid's count): the episodes go where the round "
                                    "decides something. Seeds 0.. of the dev namespace (`envs.seeds`), which "
                                    "neither selection nor collection use.", le=seeds.MAX_EPISODES)
+    boundary_pairs: int = Field(0, ge=0, le=seeds.MAX_EPISODES * 64, description="The boundary's pooled evaluation "
+                                "episodes, before and after: each boundary setting gets ceil(boundary_pairs / "
+                                "boundary size) of them, at most `boundary_episodes` and at least the grid's count, "
+                                "so a boundary the frontier grew keeps the pooled verdict's pairs and does not make "
+                                "the round's evaluation cost more (sentinel/secl/measure.py `boundary_budget`). "
+                                "0: `boundary_episodes` each.")
     bootstrap: int = Field(10_000, gt=0, description="Resamples of the paired bootstrap interval.")
 
 

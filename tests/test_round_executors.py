@@ -91,6 +91,18 @@ def test_a_round_that_collects_nothing_ends_before_training(tmp_path):
     assert all(r.episodes == cfg.verdict.boundary_episodes for r in out.before)  # topped up to the verdict's count
 
 
+def test_a_pooled_boundary_budget_spreads_the_verdicts_episodes_over_the_boundary(tmp_path):
+    """`verdict.boundary_pairs`: the boundary's pooled episodes stay put as it grows: each setting
+    gets the pooled count over the boundary's size, at most `boundary_episodes`, at least the grid's."""
+    assert measure.boundary_budget(60, 0, 9) == 60                 # off: boundary_episodes each
+    assert measure.boundary_budget(60, 360, 6) == 60 and measure.boundary_budget(60, 360, 9) == 40
+    assert measure.boundary_budget(60, 360, 4) == 60 and measure.boundary_budget(60, 100, 3) == 34  # capped; rounded up
+    cfg = loop_config("smoke", {"verdict.boundary_episodes": 8, "verdict.boundary_pairs": 21})
+    ss = measure.grid_settings(load_grid(cfg.grid), cfg.eval_episodes)
+    out = run_round(cfg, ss, Model("ck", "d"), 1, tmp_path, Recorder(fake_jobs))
+    assert len(out.boundary) == 3 and all(r.episodes == 7 for r in out.before)  # ceil(21 / 3): grid's 6 < 7 < 8
+
+
 class Lazy(Future):
     """A future that notes in `events` when its result is taken."""
 

@@ -60,6 +60,15 @@ def merge_extensions(results: list[SettingResult], more: list[SettingResult]) ->
     return [r.merged(extra[r.setting]) if r.setting in extra else r for r in results]
 
 
+def boundary_budget(boundary_episodes: int, boundary_pairs: int, size: int) -> int:
+    """Evaluation episodes of each of `size` boundary settings (`verdict.boundary_episodes`, or with
+    `verdict.boundary_pairs` > 0 that pooled count spread over them, at most `boundary_episodes`;
+    a setting never gets fewer than the grid's count: `extension_jobs` tops up only what is short)."""
+    if not boundary_pairs or not size:
+        return boundary_episodes
+    return min(boundary_episodes, -(-boundary_pairs // size))
+
+
 def submit_topup(executor: Executor, model: Model, before: list[SettingResult], settings: list[Setting],
                  names: list[str], episodes: int, rollout: RolloutConfig | None = None) -> list:
     """The deployed model's extra "before" episodes: the settings in `names` topped up to `episodes`."""

@@ -67,7 +67,7 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
     round trains on its own and up to that many of theirs per setting it did not collect in."""
     log = log or NullLog()
     clock = clock or Clock(log)
-    timeout_s, rollout, extra = cfg.timeouts.task_s, cfg.rollout, cfg.verdict.boundary_episodes
+    timeout_s, rollout = cfg.timeouts.task_s, cfg.rollout
 
     growth, grid = None, list(settings)
     plan = schedule.plan(grid, history, round_, cfg)
@@ -126,6 +126,7 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         return end("empty-boundary", f"no setting has {cfg.secl.tau_low} <= SR <= {cfg.secl.tau_high}; "
                    "nothing to learn", before=before)
     chosen = [s for s in settings if s.name in boundary]
+    extra = measure.boundary_budget(cfg.verdict.boundary_episodes, cfg.verdict.boundary_pairs, len(boundary))
     with clock("collect"):  # beside it, the verdict's extra "before" episodes: boundary settings get more
         rest = [s for s in chosen if s.name not in early]
         more = dict(zip([s.name for s in rest], collect.submit(executor, deployed, rest, cfg, round_, attempt, log)))
