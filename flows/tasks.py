@@ -13,10 +13,13 @@ not on the file's path.
 
 Each fan-out task is retried once (a timed-out or crashed attempt gets a fresh one); the flow's
 executor (flows/executor.py) sets `timeout_seconds` from `config.timeouts.task_s` when it submits
-them (`bounded`).
+them (`bounded`). Dask runs them in worker threads, where Prefect's timeout cannot interrupt a
+blocking call and says so on every task run; that warning is kept once per process (`OnceFilter`):
+a hang Python cannot interrupt is the flow's to abandon (docs/operations.md).
 """
 from __future__ import annotations
 
+import logging
 from datetime import timedelta
 
 from prefect import task
@@ -32,6 +35,25 @@ from sentinel.secl.executor import Model
 
 CACHED = dict(cache_policy=(INPUTS + TASK_SOURCE) - "checkpoint" - "out_dir" - "artifact_uri", persist_result=True,
               cache_expiration=timedelta(days=30))
+
+
+class OnceFilter(logging.Filter):
+    """Lets the first record whose message starts with `prefix` through, drops the ones after it."""
+
+    def __init__(self, prefix: str):
+        super().__init__()
+        self.prefix, self.seen = prefix, False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not str(record.msg).startswith(self.prefix):
+            return True
+        first, self.seen = not self.seen, True
+        return first
+
+
+THREAD_TIMEOUT = "Timeout of %s seconds configured for this task, but the task is running in a worker thread"
+if not any(isinstance(f, OnceFilter) for f in logging.getLogger("prefect.task_runs").filters):
+    logging.getLogger("prefect.task_runs").addFilter(OnceFilter(THREAD_TIMEOUT))
 
 
 def bounded(task_, timeout_s: float):
