@@ -77,14 +77,6 @@ class MlflowRoundLog:
         self.rnd.info["boundary"] = boundary
         print(f"boundary ({tau_low} <= SR <= {tau_high}): {boundary or 'none'}")
 
-    def rehearsed(self, names: list[str]) -> None:
-        """Flagged settings outside the band that the round trains on again (`selection.rehearse`):
-        `select/rehearsed` and the tag `secl.rehearsed`."""
-        self._metrics({"select/rehearsed": len(names)})
-        self.client.set_tag(self.run_id, "secl.rehearsed", ",".join(names))
-        self.rnd.info["rehearsed"] = names
-        print(f"rehearsal (flagged: dropped at least schedule.flag_drop below their recent mean): {', '.join(names)}")
-
     def frontier(self, growth, measured: list) -> None:
         """The frontier stage: the admitted settings' measure (`measure/sr/*`, as the grid's), every
         screened proposal's episodes (`frontier/screened.json`), the admissions (`frontier/admitted.json`:

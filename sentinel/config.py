@@ -283,12 +283,6 @@ class SelectionConfig(_Cfg):
                               "trained (ties in grid order); the rest wait for a later round. A round's cost follows "
                               "its boundary (collection, the verdict's extra episodes), so this bounds it on a grid "
                               "that keeps growing. 0: no cap. At least `frontier.min_settings`.")
-    rehearse: bool = Field(False, description="A setting the schedule flags (its last SR at least "
-                           "`schedule.flag_drop` below the mean of its `schedule.reference` measurements before: "
-                           "forgetting) joins the round's boundary wherever its SR lies, so a mastered setting that "
-                           "slipped is collected in, learnt again and judged with the boundary, not in the gate's "
-                           "mastered set (sentinel/secl/select.py `rehearsed`); it comes after the frontier's "
-                           "admissions and is kept first under `max_boundary`. Parked settings are not rehearsed.")
 
 
 class VerdictConfig(_Cfg):

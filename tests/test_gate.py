@@ -166,14 +166,3 @@ def test_gate_config_errors_name_the_field():
         GateConfig(min_pairs=100, max_pairs=50)
     with pytest.raises(ValueError, match="boundary"):
         GateConfig(boundary="better")
-
-
-def test_a_rehearsed_setting_is_logged_and_judged_with_the_boundary(run):
-    """`selection.rehearse`: the round run names the rehearsed settings, and a rehearsed setting
-    is a boundary setting for the verdict, not one of the gate's mastered settings."""
-    client, rnd, log = run
-    log.rehearsed(["m1"])
-    r = client.get_run(rnd.run_id)
-    assert r.data.tags["secl.rehearsed"] == "m1" and r.data.metrics["select/rehearsed"] == 1.0
-    assert rnd.info["rehearsed"] == ["m1"]
-    assert gate.mastered_settings(BEFORE, ["b1", "m1"], GateConfig()) == ["m2"]

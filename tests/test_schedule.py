@@ -202,33 +202,3 @@ def test_a_capped_boundary_keeps_what_is_collecting_then_the_never_and_least_rec
     assert select.capped(boundary, trained, 0) == boundary and select.capped(boundary, trained, 5) == boundary
     with pytest.raises(ValueError, match=r"selection.max_boundary \(4\) must be at least frontier.min_settings \(9\)"):
         loop_config("frontier", {"selection.max_boundary": 4})
-
-
-def test_a_flagged_setting_above_the_band_is_rehearsed_only_when_asked(tmp_path):
-    """`selection.rehearse`: a mastered setting whose last SR fell `schedule.flag_drop` below its
-    recent mean joins the boundary and is collected in, even above the band and with every setting
-    measured (rotation off); a capped boundary keeps it first; without the field nothing changes."""
-    from sentinel.secl import select
-
-    names = [s.name for s in GRID]
-    band, slipped = names[:3], names[5]
-    full = {n: (0.5 if n in band else 1.0) for n in names}
-    h = history({0: full, 1: full, 2: {**full, slipped: 0.85}})  # 1.0, 1.0 -> 0.85: flagged, still above 0.8
-    plan = schedule.plan(GRID, h, 3, loop_config("default"))
-    assert plan.full and plan.flagged == [slipped]
-    c = {"selection.rule": "fixed", "selection.rehearse": True}
-    jobs = Jobs(mastered=set(names) - set(band))
-    out = run_round(loop_config("default", c), GRID, Model("ck", "d"), 3, tmp_path / "on", jobs, history=h)
-    assert out.boundary == [*band, slipped]
-    assert {n for k, n in jobs.seen if k == "collect"} == {*band, slipped}
-    jobs = Jobs(mastered=set(names) - set(band))
-    out = run_round(loop_config("default", {"selection.rule": "fixed"}), GRID, Model("ck", "d"), 3, tmp_path / "off",
-                    jobs, history=h)
-    assert out.boundary == band and slipped not in {n for k, n in jobs.seen if k == "collect"}
-    capped = run_round(loop_config("default", {**c, "selection.max_boundary": 2}), GRID, Model("ck", "d"), 3,
-                       tmp_path / "cap", Jobs(mastered=set(names) - set(band)), history=h,
-                       boundaries={1: band[:1], 2: band[1:2]})
-    assert capped.boundary == [band[2], slipped]  # the rehearsed first, then the never trained
-    # already in the boundary, parked, or not measured this round: not rehearsed (again)
-    assert select.rehearsed([band[0], slipped], band, names, parked_=[slipped]) == []
-    assert select.rehearsed([slipped], band, [n for n in names if n != slipped]) == []

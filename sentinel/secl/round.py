@@ -1,7 +1,7 @@
 """One SECL round, as a plain function: the algorithm in order.
 
     [schedule] -> measure -> select (+ collection in each setting its test has put in the boundary, beside
-            the tests still running) -> [frontier] -> [rehearse] -> collect (the rest, + the boundary's extra "before"
+            the tests still running) -> [frontier] -> collect (the rest, + the boundary's extra "before"
             episodes beside it) -> [replay] -> train -> [evaluate_online] -> fuse -> evaluate (+ the videos beside it)
             -> verdict
 
@@ -98,9 +98,9 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         if sure is None or s.name in sure:
             (early[s.name],) = collect.submit(executor, deployed, [s], cfg, round_, attempt, log)
 
-    parked = select.parked(history, boundaries, cfg)
     with clock("select_boundary"):  # and, beside what is left of it, collection where it has decided
-        boundary = select.select(executor, deployed, before, settings, cfg, log, parked, on_inside=start_collecting)
+        boundary = select.select(executor, deployed, before, settings, cfg, log,
+                                 select.parked(history, boundaries, cfg), on_inside=start_collecting)
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
             growth = frontier_.grow(executor, deployed, before, grid, cfg, round_, timeout_s,
@@ -112,14 +112,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             log.frontier(growth, admitted)
             if growth.admitted:
                 log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
-    rehearse = select.rehearsed(plan.flagged, boundary, [s.name for s in settings], parked) \
-        if cfg.selection.rehearse else []
-    if rehearse:  # flagged (forgetting) outside the band: learnt again, after the frontier has had its say
-        boundary = [*boundary, *rehearse]
-        log.rehearsed(rehearse)
-        log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
     if cap and len(boundary) > cap:  # the rest wait for a later round
-        boundary = select.capped(boundary, boundaries, cap, keep=[*early, *rehearse])
+        boundary = select.capped(boundary, boundaries, cap, keep=list(early))
         print(f"boundary capped at selection.max_boundary = {cap}: {', '.join(boundary)}")
         log.boundary(boundary, cfg.secl.tau_low, cfg.secl.tau_high)
     if not boundary:

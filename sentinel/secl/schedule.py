@@ -39,7 +39,7 @@ class Plan:
 
     active: list[Setting]
     watched: list[str] = field(default_factory=list)   # unmeasured, near the band, or flagged
-    flagged: list[str] = field(default_factory=list)   # dropped below their recent mean (watched, if rotating)
+    flagged: list[str] = field(default_factory=list)   # among the watched: dropped below their recent mean
     rotated: list[str] = field(default_factory=list)   # the rest's least recently measured
     skipped: list[str] = field(default_factory=list)   # not measured this round
     full: bool = True                                   # every setting (rotation off, or a full round)
@@ -67,26 +67,20 @@ def last_measured(history: pd.DataFrame | None, reference: int = 3) -> dict[str,
     return out
 
 
-def dropped(seen: dict[str, tuple[int, float, float]], name: str, flag_drop: float) -> bool:
-    """Whether `name`'s last measured SR is at least `flag_drop` below its reference (`last_measured`)."""
-    return name in seen and seen[name][2] - seen[name][1] >= flag_drop - 1e-9
-
-
 def plan(settings: list[Setting], history: pd.DataFrame | None, round_: int, cfg: LoopConfig) -> Plan:
-    """The settings round `round_` measures (see the module's docstring). A round that measures every
-    setting still names the flagged ones (`selection.rehearse` trains on them)."""
+    """The settings round `round_` measures (see the module's docstring)."""
     sc = cfg.schedule
-    seen = last_measured(history, sc.reference)
     if sc.rotate == 0 or (sc.full_every and round_ % sc.full_every == 0):
-        return Plan(list(settings), flagged=[s.name for s in settings if dropped(seen, s.name, sc.flag_drop)])
+        return Plan(list(settings))
     lo, hi = cfg.secl.tau_low - sc.margin, cfg.secl.tau_high + sc.margin
+    seen = last_measured(history, sc.reference)
     watched, flagged, rest = [], [], []
     for i, s in enumerate(settings):
         if s.name not in seen:
             watched.append(s.name)
             continue
         when, sr, ref = seen[s.name]
-        if dropped(seen, s.name, sc.flag_drop):
+        if ref - sr >= sc.flag_drop - 1e-9:
             flagged.append(s.name)
             watched.append(s.name)
         elif lo <= sr <= hi:

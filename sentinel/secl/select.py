@@ -57,17 +57,6 @@ def capped(boundary: list[str], boundaries: dict[int, list[str]] | None, cap: in
     return [n for n in boundary if n in kept]
 
 
-def rehearsed(flagged: list[str], boundary: list[str], measured: list[str],
-              parked_: list[str] | tuple[str, ...] = ()) -> list[str]:
-    """Settings the round trains on again though the band did not choose them (`selection.rehearse`):
-    the schedule's flagged ones (`schedule.plan`: last SR at least `schedule.flag_drop` below the mean
-    of the measurements before; forgetting), measured this round, not in `boundary` and not parked.
-    Mostly settings still above the band: a mastered setting that slipped is learnt again before it
-    falls into the band, as a rehearsal of what the lineage is forgetting. In `measured`'s order."""
-    flag, skip = set(flagged), set(boundary) | set(parked_)
-    return [n for n in measured if n in flag and n not in skip]
-
-
 def sequential_rule(cfg: LoopConfig) -> dict:
     """The SPRT's fields for a measure job (its batch is the worker's K)."""
     return {"tau_low": cfg.secl.tau_low, "tau_high": cfg.secl.tau_high, "delta": cfg.selection.delta,
