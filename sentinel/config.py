@@ -558,6 +558,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
         "loop": {"variant": "frontier", "frontier.min_settings": 9, "frontier.held_out": 8, "frontier.stall_rounds": 2,
                  "schedule.rotate": 6, "schedule.max_measured": 20, "selection.max_boundary": 9,
                  "collect.replay": 16,  # every setting trained before stays in the training set (bench.forgetting)
+                 "verdict.boundary_pairs": 360,  # a grown boundary's verdict costs no more (bench.grown)
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },
