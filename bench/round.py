@@ -145,18 +145,9 @@ def combine(rounds: list[dict]) -> dict:
             "status_flow": [r.get("status") for r in by["flow"]], "gates": [r["gate"] for r in rounds]}
 
 
-def abba(argv: list[str], profile: str) -> dict:
-    """Bare, flow, flow, bare: each `python -m bench.round ... --only KIND` in its own process (its
+def abba(rest: list[str], profile: str) -> dict:
+    """Bare, flow, flow, bare: each `python -m bench.round REST --only KIND` in its own process (its
     own temporary store, task cache and clusters), its output passed through; `combine`d."""
-    rest, skip = [], False
-    for a in argv:  # everything but --order
-        if skip or a.startswith("--order="):
-            skip = False
-            continue
-        if a == "--order":
-            skip = True
-            continue
-        rest.append(a)
     rounds, t0 = [], time.perf_counter()
     for i, kind in enumerate(ABBA):
         print(f"== round {i + 1} of {len(ABBA)}: {kind}", flush=True)
@@ -197,7 +188,9 @@ def main(argv: list[str] | None = None) -> dict:
     except ValueError as e:
         ap.error(str(e))
     if args.order == "abba" and args.only is None:
-        return abba(sys.argv[1:] if argv is None else list(argv), args.profile)
+        rest = ["--profile", args.profile, *(a for o in args.overrides for a in ("--set", o)),
+                *(["--checkpoint", args.checkpoint] if args.checkpoint else []), *(["--cold"] if args.cold else [])]
+        return abba(rest, args.profile)
     tmp = Path(tempfile.mkdtemp(prefix="secl-bench-round-"))
     os.environ.update(PREFECT_HOME=str(tmp / "prefect"), PREFECT_LOCAL_STORAGE_PATH=str(tmp / "storage"),
                       SECL_CACHE=str(tmp / "cache"), SECL_WORK_DIR=str(tmp / "work"),
@@ -263,18 +256,16 @@ def main(argv: list[str] | None = None) -> dict:
                 gates["flow"] = g and gate_summary(g["promote"], g["reason"], g["test"])
                 return result, steal_fraction(cpu0, cpu_times())
 
-    if args.only == "bare":  # one round of `abba`'s, in its own process: its JSON line
-        bare, measure_s, bare_steal = run_bare()
-        one = {"role": "bare", "round_s": round(sum(bare.values()), 2), "stages_s": {k: round(v, 2) for k, v in
-               bare.items()}, "steal": bare_steal, "cpu_s": roles["bare"], "gate": gates["bare"],
-               "mode": "cold" if args.cold else "steady", "measure_s": measure_s and round(measure_s, 2)}
-        print(json.dumps(one))
-        return one
-    if args.only == "flow":
-        out, flow_steal = run_flow()
-        one = {"role": "flow", "round_s": round(out["round_seconds"], 2), "stages_s": {k: round(v, 2) for k, v in
-               out["seconds"].items()}, "steal": flow_steal, "cpu_s": roles["flow"], "gate": gates["flow"],
-               "mode": "cold" if args.cold else "steady", "status": out["status"]}
+    if args.only is not None:  # one round of `abba`'s, in its own process: its JSON line
+        if args.only == "bare":
+            stages, measure_s, steal = run_bare()
+            extra = {"round_s": sum(stages.values()), "measure_s": measure_s and round(measure_s, 2)}
+        else:
+            out, steal = run_flow()
+            stages, extra = out["seconds"], {"round_s": out["round_seconds"], "status": out["status"]}
+        one = {"role": args.only, **extra, "round_s": round(extra["round_s"], 2),
+               "stages_s": {k: round(v, 2) for k, v in stages.items()}, "steal": steal, "cpu_s": roles[args.only],
+               "gate": gates[args.only], "mode": "cold" if args.cold else "steady"}
         print(json.dumps(one))
         return one
     if args.order == "ba":

@@ -52,8 +52,7 @@ class OnceFilter(logging.Filter):
 
 
 THREAD_TIMEOUT = "Timeout of %s seconds configured for this task, but the task is running in a worker thread"
-if not any(isinstance(f, OnceFilter) for f in logging.getLogger("prefect.task_runs").filters):
-    logging.getLogger("prefect.task_runs").addFilter(OnceFilter(THREAD_TIMEOUT))
+logging.getLogger("prefect.task_runs").addFilter(OnceFilter(THREAD_TIMEOUT))  # this module is imported once a process
 
 
 def bounded(task_, timeout_s: float):
