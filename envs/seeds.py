@@ -11,7 +11,8 @@ make two stages meet. Setting seeds are below `SETTING_SEED_LIMIT`, so an env se
     namespace   offsets                          read by
     dev         [0, 50,000)                      the round's measure, the verdict, the gate's extensions,
                                                  videos, the final evaluation's dev column: all that decides
-    selection   [50,000, 100,000)                the sequential boundary selection
+    selection-fixed [50,000, 100,000)            the sequential boundary selection with `selection.fresh_starts`
+                                                 off: every round on the same starts (the layout before fresh ones)
     confirm     [100,000, 200,000)               re-measures that confirm a finding selected on dev seeds
                                                  (bench.forgetting: each setting's best round against the last;
                                                  a final evaluation `--final confirm`); decides nothing
@@ -20,6 +21,10 @@ make two stages meet. Setting seeds are below `SETTING_SEED_LIMIT`, so an env se
     frontier    [12,000,000, 20,000,000)         reserved: screening proposed settings
     collection  [20,000,000, 1,620,000,000)      the policy's collection and the expert control's: a block
                                                  of 10,000 per (replicate, round, attempt)
+    selection   [1,700,000,000, 1,860,000,000)   the sequential boundary selection: a block of 10,000 per
+                                                 (replicate, round), so each round's test has its own starts
+                                                 and its misclassifications are independent across rounds
+                                                 (a retry of a rejected round re-selects on its round's block)
     test        [2,000,000,000, 2,000,100,000)   the sealed test block: only a final evaluation `--final test`
 
 The dev block's first offsets are the seeds every result before this module was reported on (and
@@ -31,9 +36,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 __all__ = ["ATTEMPTS", "BLOCKS", "COLLECTION", "COLLECT_BLOCK", "CONFIRM", "DEMOS", "DEV", "ECGEN", "FRONTIER",
-           "LAYOUT", "MAX_EPISODES", "REPLICATES", "ROUNDS", "SELECTION", "SETTING_SEED_LIMIT", "TEST", "Namespace",
-           "SeedRangeError", "block", "block_offset", "check_layout", "collection_block", "collection_offset",
-           "ecgen_offset", "namespace_of", "train_seed"]
+           "LAYOUT", "MAX_EPISODES", "REPLICATES", "ROUNDS", "SELECTION", "SELECTION_FIXED", "SETTING_SEED_LIMIT",
+           "TEST", "Namespace", "SeedRangeError", "block", "block_offset", "check_layout", "collection_block",
+           "collection_offset", "ecgen_offset", "namespace_of", "selection_offset", "train_seed"]
 
 SETTING_SEED_LIMIT = 2**20
 """A setting's own `seed` is below this (envs/settings.py validates it)."""
@@ -77,14 +82,15 @@ class Namespace(NamedTuple):
 
 
 DEV = Namespace("dev", 0, 50_000)
-SELECTION = Namespace("selection", 50_000, 50_000)
+SELECTION_FIXED = Namespace("selection-fixed", 50_000, 50_000)
 CONFIRM = Namespace("confirm", 100_000, 100_000)
 DEMOS = Namespace("demos", 1_000_000, 1_000_000)
 ECGEN = Namespace("ecgen", 2_000_000, ECGEN_SEEDS * ECGEN_STRIDE)
 FRONTIER = Namespace("frontier", 12_000_000, 8_000_000)
 COLLECTION = Namespace("collection", 20_000_000, REPLICATES * ROUNDS * ATTEMPTS * COLLECT_BLOCK)
+SELECTION = Namespace("selection", 1_700_000_000, REPLICATES * ROUNDS * MAX_EPISODES)
 TEST = Namespace("test", 2_000_000_000, 100_000)
-LAYOUT: tuple[Namespace, ...] = (DEV, SELECTION, CONFIRM, DEMOS, ECGEN, FRONTIER, COLLECTION, TEST)
+LAYOUT: tuple[Namespace, ...] = (DEV, SELECTION_FIXED, CONFIRM, DEMOS, ECGEN, FRONTIER, COLLECTION, SELECTION, TEST)
 BY_NAME = {ns.name: ns for ns in LAYOUT}
 BLOCKS = ("dev", "confirm", "test")
 """The blocks a final evaluation can read: dev (what decided), confirm (fresh starts that no decision
@@ -131,6 +137,19 @@ def collection_block(replicate: int, round_: int, attempt: int, fresh_starts: bo
         raise SeedRangeError(f"collection round must be in [1, {ROUNDS}], got {round_}")
     round_slot = max(round_, 1) - 1 if fresh_starts else 0
     return (replicate * ROUNDS + round_slot) * ATTEMPTS + attempt
+
+
+def selection_offset(replicate: int, round_: int, fresh_starts: bool = True) -> int:
+    """First offset of the boundary selection's starts in round `round_` of replicate `replicate`
+    (`MAX_EPISODES` of them, the most a setting's SPRT may ask). Fresh starts: a block of its own per
+    (replicate, round); otherwise the same starts for every round and replicate (`SELECTION_FIXED`)."""
+    if not fresh_starts:
+        return SELECTION_FIXED.offset(0, MAX_EPISODES)
+    if not 0 <= replicate < REPLICATES:
+        raise SeedRangeError(f"selection replicate must be in [0, {REPLICATES}), got {replicate}")
+    if not 1 <= max(round_, 1) <= ROUNDS:
+        raise SeedRangeError(f"selection round must be in [1, {ROUNDS}], got {round_}")
+    return SELECTION.offset((replicate * ROUNDS + max(round_, 1) - 1) * MAX_EPISODES, MAX_EPISODES)
 
 
 def block_offset(block: int) -> int:

@@ -278,6 +278,12 @@ class SelectionConfig(_Cfg):
         "evaluation seeds (no new episodes, but the verdict then judges on the seeds that chose the boundary).")
     delta: float = Field(0.15, gt=0, lt=0.5, description="Half-width of the SPRT's indifference zone at each edge.")
     alpha: float = Field(0.05, gt=0, lt=0.5, description="Error rate of each one-sided SPRT.")
+    fresh_starts: bool = Field(True, description="Each round's test runs on its own block of starts (`envs.seeds."
+                               "selection_offset`: per replicate and round; a retry re-selects on its round's), so a "
+                               "setting misclassified in one round is not misclassified again for the same starts. "
+                               "Off: every round on the same starts, as before it (a mastered pull setting whose "
+                               "first 8 selection starts held 3 hard ones was put in the boundary in 4 of 10 rounds "
+                               "of a frontier run, and its collection then succeeded on 96 of 96 attempts).")
     max_boundary: int = Field(0, ge=0, le=1024, description="Most boundary settings one round trains on (the "
                               "frontier's admissions included): the never trained first, then the least recently "
                               "trained (ties in grid order); the rest wait for a later round. A round's cost follows "

@@ -429,3 +429,14 @@ def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
         sets = list(sets)
         assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), (name, lineage)
     assert collect.run_id.nunique() >= 3  # the loop's rounds, the reruns' and both replicates'
+    # each round selects on its own starts (`selection.fresh_starts`); a retry re-selects on its round's
+    rounds = {r.info.run_id: (r.data.tags.get("secl.model_name"), r.data.tags.get("secl.round"))
+              for r in client.search_runs([exp], "tags.`secl.kind` = 'round'")}
+    select = every[(every.stage == "select/episodes.json") & every.run_id.isin(list(rounds))]
+    select = select.assign(lineage=select.run_id.map(lambda i: rounds[i][0]),
+                           round=select.run_id.map(lambda i: rounds[i][1]))
+    by_round = select.groupby(["setting", "lineage", "round"])["seed"].apply(set)
+    for (name, lineage), sets in by_round.groupby(level=[0, 1]):
+        sets = list(sets)
+        assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), (name, lineage)
+    assert select.groupby("lineage")["round"].nunique().max() >= 2

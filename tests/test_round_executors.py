@@ -10,6 +10,7 @@ from multiprocessing import get_context
 
 import pytest
 
+from envs import seeds
 from envs.settings import load_grid
 from sentinel.boundary import Episode, SettingResult
 from sentinel.config import RolloutConfig, loop_config
@@ -167,8 +168,8 @@ def test_in_process_and_process_pool_executors_give_identical_results():
 
     def run(ex):
         fixed = [f.result() for f in measure.submit(ex, model, jobs, rollout)]
-        seq = [f.result() for f in measure.submit(ex, model, [(ss[1].model_copy(update={"episodes": 4}), 50_000)],
-                                                  rollout, rule)]
+        sel = (ss[1].model_copy(update={"episodes": 4}), seeds.selection_offset(0, 1))
+        seq = [f.result() for f in measure.submit(ex, model, [sel], rollout, rule)]
         (stats,) = [f.result() for f in collect.submit(ex, model, ss[:1], cfg.model_copy(update={
             "collect": cfg.collect.model_copy(update={"starts": 2, "attempts": 1})}), 1, 0, NullLog())]
         return ([r.model_dump(exclude={"seconds"}) for r in fixed + seq],

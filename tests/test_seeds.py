@@ -28,8 +28,12 @@ def test_every_offset_maps_back_to_its_namespace():
 
 
 def test_an_index_past_its_namespace_is_refused_with_the_namespace_named():
-    with pytest.raises(seeds.SeedRangeError, match="'selection' holds 50000"):
-        seeds.SELECTION.offset(49_999, 2)
+    with pytest.raises(seeds.SeedRangeError, match="'selection-fixed' holds 50000"):
+        seeds.SELECTION_FIXED.offset(49_999, 2)
+    with pytest.raises(seeds.SeedRangeError, match="selection round must be in"):
+        seeds.selection_offset(0, seeds.ROUNDS + 1)
+    with pytest.raises(seeds.SeedRangeError, match="selection replicate must be in"):
+        seeds.selection_offset(seeds.REPLICATES, 1)
     with pytest.raises(seeds.SeedRangeError, match="attempt must be in"):
         seeds.collection_block(0, 2, seeds.ATTEMPTS)
     with pytest.raises(seeds.SeedRangeError, match="replicate must be in"):
@@ -55,6 +59,24 @@ def test_no_replicate_round_or_attempt_shares_a_collection_block_and_all_stay_in
     assert seeds.collection_block(1, 3, 0, fresh_starts=False) != seeds.collection_block(0, 3, 0, fresh_starts=False)
 
 
+def test_each_round_and_replicate_selects_on_its_own_starts_unless_fresh_starts_is_off():
+    """A setting's whole SPRT budget (up to MAX_EPISODES) fits in its block; no two (replicate,
+    round) blocks meet; without fresh starts every round reads the same fixed starts."""
+    from envs.settings import MAX_EPISODES
+
+    corners = [(r, k) for r in (0, 1, seeds.REPLICATES - 1) for k in (1, 2, 3, seeds.ROUNDS)]
+    firsts = {c: seeds.selection_offset(*c) for c in corners}
+    spans = sorted((f, f + MAX_EPISODES) for f in firsts.values())
+    assert len(spans) == len(corners)
+    assert all(a_stop <= b_start for (_, a_stop), (b_start, _) in itertools.pairwise(spans))
+    for first, stop in spans:
+        assert seeds.namespace_of(first) == seeds.namespace_of(stop - 1) == "selection"
+    assert seeds.selection_offset(0, 0) == seeds.selection_offset(0, 1)  # round 0 (no round yet) reads round 1's
+    fixed = {seeds.selection_offset(r, k, fresh_starts=False) for r, k in corners}
+    assert fixed == {seeds.SELECTION_FIXED.start}
+    assert seeds.namespace_of(seeds.SELECTION_FIXED.start + MAX_EPISODES - 1) == "selection-fixed"
+
+
 def test_the_config_bounds_what_the_dev_and_selection_namespaces_must_hold():
     """Every evaluation reads dev offsets [0, episodes + the gate's extensions), selection [0, episodes):
     with the validators' caps both stay inside their namespaces."""
@@ -66,7 +88,7 @@ def test_the_config_bounds_what_the_dev_and_selection_namespaces_must_hold():
                    cap(type(loop_config("default").verdict).model_fields["boundary_episodes"])) \
         + cap(type(loop_config("default").gate).model_fields["max_pairs"])
     assert dev_need <= seeds.DEV.size
-    assert MAX_EPISODES <= seeds.SELECTION.size
+    assert MAX_EPISODES <= seeds.SELECTION_FIXED.size
     assert fields["replicate"].metadata and loop_config("default", {"replicate": seeds.REPLICATES - 1}).replicate
     with pytest.raises(ValueError, match="replicate"):
         loop_config("default", {"replicate": seeds.REPLICATES})

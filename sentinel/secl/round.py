@@ -100,7 +100,7 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
 
     with clock("select_boundary"):  # and, beside what is left of it, collection where it has decided
         boundary = select.select(executor, deployed, before, settings, cfg, log,
-                                 select.parked(history, boundaries, cfg), on_inside=start_collecting)
+                                 select.parked(history, boundaries, cfg), on_inside=start_collecting, round_=round_)
     if len(boundary) < cfg.frontier.min_settings:  # a boundary run dry: new settings at its edges
         with clock("frontier"):
             growth = frontier_.grow(executor, deployed, before, grid, cfg, round_, timeout_s,

@@ -1,8 +1,9 @@
 """Boundary selection: the settings the round learns in, those whose SR lies in [tau_low, tau_high].
 
 `selection.rule = sequential` (default): each setting measured on the selection seed namespace
-(`envs.seeds.SELECTION`), stopped by an SPRT once its class is decided (sentinel/sequential.py),
-so the verdict's held-out seeds never choose the boundary. `fixed`: the SR of the round's measure.
+(`envs.seeds.selection_offset`: a block of starts per replicate and round), stopped by an SPRT once
+its class is decided (sentinel/sequential.py), so the verdict's held-out seeds never choose the
+boundary. `fixed`: the SR of the round's measure.
 """
 from __future__ import annotations
 
@@ -65,19 +66,20 @@ def sequential_rule(cfg: LoopConfig) -> dict:
 
 def select(executor: Executor, model: Model, before: list[SettingResult], settings: list[Setting],
            cfg: LoopConfig, log: RoundLog, parked_: list[str] | tuple[str, ...] = (),
-           on_inside: Callable[[Setting], None] | None = None) -> list[str]:
+           on_inside: Callable[[Setting], None] | None = None, round_: int = 1) -> list[str]:
     """The boundary settings' names, in grid order, less those in `parked_` (`parked`).
 
     `on_inside(setting)` (sequential rule): called for each boundary setting as soon as its own
     test has decided "inside", while the others are still measured (the round starts collecting
-    there); results are taken in the order they were submitted (longest first)."""
+    there); results are taken in the order they were submitted (longest first). `round_`: the round
+    whose block of selection starts the test runs on (`selection.fresh_starts`)."""
     lo, hi = cfg.secl.tau_low, cfg.secl.tau_high
     if cfg.selection.rule == "fixed":
         boundary = select_boundary(before, lo, hi)
     else:
         budgets = {s.name: s.episodes for s in settings}
-        futures = measure.submit(executor, model, [(s, seeds.SELECTION.offset(0, max(budgets.values())))
-                                                   for s in settings], cfg.rollout, sequential_rule(cfg))
+        first = seeds.selection_offset(cfg.replicate, round_, cfg.selection.fresh_starts)
+        futures = measure.submit(executor, model, [(s, first) for s in settings], cfg.rollout, sequential_rule(cfg))
         results: list[SettingResult | None] = [None] * len(settings)
         for i in longest_first([{"setting": s} for s in settings]):  # the order they were submitted in
             (results[i],) = gather([futures[i]], cfg.timeouts.task_s)
