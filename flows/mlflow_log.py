@@ -179,6 +179,24 @@ class MlflowRoundLog:
         print(f"replay: {sum(replayed.per_setting.values())} trajectories of {len(replayed.per_setting)} earlier "
               f"setting(s) beside the round's own; training set {ds.episodes} trajectories, digest {ds.digest}")
 
+    def rehearsed(self, rehearsed) -> None:
+        """What rehearsal added (`rehearse/kept/<setting>`, its attempts as `rehearse/episodes.json`), and
+        the training set (boundary + rehearsed) as the run's input and artifact `rehearse/`."""
+        ds = rehearsed.dataset
+        self._metrics({f"rehearse/kept/{k}": v for k, v in rehearsed.per_setting.items()}
+                      | {f"rehearse/episodes/{st.setting}": st.starts for st in rehearsed.stats}
+                      | {"rehearse/kept": sum(rehearsed.per_setting.values()), "collect/trained_on": ds.episodes})
+        self.client.log_table(self.run_id, data=episodes_table(rehearsed.stats), artifact_file="rehearse/episodes.json")
+        self.rnd.info["rehearsed"] = rehearsed.per_setting
+        print(f"rehearsal: {sum(rehearsed.per_setting.values())} successes in {len(rehearsed.per_setting)} mastered "
+              f"setting(s) beside the boundary's; training set {ds.episodes} trajectories")
+        if not rehearsed.rollouts:
+            return
+        tracking.log_dataset(self.client, self.run_id, features(rehearsed.rollouts),
+                             name=f"rehearsed-set-round-{self.step}", source=str(Path(ds.path).resolve()),
+                             digest=ds.digest)
+        self.client.log_artifact(self.run_id, ds.path, "rehearse")
+
     def trained(self, history: list) -> None:
         """A cached adapter (a rerun, or the same data and code in another run): its curves, logged here too."""
         if any(k.startswith("train/") for k in self.client.get_run(self.run_id).data.metrics):

@@ -192,6 +192,10 @@ class CollectConfig(_Cfg):
                         "setting an earlier promoted round of the lineage collected in and this round does not, up "
                         "to this many of its kept rollouts (from the newest such round) join the round's training "
                         "set. No episode is run for them. 0: off. Only 'successes' and 'multi_attempt'.")
+    rehearse: int = Field(0, ge=0, le=256, description="Rehearsal against forgetting (`sentinel/secl/rehearse.py`): "
+                          "this many episodes (one attempt per start, on the round's collection block) in each "
+                          "setting the round measured at SR >= `gate.mastered` outside its boundary; their successes "
+                          "join the round's training set. 0: off.")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -217,6 +221,10 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.replay adds earlier rounds' kept successes to the training set; it needs "
                              f"strategy 'successes' or 'multi_attempt', got strategy={self.strategy!r}, "
                              f"replay={self.replay}")
+        if self.rehearse and self.strategy not in ("successes", "multi_attempt"):
+            raise ValueError(f"collect.rehearse adds the deployed model's successes in mastered settings to the "
+                             f"training set; it needs strategy 'successes' or 'multi_attempt', got "
+                             f"strategy={self.strategy!r}, rehearse={self.rehearse}")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")

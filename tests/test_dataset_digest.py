@@ -158,3 +158,29 @@ def test_a_replayed_training_set_is_logged_beside_the_fresh_collection(store):
         "dataset/boundary_successes.npz", "dataset/training_set.npz"]
     assert {i.dataset.digest for i in run.inputs.dataset_inputs} == {fresh.digest, mixed.dataset.digest}
     assert fresh.digest != mixed.dataset.digest
+
+
+def test_a_rehearsed_training_set_is_logged_beside_the_fresh_collection(store):
+    """`collect.rehearse`: the round's run keeps its boundary collection as `dataset/boundary_successes.npz`
+    (what replay reads) and adds the rehearsal's attempts, counts and training set under `rehearse/`."""
+    from sentinel.secl import rehearse
+
+    client, exp, root = store
+    fresh, run_id = collect(store, rollouts(), 2)
+    mastered = [dataclasses.replace(r, setting="pull_cube-default", env_seed=20_000_000 + i)
+                for i, r in enumerate(rollouts()[:2])]
+    stats = CollectStats(setting="pull_cube-default", strategy="successes", starts=3, attempts=1, successes=2, kept=2,
+                         varying_start_fraction=None, always_success_starts=2, never_success_starts=1, seconds=0.0,
+                         rollouts=mastered, episodes=[(20_000_000 + i, "collection", i < 2) for i in range(3)])
+    log = MlflowRoundLog(client, Round(run_id, 2, run_id), Deployed("1", 0, "ckpt", "ckpt-digest", "models:/pol/1",
+                                                                    pd.DataFrame(), {}), LoopConfig())
+    mixed = rehearse.mix(fresh, [Done(stats)], Path(fresh.path).parent / "rehearsed_set.npz", 10)
+    log.rehearsed(mixed)
+    run = client.get_run(run_id)
+    assert run.data.metrics["rehearse/kept/pull_cube-default"] == 2 and run.data.metrics["collect/trained_on"] == 6
+    assert run.data.metrics["rehearse/episodes/pull_cube-default"] == 3
+    assert [a.path for a in client.list_artifacts(run_id, "dataset")] == ["dataset/boundary_successes.npz"]
+    assert "rehearse/rehearsed_set.npz" in [a.path for a in client.list_artifacts(run_id, "rehearse")]
+    table = client.load_table(exp, "rehearse/episodes.json", run_ids=[run_id])
+    assert list(table.namespace) == ["collection"] * 3 and table.success.sum() == 2
+    assert {i.dataset.digest for i in run.inputs.dataset_inputs} == {fresh.digest, mixed.dataset.digest}

@@ -21,7 +21,7 @@ import pandas as pd
 from envs.settings import Setting
 from sentinel.boundary import SettingResult
 from sentinel.config import LoopConfig
-from sentinel.secl import adapt, collect, gate, measure, replay, schedule, select, videos
+from sentinel.secl import adapt, collect, gate, measure, rehearse, replay, schedule, select, videos
 from sentinel.secl import frontier as frontier_
 from sentinel.secl.adapt import Candidate
 from sentinel.secl.collect import Dataset
@@ -125,12 +125,18 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
         rest = [s for s in chosen if s.name not in early]
         more = dict(zip([s.name for s in rest], collect.submit(executor, deployed, rest, cfg, round_, attempt, log)))
         pending = [early[s.name] if s.name in early else more[s.name] for s in chosen]  # grid order: the dataset's
+        rehearsing = rehearse.submit(executor, deployed, rehearse.mastered(before, settings, boundary, cfg), cfg,
+                                     round_, attempt, log)
         topup = measure.submit_topup(executor, deployed, before, settings, boundary, extra, rollout)
         dataset = collect.finish(pending, Path(work) / "boundary_successes.npz", timeout_s, log)
+        rehearsed = rehearse.mix(dataset, rehearsing, Path(work) / "rehearsed_set.npz", timeout_s)
         before = measure.merge_extensions(before, gather(topup, timeout_s))
     if dataset.episodes == 0:
         return end("no-successes", "collection kept no successful rollout", before=before, boundary=boundary,
                    dataset=dataset)
+    if rehearsing:
+        log.rehearsed(rehearsed)
+        dataset = rehearsed.dataset
     if cfg.collect.replay and replay_from:
         with clock("replay"):
             mixed = replay.mix(dataset, replay_from, cfg.collect.replay, [cfg.train.seed, cfg.replicate, round_,
