@@ -14,7 +14,8 @@ the tree was dirty), a digest of the loop config, the store, the machine's cores
   logged, and the figure `<page stem>_sr_over_rounds.png` drawn from it;
 - per lineage, its rounds (`lineage_rounds`, from its round runs and its matrix): status, grid
   size, settings measured, boundary, settings the frontier admitted, settings with SR >= 0.8, the
-  held-out settings' pooled SR, BWT, forgetting and wall time.
+  held-out settings' pooled SR, BWT, forgetting, what it trained on (the boundary's kept rollouts,
+  the rehearsed and the replayed ones) and wall time.
 """
 from __future__ import annotations
 
@@ -204,12 +205,15 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
         end = r.info.end_time or r.info.start_time
         rows.append({"round": int(r.data.params.get("round", r.data.tags.get("secl.round", -1))), "status": status,
                      "measured": m.get("schedule/measured"), "boundary": m.get("boundary_size"),
-                     "admitted": m.get("frontier/admitted"), "minutes": (end - r.info.start_time) / 60000,
+                     "admitted": m.get("frontier/admitted"), "kept": m.get("collect/kept"),
+                     "rehearsed": m.get("rehearse/kept"), "replayed": m.get("collect/replayed"),
+                     "minutes": (end - r.info.start_time) / 60000,
                      "run_id": r.info.run_id, "promoted": r.data.tags.get("secl.status") == "finished"})
     last = [r for r in rows if r["promoted"]]  # by its tag: only a promoted round's run has the lineage's matrix
     matrix = tracking.load_matrix(client, last[-1]["run_id"])[0] if last else pd.DataFrame()
     out = pd.DataFrame([{"round": 0, "status": "W_base", "measured": None, "boundary": None, "admitted": None,
-                         "minutes": None, "run_id": None, "promoted": True}, *rows])
+                         "kept": None, "rehearsed": None, "replayed": None, "minutes": None, "run_id": None,
+                         "promoted": True}, *rows])
     promoted = out["promoted"]
     if not matrix.empty:
         carried = forgetting.carried(matrix)
@@ -263,10 +267,11 @@ def lineage_rounds_table(rounds: pd.DataFrame) -> str:
     rows = [[str(r["round"]), r["status"], cell(r.get("grid")), cell(r["measured"]), cell(r["boundary"]),
              cell(r["admitted"]), cell(r.get("mastered")), cell(r["held_out"], "{:.3f}"), _change(r["held_out_change"]),
              cell(r.get("bwt"), "{:+.3f}"), cell(r.get("mean_forgetting"), "{:.3f}"),
-             cell(r.get("max_forgetting"), "{:.3f}"), cell(r["minutes"], "{:.1f}")] for _, r in rounds.iterrows()]
+             cell(r.get("max_forgetting"), "{:.3f}"), cell(r.get("kept")), cell(r.get("rehearsed")),
+             cell(r.get("replayed")), cell(r["minutes"], "{:.1f}")] for _, r in rounds.iterrows()]
     return markdown(["round", "status", "grid", "measured", "boundary", "admitted", "SR >= 0.8", "held-out SR",
                      "held-out change from its first measure (paired, 95% CI, pairs)", "BWT", "mean forgetting",
-                     "max forgetting", "minutes"], rows)
+                     "max forgetting", "kept (boundary)", "rehearsed", "replayed", "minutes"], rows)
 
 
 def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figure: str | None,

@@ -268,6 +268,7 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
     row = rounds[rounds["round"] == out["rounds"][0]["round"]].iloc[-1]  # earlier tests' rounds share the lineage
     assert row["status"] == "finished" and row["admitted"] == 1 and row["grid"] == len(parent_names(cfg)) + 1
     assert row["held_out"] is not None and row["held_out_change"].n == 2 * 6 and rounds.iloc[0]["status"] == "W_base"
+    assert row["kept"] >= 1 and results._missing(row["rehearsed"])  # trained on its kept rollouts; no rehearsal
     from tests import browser
 
     seen = browser.open_report(path, "report_frontier.png")  # as a person sees it: the tree drawn, nothing broken
