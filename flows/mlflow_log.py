@@ -172,10 +172,7 @@ class MlflowRoundLog:
         self.rnd.info["replayed"] = replayed.per_setting
         if not replayed.per_setting:
             return
-        tracking.log_dataset(self.client, self.run_id, features(replayed.rollouts),
-                             name=f"training-set-round-{self.step}", source=str(Path(ds.path).resolve()),
-                             digest=ds.digest)
-        self.client.log_artifact(self.run_id, ds.path, "dataset")
+        self._training_set(replayed.rollouts, ds, f"training-set-round-{self.step}", "dataset")
         print(f"replay: {sum(replayed.per_setting.values())} trajectories of {len(replayed.per_setting)} earlier "
               f"setting(s) beside the round's own; training set {ds.episodes} trajectories, digest {ds.digest}")
 
@@ -192,10 +189,13 @@ class MlflowRoundLog:
               f"setting(s) beside the boundary's; training set {ds.episodes} trajectories")
         if not rehearsed.rollouts:
             return
-        tracking.log_dataset(self.client, self.run_id, features(rehearsed.rollouts),
-                             name=f"rehearsed-set-round-{self.step}", source=str(Path(ds.path).resolve()),
-                             digest=ds.digest)
-        self.client.log_artifact(self.run_id, ds.path, "rehearse")
+        self._training_set(rehearsed.rollouts, ds, f"rehearsed-set-round-{self.step}", "rehearse")
+
+    def _training_set(self, rollouts: list, ds: Dataset, name: str, artifact_dir: str) -> None:
+        """A training set other than the boundary's collection: the run's input `name` and an artifact."""
+        tracking.log_dataset(self.client, self.run_id, features(rollouts), name=name,
+                             source=str(Path(ds.path).resolve()), digest=ds.digest)
+        self.client.log_artifact(self.run_id, ds.path, artifact_dir)
 
     def trained(self, history: list) -> None:
         """A cached adapter (a rerun, or the same data and code in another run): its curves, logged here too."""
