@@ -152,6 +152,9 @@ class CollectConfig(_Cfg):
     starts: int = Field(24, gt=0, description="Initial states (env seeds) tried per boundary setting.")
     attempts: int = Field(4, gt=0, description="Attempts per initial state ('multi_attempt').")
     temperature: float = Field(1.0, gt=0, description="Scale of the flow's initial noise while collecting.")
+    flow_steps: int | None = Field(None, gt=0, le=100, description="Euler steps of the action expert while "
+                                   "collecting (None: `rollout.flow_steps`, what the deployed model runs). Fewer "
+                                   "steps sample closer to the flow's mean, so fewer starts vary across attempts.")
     budget: int = Field(64, gt=0, description="Most trajectories kept per boundary setting.")
     clip: float = Field(0.2, gt=0, lt=1, description="'advantage': PPO clip range of the ratio "
                         "exp(L_old - L_new) of each row's flow-matching loss (FPO).")

@@ -137,6 +137,11 @@ class CollectStats:
         return sum(r.start_step > 0 for r in self.rollouts)
 
 
+def collect_rollout(cfg: CollectConfig, rollout: RolloutConfig) -> RolloutConfig:
+    """The rollout settings collection runs with: the deployed model's, with `collect.flow_steps` if set."""
+    return rollout if cfg.flow_steps is None else rollout.model_copy(update={"flow_steps": cfg.flow_steps})
+
+
 def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig,
                     rollout: RolloutConfig | None = None, seed_offset: int = 0) -> CollectStats:
     """Successful rollouts of the deployed policy in a boundary setting, on env seeds from
@@ -145,7 +150,7 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
     t0 = time.perf_counter()
     if cfg.strategy == "expert":
         return collect_expert(setting, cfg, t0, seed_offset)
-    rollout = rollout or RolloutConfig()
+    rollout = collect_rollout(cfg, rollout or RolloutConfig())
     policy = deployed_policy(checkpoint)
     ctl = controller(policy, setting, rollout, cfg.temperature)
     base = setting.seed + seed_offset

@@ -267,3 +267,18 @@ def test_a_pooled_env_gives_the_same_episode_for_a_seed_whatever_it_ran_before(s
     again = workers.measure_setting(smoke_checkpoint, push, 8, seed_offset=100_000)
     assert [(e.seed, e.success, e.steps) for e in again.outcomes] == \
         [(e.seed, e.success, e.steps) for e in first.outcomes]
+
+
+def test_collection_samples_with_its_own_flow_steps_when_set(smoke_checkpoint, pick):
+    """`collect.flow_steps`: collecting at 10 Euler steps under a 2-step deployment is collecting with a
+    10-step rollout, action for action; unset, collection runs what the deployed model runs."""
+    cfg = CollectConfig(strategy="successes", starts=3, attempts=1, budget=10, hindsight=0)
+    two, ten = RolloutConfig(flow_steps=2), RolloutConfig(flow_steps=10)
+    assert workers.collect_rollout(cfg, two) is two
+    own = workers.collect_setting(smoke_checkpoint, pick, cfg.model_copy(update={"flow_steps": 10}), two)
+    same = workers.collect_setting(smoke_checkpoint, pick, cfg, ten)
+    assert own.episodes == same.episodes and own.rollouts
+    for a, b in zip(own.rollouts, same.rollouts, strict=True):
+        np.testing.assert_array_equal(a.actions, b.actions)
+    plain = workers.collect_setting(smoke_checkpoint, pick, cfg, two)
+    assert any(not np.array_equal(a.actions[:1], b.actions[:1]) for a, b in zip(plain.rollouts, own.rollouts))
