@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--checkpoint", default="tests/data/smoke_policy", help="W_base")
     ov.add_arguments(ap, ["default", "smoke", "frontier"])
     ap.add_argument("--work", default=None, help="state directory (reuse it to resume)")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2, help="processes of the final evaluation (the rounds run on "
+                    "the profile's Dask cluster: --set runner.n_workers=N)")
     ap.add_argument("--write", default=None, metavar="PAGE.md",
                     help="write the results page (and its figure beside it) from what the ablation logged "
                          "(reports/results.py), e.g. docs/results/secl.md")
