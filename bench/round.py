@@ -259,13 +259,13 @@ def main(argv: list[str] | None = None) -> dict:
     if args.only is not None:  # one round of `abba`'s, in its own process: its JSON line
         if args.only == "bare":
             stages, measure_s, steal = run_bare()
-            extra = {"round_s": sum(stages.values()), "measure_s": measure_s and round(measure_s, 2)}
+            total, extra = sum(stages.values()), {"measure_s": measure_s and round(measure_s, 2)}
         else:
             out, steal = run_flow()
-            stages, extra = out["seconds"], {"round_s": out["round_seconds"], "status": out["status"]}
-        one = {"role": args.only, **extra, "round_s": round(extra["round_s"], 2),
-               "stages_s": {k: round(v, 2) for k, v in stages.items()}, "steal": steal, "cpu_s": roles[args.only],
-               "gate": gates[args.only], "mode": "cold" if args.cold else "steady"}
+            stages, total, extra = out["seconds"], out["round_seconds"], {"status": out["status"]}
+        one = {"role": args.only, "round_s": round(total, 2), "stages_s": {k: round(v, 2) for k, v in stages.items()},
+               "steal": steal, "cpu_s": roles[args.only], "gate": gates[args.only],
+               "mode": "cold" if args.cold else "steady", **extra}
         print(json.dumps(one))
         return one
     if args.order == "ba":

@@ -126,17 +126,24 @@ def block(name: str) -> Namespace:
     return BY_NAME[name]
 
 
+def _round_slot(stage: str, replicate: int, round_: int) -> int:
+    """Index of (replicate, round) among a stage's per-round blocks; round 0 (before any round) reads
+    round 1's. Out-of-range values are refused with the stage named."""
+    if not 0 <= replicate < REPLICATES:
+        raise SeedRangeError(f"{stage} replicate must be in [0, {REPLICATES}), got {replicate}")
+    if not 1 <= max(round_, 1) <= ROUNDS:
+        raise SeedRangeError(f"{stage} round must be in [1, {ROUNDS}], got {round_}")
+    return replicate * ROUNDS + max(round_, 1) - 1
+
+
 def collection_block(replicate: int, round_: int, attempt: int, fresh_starts: bool = True) -> int:
     """Index of the collection block of attempt `attempt` (0: the first) of round `round_` of
     replicate `replicate`. Fresh starts give every round its own blocks; otherwise only retries
     move on (every round of the replicate starts on the same block)."""
-    for field, value, limit in (("replicate", replicate, REPLICATES), ("attempt", attempt, ATTEMPTS)):
-        if not 0 <= value < limit:
-            raise SeedRangeError(f"collection {field} must be in [0, {limit}), got {value}")
-    if not 1 <= max(round_, 1) <= ROUNDS:
-        raise SeedRangeError(f"collection round must be in [1, {ROUNDS}], got {round_}")
-    round_slot = max(round_, 1) - 1 if fresh_starts else 0
-    return (replicate * ROUNDS + round_slot) * ATTEMPTS + attempt
+    if not 0 <= attempt < ATTEMPTS:
+        raise SeedRangeError(f"collection attempt must be in [0, {ATTEMPTS}), got {attempt}")
+    slot = _round_slot("collection", replicate, round_)
+    return (slot if fresh_starts else replicate * ROUNDS) * ATTEMPTS + attempt
 
 
 def selection_offset(replicate: int, round_: int, fresh_starts: bool = True) -> int:
@@ -145,11 +152,7 @@ def selection_offset(replicate: int, round_: int, fresh_starts: bool = True) -> 
     (replicate, round); otherwise the same starts for every round and replicate (`SELECTION_FIXED`)."""
     if not fresh_starts:
         return SELECTION_FIXED.offset(0, MAX_EPISODES)
-    if not 0 <= replicate < REPLICATES:
-        raise SeedRangeError(f"selection replicate must be in [0, {REPLICATES}), got {replicate}")
-    if not 1 <= max(round_, 1) <= ROUNDS:
-        raise SeedRangeError(f"selection round must be in [1, {ROUNDS}], got {round_}")
-    return SELECTION.offset((replicate * ROUNDS + max(round_, 1) - 1) * MAX_EPISODES, MAX_EPISODES)
+    return SELECTION.offset(_round_slot("selection", replicate, round_) * MAX_EPISODES, MAX_EPISODES)
 
 
 def block_offset(block: int) -> int:

@@ -402,8 +402,9 @@ def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
     from envs.settings import load_grid
 
     base = {s.name: s.seed for s in load_grid("smoke").settings}
-    ended = {r.info.run_id: r.data.tags.get("secl.model_name") for r in client.search_runs(
-        [exp], "tags.`secl.kind` = 'round'") if r.data.tags.get("secl.status") in ("finished", "rejected")}
+    round_runs = client.search_runs([exp], "tags.`secl.kind` = 'round'")
+    ended = {r.info.run_id: r.data.tags.get("secl.model_name") for r in round_runs
+             if r.data.tags.get("secl.status") in ("finished", "rejected")}
     stage_ns = {"select/episodes.json": "selection", "collect/episodes.json": "collection",
                 "evaluation/episodes.json": "dev", "ablation/episodes.json": "test"}
     seen = []
@@ -430,8 +431,7 @@ def assert_seed_namespaces_never_meet(client: MlflowClient, exp: str) -> None:
         assert all(not (a & b) for i, a in enumerate(sets) for b in sets[i + 1:]), (name, lineage)
     assert collect.run_id.nunique() >= 3  # the loop's rounds, the reruns' and both replicates'
     # each round selects on its own starts (`selection.fresh_starts`); a retry re-selects on its round's
-    rounds = {r.info.run_id: (r.data.tags.get("secl.model_name"), r.data.tags.get("secl.round"))
-              for r in client.search_runs([exp], "tags.`secl.kind` = 'round'")}
+    rounds = {r.info.run_id: (r.data.tags.get("secl.model_name"), r.data.tags.get("secl.round")) for r in round_runs}
     select = every[(every.stage == "select/episodes.json") & every.run_id.isin(list(rounds))]
     select = select.assign(lineage=select.run_id.map(lambda i: rounds[i][0]),
                            round=select.run_id.map(lambda i: rounds[i][1]))
