@@ -30,8 +30,8 @@ lineage's alias is never moved. Arms:
   re-collect A/A, replicate against replicate, is `recollect_aa`).
 
 After the rounds, W_base and each arm's deployed version run the same held-out seeds (the
-evaluation block): the round-0 boundary settings (chosen by the first arm's round 1) with
-`verdict.boundary_episodes` episodes, the other settings with the grid's count. A model already
+evaluation block): the round-0 boundary settings (W_base's own round-0 measurement inside the band,
+`round0_groups`) with `verdict.boundary_episodes` episodes, the other settings with the grid's count. A model already
 judged by this evaluation (same weights, budget, rollout config and code) is served from
 `<work_dir>/ablation-final/`. The experiment gets an `ablation` run: Table 4 (every deployed
 round of every arm against W_base, paired) as the MLflow table `ablation/table4.json`, the final
@@ -147,12 +147,23 @@ def rounds_left(client, experiment: str, variant: str, rounds: int, retries: int
     return 0 if c["gave_up"] else max(rounds - c["promoted"], 0)
 
 
-def first_boundary(client, experiment: str, variant: str) -> list[str]:
-    exp = client.get_experiment_by_name(experiment)
-    runs = client.search_runs([exp.experiment_id], f"tags.`secl.kind` = 'round' and tags.`secl.variant` = '{variant}'",
-                              order_by=["start_time ASC"], max_results=1)
-    tag = runs[0].data.tags.get("secl.boundary", "(empty)") if runs else "(empty)"
-    return [] if tag == "(empty)" else tag.split(",")
+def round0_groups(client, w_base, grid: list[str], tau_low: float, tau_high: float,
+                  mastered: float) -> tuple[list[str], list[str]]:
+    """(boundary, mastered): W_base's round-0 groups, from the measurement pretraining logged with
+    it (its matrix row 0: `eval_episodes` starts per setting on the dev block): the settings of
+    `grid` inside the band [tau_low, tau_high], and those at SR >= `mastered` outside it. One
+    measurement of one model, so every arm and replicate is grouped alike (not by an arm's first
+    selection, a sequential test on its own fresh starts), and the block the final evaluation reads
+    (the sealed test block) groups nothing."""
+    if "matrix_run_id" not in w_base.tags:
+        raise tracking.TrackingError(f"tracking.model_name: '{w_base.name}' v{w_base.version} has no round-0 "
+                                     f"measurement (tag matrix_run_id); rerun the pretrain flow")
+    matrix, _ = tracking.load_matrix(client, w_base.tags["matrix_run_id"])
+    if 0 not in matrix.index:
+        raise tracking.TrackingError(f"'{w_base.name}' v{w_base.version}: its matrix has no round 0 row")
+    row = matrix.loc[0].dropna()
+    boundary = [s for s in grid if s in row.index and tau_low <= row[s] <= tau_high]
+    return boundary, [s for s in grid if s in row.index and row[s] >= mastered and s not in boundary]
 
 
 def judge_arms(results: dict[str, list], names: list[str], boundary: list[str], mastered: list[str],
@@ -245,7 +256,7 @@ def recollect_aa(results: dict[str, list], arms: list[str], replicates: int | di
 
 
 def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str], boundary: list[str],
-                 mastered: float, table: dict, rounds: int, source: str, final: str = "dev",
+                 mastered: list[str], table: dict, rounds: int, source: str, final: str = "dev",
                  results: dict[str, list] | None = None, pooled: dict[str, dict] | None = None,
                  replicates: int = 1, retries: int = 0, aa: list[dict] | None = None,
                  digest: str = "") -> tuple[pd.DataFrame, str]:
@@ -263,13 +274,14 @@ def log_ablation(client, experiment: str, arms: list[str], names: dict[str, str]
 
     lineages = [lin for lin in gather.gather(client, experiment, videos=False).lineages
                 if lin.model_name in set(names.values())]
-    t4 = table4.against_round0(lineages, boundary0=boundary, mastered=mastered)
+    t4 = table4.against_round0(lineages, boundary0=boundary, mastered0=mastered)
     exp = client.get_experiment_by_name(experiment).experiment_id
     run = client.create_run(exp, run_name=f"ablation-{'-'.join(arms)}-{rounds}r", tags={
         "secl.kind": "ablation", "mlflow.note.content": f"ablation: arms {arms}, {rounds} round(s) from {source}; "
         f"Table 4 in ablation/table4.json", **codeversion.run_tags()})
     rid = run.info.run_id
     params = {"arms": ",".join(arms), "rounds": rounds, "checkpoint": source, "boundary0": ",".join(boundary),
+              "mastered0": ",".join(mastered),
               "final": final, "replicates": replicates, "retries": retries, "config_digest": digest}
     for k, v in params.items():
         client.log_param(rid, k, str(v))
@@ -340,8 +352,8 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3,
               flush=True)
 
     ref = next(iter(configs), None)
-    grid = {s.name for s in settings}  # the frontier's admitted settings are not the round-0 grid's
-    boundary = [n for n in first_boundary(client, base.experiment, ref) if n in grid] if ref else []
+    boundary, mastered = round0_groups(client, w_base, [s.name for s in settings], loop.secl.tau_low,
+                                       loop.secl.tau_high, loop.gate.mastered)
     ckpts = {"W_base": str(tracking.download_checkpoint(client, w_base))}
     for name, cfg in configs.items():
         mv = client.get_model_version_by_alias(cfg.tracking.model_name, cfg.tracking.alias)
@@ -367,7 +379,6 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3,
             results["sharpen"] = measure_budget(executor, ckpts["W_base"], settings, budget, loop.rollout,
                                                 seed_offset=offset, cache=cache, temperature=sharpen["temperature"])
             counts["sharpen"] = {"temperature": sharpen["temperature"]}
-    mastered = [r.setting for r in results["W_base"] if r.sr >= loop.gate.mastered and r.setting not in boundary]
     names = [*configs, *(a for a in NO_ROUNDS if a in arms)]
     table = judge_arms(results, names, boundary, mastered, minutes, counts)
     pooled = pool_replicates(results, arms, reps, boundary, mastered)
@@ -396,7 +407,7 @@ def ablation(arms: list[str] = DEFAULT_ARMS, rounds: int = 3,
                   f"of {row['n']} pairs)")
     lineages = {n: c.tracking.model_name for n, c in configs.items()}
     digest = config_digest(loop)
-    t4, run_id = log_ablation(client, base.experiment, arms, lineages, boundary, loop.gate.mastered, table, rounds,
+    t4, run_id = log_ablation(client, base.experiment, arms, lineages, boundary, mastered, table, rounds,
                       f"{w_base.name} v{w_base.version}", final=final, results=results, pooled=pooled,
                       replicates=replicates, retries=retries, aa=aa, digest=digest)
     print("Table 4 (each deployed round against W_base, paired, from the logged per-episode outcomes):")

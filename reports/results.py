@@ -284,6 +284,8 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
     lines += [f"- **{k}**: `{v}`" if k == "command" else f"- **{k}**: {v}" for k, v in prov.items()]
     lines += ["", f"Round-0 boundary ({len(out['boundary'])} settings): {', '.join(out['boundary']) or '(none)'}. "
               f"Mastered at round 0 ({len(out['mastered'])}): {', '.join(out['mastered']) or '(none)'}. "
+              "Both groups come from W_base's own round-0 measurement on the dev block (its matrix row 0), "
+              "the same for every arm and replicate; the final block groups nothing. "
               f"Arms run to {out['rounds']} promoted round(s), a rejected round retried up to {out['retries']} "
               "time(s) on fresh collection seeds; an arm whose lineage had gone further in this store is evaluated "
               "at its deployed version (the table's 'promoted' column counts its rounds). Changes are paired "

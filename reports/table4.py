@@ -7,8 +7,9 @@ outcomes are the "before" side of the lineage's first round, round k's are the "
 its promoted round k. Pairs are the (setting, seed) both evaluated (boundary settings of a round
 get `verdict.boundary_episodes`, the others the grid's count).
 
-Scopes: `boundary` = the round-0 boundary (the settings the first round trained on), `mastered` =
-the settings W_base had at SR >= `mastered` outside it.
+Scopes: `boundary` = the round-0 boundary (by default the settings the first round trained on; an
+ablation passes W_base's round-0 band, `flows.ablation.round0_groups`), `mastered` = the settings
+W_base had at SR >= `mastered` outside it (or the ablation's list).
 """
 from __future__ import annotations
 
@@ -29,14 +30,18 @@ def base_outcomes(lin: Lineage) -> pd.DataFrame | None:
     return None
 
 
-def groups(base: pd.DataFrame, boundary0: list[str], mastered: float = 0.8) -> dict[str, list[str]]:
+def groups(base: pd.DataFrame, boundary0: list[str], mastered: float = 0.8,
+           mastered0: list[str] | None = None) -> dict[str, list[str]]:
+    """The scopes' settings W_base evaluated: `boundary0`, and `mastered0` where given (an ablation's
+    groups from W_base's round-0 measurement) or else those at SR >= `mastered` outside it."""
     sr = base.groupby("setting")["success"].mean()
-    return {"boundary": [s for s in boundary0 if s in sr.index],
-            "mastered": [s for s in sr.index if sr[s] >= mastered and s not in boundary0]}
+    if mastered0 is None:
+        mastered0 = [s for s in sr.index if sr[s] >= mastered and s not in boundary0]
+    return {"boundary": [s for s in boundary0 if s in sr.index], "mastered": [s for s in mastered0 if s in sr.index]}
 
 
 def against_round0(lineages: list[Lineage], boundary0: list[str] | None = None, mastered: float = 0.8,
-                   boot: int = 2000) -> pd.DataFrame:
+                   boot: int = 2000, mastered0: list[str] | None = None) -> pd.DataFrame:
     """One row per lineage x deployed round x scope (round 0 = W_base against itself: diff 0).
     `boundary0` defaults to the first lineage's round-1 boundary, so arms share one column set."""
     rows = []
@@ -47,7 +52,7 @@ def against_round0(lineages: list[Lineage], boundary0: list[str] | None = None, 
         base = base_outcomes(lin)
         if base is None:
             continue
-        grp = groups(base, boundary0, mastered)
+        grp = groups(base, boundary0, mastered, mastered0)
         promoted = {r.round: r for r in lin.rounds if r.status == "finished" and r.episodes is not None}
         for k in [0, *sorted(promoted)]:
             side = base if k == 0 else promoted[k].episodes[promoted[k].episodes["model"] == "candidate"]

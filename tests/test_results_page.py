@@ -4,6 +4,7 @@ number on the page comes from anywhere else."""
 from __future__ import annotations
 
 import pandas as pd
+import pytest
 from mlflow.tracking import MlflowClient
 
 from flows import ablation
@@ -33,7 +34,7 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     pooled = ablation.pool_replicates(out_of, ["default", "none"], 2, boundary, mastered)
     aa = ablation.recollect_aa(out_of, ["default", "none"], 2, boundary, mastered)
     _, run_id = ablation.log_ablation(client, "e", ["default", "none"], {"default": "x", "default-r1": "y"}, boundary,
-                                      0.8, table, 3, "W_base v1", final="test", results=out_of, pooled=pooled,
+                                      mastered, table, 3, "W_base v1", final="test", results=out_of, pooled=pooled,
                                       replicates=2, retries=2, aa=aa, digest="abc123")
     out = {"arm_names": ["default", "none"], "rounds": 3, "replicates": 2, "final": "test", "retries": 2,
            "boundary": boundary, "mastered": mastered, "ablation_run_id": run_id}
@@ -60,3 +61,29 @@ def test_the_figure_draws_table4_rows(tmp_path):
                        for v in ("default", "placebo") for k in range(3) for s in ("boundary", "mastered")])
     path = results.sr_figure(t4, tmp_path / "f.png")
     assert path.stat().st_size > 10_000 and path.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_round0_groups_come_from_w_bases_measurement_not_an_arms_first_selection(tmp_path, sqlite_uri):
+    """The ablation groups settings by W_base's round-0 measurement (its matrix row 0, on the dev
+    block), the same for every arm and replicate: a first round whose sequential selection (on its
+    own fresh starts) chose other settings changes nothing."""
+    from types import SimpleNamespace
+
+    from sentinel import forgetting, tracking
+
+    uri = sqlite_uri(tmp_path)
+    client = MlflowClient(uri, uri)
+    exp = client.create_experiment("e", artifact_location=str(tmp_path / "artifacts"))
+    pre = client.create_run(exp, tags={"secl.kind": "pretrain"}).info.run_id
+    row0 = {"low": 0.1, "edge_low": 0.2, "mid": 0.5, "edge_high": 0.8, "high": 0.9, "top": 1.0}
+    tracking.log_matrix(client, pre, forgetting.matrix_from_rows({0: row0}), {})
+    client.create_run(exp, tags={"secl.kind": "round", "secl.variant": "default",  # a selection draw that differs
+                                 "secl.boundary": "high,low"})
+    w_base = SimpleNamespace(name="base", version="1", tags={"matrix_run_id": pre})
+    grid = ["top", "mid", "low", "edge_high", "high", "edge_low", "not_measured"]
+    boundary, mastered = ablation.round0_groups(client, w_base, grid, 0.2, 0.8, 0.8)
+    assert boundary == ["mid", "edge_high", "edge_low"]                        # the band is inclusive, grid order
+    assert mastered == ["top", "high"]                                          # 0.8 sits in the band, not here
+    assert not set(boundary) & set(mastered) and "not_measured" not in boundary + mastered
+    with pytest.raises(tracking.TrackingError, match="matrix_run_id"):
+        ablation.round0_groups(client, SimpleNamespace(name="base", version="2", tags={}), grid, 0.2, 0.8, 0.8)
