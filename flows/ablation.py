@@ -19,6 +19,8 @@ lineage's alias is never moved. Arms:
   the setting's goal support (`collect.hindsight_support` false);
 - `branch`: the default plus failure branches on stacking (`collect.branch_failures` 24: the
   policy's own failed stacking attempts continued with fresh noise from 20% of the step limit);
+- `balanced`: the default with every boundary setting's rows drawn equally often in training
+  (`train.balance: setting`; the pick settings' many kept successes otherwise fill most batches);
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
@@ -59,8 +61,8 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "plain_lora", "paper", "control",
-        "advantage", "sharpen", "none")
+ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "plain_lora", "paper",
+        "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
@@ -71,6 +73,7 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "any_goal": {"collect.hindsight_support": False},
     "reverse": {"collect.reverse_starts": 12},
     "branch": {"collect.branch_failures": 24},
+    "balanced": {"train.balance": "setting"},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
     "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure

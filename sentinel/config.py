@@ -92,6 +92,10 @@ class AdapterTrainConfig(TrainConfig):
 
     steps: int = Field(1500, gt=0, description="Optimizer steps.")
     lr: float = Field(5e-4, gt=0, description="Peak learning rate (AdamW, cosine decay).")
+    balance: Literal["rows", "setting"] = Field(
+        "rows", description="'rows': every training row equally likely. 'setting': every setting's rows drawn "
+        "equally often (a setting, then one of its rows; memory groups off), so the settings that give many rows "
+        "(the pick settings' many kept successes) do not crowd out the few (stacking's).")
 
 
 class LoraConfig(_Cfg):

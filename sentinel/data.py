@@ -43,6 +43,7 @@ class ChunkDataset:
     thoughts: torch.Tensor     # (V, thought_len) token table, row 0 all <pad>
     advantage: torch.Tensor | None = None  # (N,) the row's episode advantage ('advantage' collection)
     episode: torch.Tensor | None = None    # (N,) index of the episode the row came from
+    weight: torch.Tensor | None = None     # (N,) sampling weight (`balanced_by`); None: uniform
 
     def __len__(self) -> int:
         return self.state.shape[0]
@@ -59,13 +60,17 @@ class ChunkDataset:
                             self.status[idx], self.supervised[idx], self.mem_in[idx], self.mem_out[idx],
                             self.thought[idx], self.memories, self.thoughts,
                             None if self.advantage is None else self.advantage[idx],
-                            None if self.episode is None else self.episode[idx])
+                            None if self.episode is None else self.episode[idx],
+                            None if self.weight is None else self.weight[idx])
 
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
         """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
         memory M_{t-1}: an anchor row uniformly at random, then rows uniformly among those with
         the anchor's memory, so every slot is still uniform over the dataset while the batch
-        holds few distinct memories (each distinct prefix costs one encoder pass)."""
+        holds few distinct memories (each distinct prefix costs one encoder pass). With `weight`,
+        rows are drawn by it and `groups` is ignored."""
+        if self.weight is not None:
+            return self.batch(weighted_rows(self.weight, batch_size, generator))
         if groups is None or groups >= batch_size:
             return self.batch(torch.randint(len(self), (batch_size,), generator=generator))
         order, starts, counts = self._groups()
@@ -82,6 +87,17 @@ class ChunkDataset:
             starts = torch.cumsum(counts, 0) - counts
             self._group_index = (order, starts, counts)
         return self._group_index
+
+
+def balanced_by(group: torch.Tensor) -> torch.Tensor:
+    """Row weights under which every group (e.g. a row's setting) is drawn equally often, its rows
+    uniformly: 1 / (rows of the row's group)."""
+    return 1.0 / torch.bincount(group)[group].double()
+
+
+def weighted_rows(weight: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+    """`n` row indices drawn with replacement in proportion to `weight`."""
+    return torch.multinomial(weight, n, replacement=True, generator=generator)
 
 
 def step_labels(ep) -> tuple[np.ndarray, list[str | None], list[str], list[str], bool]:

@@ -20,7 +20,7 @@ from torch import nn
 from sentinel import adapters
 from sentinel.checkpoint import load_for_training, save_base, save_round
 from sentinel.config import LoraConfig, PolicyConfig, TrainConfig
-from sentinel.data import build_dataset, vocabulary_texts
+from sentinel.data import balanced_by, build_dataset, vocabulary_texts, weighted_rows
 from sentinel.policy import SentinelPolicy, core_policy
 from sentinel.tokenizer import Tokenizer
 from sentinel.train import LogFn, train
@@ -70,13 +70,15 @@ class ContextRows:
                 feats, _ = core.encode(b["state"], core.prefix_tokens(b["instr"], b["mem_out"]))
                 ctx.append(core.act_context(feats, b["status"]))
         self.ctx, self.actions, self.action_mask = torch.cat(ctx), data.actions, data.action_mask
+        self.weight = data.weight  # None: uniform rows
         self.extra: dict[str, torch.Tensor] = {}
 
     def __len__(self) -> int:
         return self.ctx.shape[0]
 
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict:
-        idx = torch.randint(len(self), (batch_size,), generator=generator)
+        idx = (torch.randint(len(self), (batch_size,), generator=generator) if self.weight is None
+               else weighted_rows(self.weight, batch_size, generator))
         return {"ctx": self.ctx[idx], "actions": self.actions[idx], "action_mask": self.action_mask[idx],
                 **{k: v[idx] for k, v in self.extra.items()}}
 
@@ -177,6 +179,8 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
         adapters.add_online(model, spec)          # next to the frozen offline adapter
     core = model.get_base_model()
     data = build_dataset(episodes, core.tokenizer, core.cfg, rows=rows)
+    if getattr(train_cfg, "balance", "rows") == "setting":  # AdapterTrainConfig
+        data.weight = setting_weights(episodes, data.episode)
 
     def ortho() -> tuple[torch.Tensor, dict[str, float]]:
         l_ortho = adapters.ortho_loss(model)
@@ -191,6 +195,16 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
     else:
         metrics = train(model, data, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     return model, metrics
+
+
+def setting_weights(episodes: Sequence, episode_of_row: torch.Tensor) -> torch.Tensor:
+    """`train.balance: setting`: row weights under which each setting of `episodes` (its `setting`
+    attribute) is drawn equally often (`data.balanced_by`)."""
+    names = [getattr(ep, "setting", None) for ep in episodes]
+    if None in names:
+        raise ValueError("train.balance: 'setting' needs episodes that name their setting (SECL rollouts)")
+    index = {n: i for i, n in enumerate(sorted(set(names)))}
+    return balanced_by(torch.tensor([index[n] for n in names])[episode_of_row])
 
 
 def load_with_online(checkpoint: str | Path, online_dir: str | Path) -> nn.Module:

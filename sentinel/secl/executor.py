@@ -91,7 +91,7 @@ def train_adapter(model: Model, dataset_path: str, lora: dict, train: dict, beta
     `objective`: learn.train_online_adapter's objective, clip and draws (None: L_flow)."""
     from sentinel import learn, workers
     from sentinel.checkpoint import save_adapter_dir
-    from sentinel.config import LoraConfig, TrainConfig
+    from sentinel.config import AdapterTrainConfig, LoraConfig
 
     history: list[tuple[int, dict[str, float]]] = []
 
@@ -101,8 +101,9 @@ def train_adapter(model: Model, dataset_path: str, lora: dict, train: dict, beta
             log_fn(metrics, step)
 
     episodes = workers.load_rollouts(dataset_path)
-    adapter, _ = learn.train_online_adapter(model.checkpoint, episodes, LoraConfig(**lora), TrainConfig(**train), beta,
-                                            log_fn=log, progress=progress, rows=rows, **(objective or {}))
+    adapter, _ = learn.train_online_adapter(model.checkpoint, episodes, LoraConfig(**lora),
+                                            AdapterTrainConfig(**train), beta, log_fn=log, progress=progress,
+                                            rows=rows, **(objective or {}))
     return {"online_dir": str(save_adapter_dir(adapter, "online", Path(out_dir) / "online")), "history": history}
 
 
