@@ -54,6 +54,7 @@ from envs.settings import load_grid
 from flows import runs as runs_
 from reports.results import config_digest
 from sentinel import tracking
+from sentinel.boundary import in_band
 from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
 from sentinel.secl.executor import Pool
 from sentinel.secl.measure import grid_settings, measure_budget
@@ -165,7 +166,7 @@ def round0_groups(client, w_base, grid: list[str], tau_low: float, tau_high: flo
     if 0 not in matrix.index:
         raise tracking.TrackingError(f"'{w_base.name}' v{w_base.version}: its matrix has no round 0 row")
     row = matrix.loc[0].dropna()
-    boundary = [s for s in grid if s in row.index and tau_low <= row[s] <= tau_high]
+    boundary = [s for s in grid if s in row.index and in_band(row[s], tau_low, tau_high)]
     return boundary, [s for s in grid if s in row.index and row[s] >= mastered and s not in boundary]
 
 

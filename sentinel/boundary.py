@@ -79,8 +79,13 @@ class SettingResult(BaseModel):
         return f"{self.setting}: {self.sr:.2f} [{lo:.2f}, {hi:.2f}] (n={self.episodes})"
 
 
+def in_band(sr: float, tau_low: float, tau_high: float) -> bool:
+    """Whether a success rate lies in the boundary band [tau_low, tau_high] (both edges inclusive)."""
+    return tau_low <= sr <= tau_high
+
+
 def select_boundary(results: list[SettingResult], tau_low: float, tau_high: float) -> list[str]:
     """Names of the settings whose success rate lies in [tau_low, tau_high]."""
     if not (0 <= tau_low <= tau_high <= 1):
         raise ValueError(f"select_boundary: need 0 <= tau_low <= tau_high <= 1, got {tau_low}, {tau_high}")
-    return [r.setting for r in results if tau_low <= r.sr <= tau_high]
+    return [r.setting for r in results if in_band(r.sr, tau_low, tau_high)]
