@@ -21,6 +21,9 @@ lineage's alias is never moved. Arms:
   policy's own failed stacking attempts continued with fresh noise from 20% of the step limit);
 - `balanced`: the default with every boundary setting's rows drawn equally often in training
   (`train.balance: setting`; the pick settings' many kept successes otherwise fill most batches);
+- `lagged`: the default with rows whose memory lags the state (`train.memory_lag` 2: each row of a
+  kept rollout also trains under the memory before its last one and two thought changes, so the
+  action expert finishes a subtask the reasoner has not yet moved on from);
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
@@ -62,7 +65,8 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "plain_lora", "paper",
+ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged",
+        "plain_lora", "paper",
         "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
@@ -75,6 +79,7 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "reverse": {"collect.reverse_starts": 12},
     "branch": {"collect.branch_failures": 24},
     "balanced": {"train.balance": "setting"},
+    "lagged": {"train.memory_lag": 2},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
     "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure

@@ -96,6 +96,12 @@ class AdapterTrainConfig(TrainConfig):
         "rows", description="'rows': every training row equally likely. 'setting': every setting's rows drawn "
         "equally often (a setting, then one of its rows; memory groups off), so the settings that give many rows "
         "(the pick settings' many kept successes) do not crowd out the few (stacking's).")
+    memory_lag: int = Field(
+        0, ge=0, le=8, description="Rows with a lagging memory (`sentinel.data.lagged_memory_rows`): every row "
+        "of a SECL rollout whose thought memory changed earlier in its episode also trains with the memory in "
+        "effect before each of its last `memory_lag` changes (the same state, status and actions), so the action "
+        "expert does what the success did when the reasoner has not yet moved on (W_base's stacking failures hover "
+        "above cube B with 'now : move above cube b' in memory). 0: off.")
 
 
 class LoraConfig(_Cfg):

@@ -63,6 +63,16 @@ class ChunkDataset:
                             None if self.episode is None else self.episode[idx],
                             None if self.weight is None else self.weight[idx])
 
+    def concat(self, other: ChunkDataset) -> ChunkDataset:
+        """These rows, then `other`'s (the same token tables)."""
+        if other.memories is not self.memories or other.thoughts is not self.thoughts:
+            raise ValueError("ChunkDataset.concat: the two datasets index different token tables")
+        opt = lambda a, b: None if a is None else torch.cat([a, b])  # noqa: E731
+        return ChunkDataset(*(torch.cat([getattr(self, f), getattr(other, f)]) for f in (
+            "state", "instr", "actions", "action_mask", "status", "supervised", "mem_in", "mem_out", "thought")),
+            self.memories, self.thoughts, opt(self.advantage, other.advantage), opt(self.episode, other.episode),
+            opt(self.weight, other.weight))
+
     def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict[str, torch.Tensor]:
         """A random batch. With `groups`, it is drawn as that many groups of rows sharing their
         memory M_{t-1}: an anchor row uniformly at random, then rows uniformly among those with
@@ -87,6 +97,41 @@ class ChunkDataset:
             starts = torch.cumsum(counts, 0) - counts
             self._group_index = (order, starts, counts)
         return self._group_index
+
+
+def lagged_memory_rows(data: ChunkDataset, lag: int) -> ChunkDataset:
+    """`data` plus, for every self-labelled row (a SECL rollout's: `supervised` 0) whose episode's
+    memory changed before it, a copy of the row with the memory in effect before each of its last
+    `lag` changes: the same state, status and actions under a memory that lags the state by 1..lag
+    thoughts. The policy's reasoner sometimes does not move on (W_base's stacking failures hold
+    'now : move above cube b' while cube A hovers above cube B), and the action expert, which
+    conditions on the memory, then repeats the earlier subtask; these rows teach it what the
+    success did in that state whatever the memory still says. Rows of one episode must be in time
+    order (as `build_dataset` makes them); supervised rows (EC-Gen labels) get no copies."""
+    if lag < 0:
+        raise ValueError(f"train.memory_lag must be >= 0, got {lag}")
+    if lag == 0 or len(data) == 0:
+        return data
+    if data.episode is None:
+        raise ValueError("lagged_memory_rows: the dataset does not say which episode each row came from")
+    src, mem = [], []
+    history: list[int] = []
+    episode = data.episode.tolist()
+    for r, (ep, m, sup) in enumerate(zip(episode, data.mem_out.tolist(), data.supervised.tolist())):
+        if r == 0 or ep != episode[r - 1]:
+            history = []
+        if not history or history[-1] != m:
+            history.append(m)
+        if sup:
+            continue
+        for k in range(1, min(lag, len(history) - 1) + 1):
+            src.append(r)
+            mem.append(history[-1 - k])
+    if not src:
+        return data
+    extra = data.subset(torch.tensor(src))
+    extra.mem_in = extra.mem_out = torch.tensor(mem)
+    return data.concat(extra)
 
 
 def balanced_by(group: torch.Tensor) -> torch.Tensor:

@@ -20,7 +20,7 @@ from torch import nn
 from sentinel import adapters
 from sentinel.checkpoint import load_for_training, save_base, save_round
 from sentinel.config import LoraConfig, PolicyConfig, TrainConfig
-from sentinel.data import balanced_by, build_dataset, vocabulary_texts, weighted_rows
+from sentinel.data import balanced_by, build_dataset, lagged_memory_rows, vocabulary_texts, weighted_rows
 from sentinel.policy import SentinelPolicy, core_policy
 from sentinel.tokenizer import Tokenizer
 from sentinel.train import LogFn, train
@@ -179,6 +179,11 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
         adapters.add_online(model, spec)          # next to the frozen offline adapter
     core = model.get_base_model()
     data = build_dataset(episodes, core.tokenizer, core.cfg, rows=rows)
+    if lag := getattr(train_cfg, "memory_lag", 0):  # AdapterTrainConfig
+        n = len(data)
+        data = lagged_memory_rows(data, lag)
+        if progress:
+            progress(f"train.memory_lag {lag}: {len(data) - n} rows with a lagging memory beside {n}")
     if getattr(train_cfg, "balance", "rows") == "setting":  # AdapterTrainConfig
         data.weight = setting_weights(episodes, data.episode)
 
