@@ -1,0 +1,114 @@
+"""Where a model's failed episodes end: holding the cube under a stale subtask or a stale error, released
+off target, never grasped. Paired on the same seeds for every checkpoint.
+
+    python -m bench.anatomy [--checkpoint DIR ...] [--settings stack_nominal,stack_wide_spawn]
+                            [--episodes 30] [--block dev] [--workers 2]
+
+Each episode runs as the measure runs it (the deployed inference, the block's seeds 0..), recorded,
+and is classified by its last step (`episode_end`): the status and the "now :" subtask of the
+thought memory the last action was conditioned on, whether the gripper still held the primary
+object, and how far that object was from its target. A failure that ends holding the object with
+its target within tolerance in xy is the policy stopping one subtask short (W_base's stacking: cube
+A hovering above cube B, 'now : move above cube b' in memory). Last line: one JSON object, `rows`
+with `model`, `setting`, `episodes`, `successes`, `kinds` (count per kind) and `stuck_on` (count per
+final subtask of the failures that end holding the object).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+from envs import seeds
+from envs.observation import LAYOUT
+from envs.settings import Setting, load_grid
+from envs.thoughts import ERROR
+from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
+
+KINDS = ("success", "holding_stale_subtask", "holding_stale_error", "released_off_target", "never_grasped",
+         "not_at_goal")
+"""How an episode ends (`episode_end`); 'not_at_goal': a failure of a family that does not grasp (push, pull)."""
+
+
+def now_subtask(memory: str) -> str:
+    """The 'now :' field of a rendered thought memory ('' if none)."""
+    if "now : " not in memory:
+        return ""
+    return memory.split("now : ", 1)[1].split(" reflect : ", 1)[0].split(" plan : ", 1)[0].strip()
+
+
+def episode_end(r, grasps: bool) -> tuple[str, str]:
+    """(kind, final subtask) of a recorded rollout (`obs`, `status`, `step_memory`); `grasps`: the
+    family picks its object up (pick, stack)."""
+    if r.success:
+        return "success", ""
+    obs = np.asarray(r.obs)
+    last = r.steps - 1
+    subtask = now_subtask(r.step_memory[last]) if r.step_memory else ""
+    if not grasps:
+        return "not_at_goal", subtask
+    held = obs[:, LAYOUT["is_grasped"]][:, 0] > 0.5
+    if held[r.steps]:
+        return ("holding_stale_error" if int(r.status[last]) == ERROR else "holding_stale_subtask"), subtask
+    return ("released_off_target" if held.any() else "never_grasped"), subtask
+
+
+def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int) -> list[tuple[bool, str, str]]:
+    from sentinel import workers
+    from sentinel.rollout import run_episodes
+
+    rollout = RolloutConfig()
+    policy = workers.deployed_policy(ckpt)
+    grasps = setting.family in ("pick_cube", "stack_cube")
+    with workers.env_batch(setting, rollout, episodes) as envs:
+        rolls = run_episodes(envs, workers.controller(policy, setting, rollout), setting,
+                             [setting.seed + offset + i for i in range(episodes)], record=True)
+    return [(r.success, *episode_end(r, grasps)) for r in rolls]
+
+
+def summary(model: str, setting: str, ends: list[tuple[bool, str, str]]) -> dict:
+    kinds = Counter(k for _, k, _ in ends)
+    stuck = Counter(s for _, k, s in ends if k.startswith("holding"))
+    return {"model": model, "setting": setting, "episodes": len(ends), "successes": sum(s for s, _, _ in ends),
+            "kinds": {k: kinds.get(k, 0) for k in KINDS}, "stuck_on": dict(stuck.most_common())}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m bench.anatomy", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", help=f"repeatable; default {SMOKE_CHECKPOINT}")
+    ap.add_argument("--grid", default="default")
+    ap.add_argument("--settings", default="stack_nominal,stack_wide_spawn")
+    ap.add_argument("--episodes", type=int, default=30, help="episodes per setting")
+    ap.add_argument("--block", default="dev", choices=("dev", "confirm"), help="seed block (never the test block)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    if args.episodes <= 0:
+        ap.error(f"--episodes must be > 0, got {args.episodes}")
+    grid = load_grid(args.grid)
+    by_name = {s.name: s for s in grid.settings}
+    names = [n for n in args.settings.split(",") if n]
+    if bad := [n for n in names if n not in by_name]:
+        ap.error(f"--settings: not in grid {args.grid!r}: {bad}")
+    ckpts = args.checkpoint or [SMOKE_CHECKPOINT]
+    offset = seeds.block(args.block).start
+    t0 = time.perf_counter()
+    jobs = [(c, by_name[n]) for c in ckpts for n in names]
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_episodes, c, s, args.episodes, offset) for c, s in jobs]
+        rows = [summary(c, s.name, f.result()) for (c, s), f in zip(jobs, futures)]
+    for row in rows:
+        kinds = ", ".join(f"{k} {v}" for k, v in row["kinds"].items() if v)
+        print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}")
+    out = {"block": args.block, "episodes": args.episodes, "rows": rows,
+           "minutes": round((time.perf_counter() - t0) / 60, 1)}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""`bench.anatomy`: how a failed episode ends, read from its last recorded step (no simulator)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench import anatomy
+from envs.observation import LAYOUT
+from envs.thoughts import ERROR, NEW_SUBTASK
+from sentinel.rollout import Rollout
+
+MOVE = "plan : reach above cube a ; lift ; move above cube b ; lower onto cube b now : move above cube b"
+BACK_OFF = "plan : back off from the green cube ; lower onto cube b now : back off from the green cube reflect : off"
+
+
+def roll(held: list[int], status: int = NEW_SUBTASK, memory: str = MOVE, success: bool = False) -> Rollout:
+    T = len(held) - 1
+    obs = np.zeros((T + 1, 32), np.float32)
+    obs[:, LAYOUT["is_grasped"]] = np.asarray(held, np.float32)[:, None]
+    return Rollout("stack_nominal", "stack", 0, 0, success, T, obs, np.zeros((T, 4), np.float32),
+                   np.full(T, status, np.int8), tuple([memory] * T), ())
+
+
+def test_each_way_an_episode_ends_is_told_apart():
+    assert anatomy.episode_end(roll([0, 1, 1], success=True), grasps=True) == ("success", "")
+    assert anatomy.episode_end(roll([0, 1, 1]), grasps=True) == ("holding_stale_subtask", "move above cube b")
+    assert anatomy.episode_end(roll([0, 1, 1], ERROR, BACK_OFF), grasps=True) == \
+        ("holding_stale_error", "back off from the green cube")
+    assert anatomy.episode_end(roll([0, 1, 0]), grasps=True)[0] == "released_off_target"
+    assert anatomy.episode_end(roll([0, 0, 0]), grasps=True)[0] == "never_grasped"
+    assert anatomy.episode_end(roll([0, 0, 0]), grasps=False)[0] == "not_at_goal"
+    assert anatomy.now_subtask("plan : a ; b") == ""
+
+
+def test_the_summary_counts_every_kind_and_what_the_held_failures_were_stuck_on():
+    ends = [(False, "holding_stale_subtask", "move above cube b")] * 2 + [(True, "success", "")]
+    row = anatomy.summary("m", "stack_nominal", ends)
+    assert row["successes"] == 1 and row["episodes"] == 3
+    assert set(row["kinds"]) == set(anatomy.KINDS) and row["kinds"]["holding_stale_subtask"] == 2
+    assert row["stuck_on"] == {"move above cube b": 2}
+
+
+def test_bad_arguments_are_refused_before_anything_runs():
+    with pytest.raises(SystemExit):
+        anatomy.main(["--settings", "stack_nowhere"])
+    with pytest.raises(SystemExit):
+        anatomy.main(["--episodes", "0"])
+    with pytest.raises(SystemExit):
+        anatomy.main(["--block", "test"])
