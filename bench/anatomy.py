@@ -2,12 +2,12 @@
 off target, never grasped. Paired on the same seeds for every checkpoint.
 
     python -m bench.anatomy [--checkpoint DIR ...] [--settings stack_nominal,stack_wide_spawn]
-                            [--episodes 30] [--block dev] [--workers 2]
+                            [--episodes 30] [--block dev] [--flow-steps N] [--workers 2]
 
 Each episode runs as the measure runs it (the deployed inference, the block's seeds 0..), recorded,
 and is classified by its last step (`episode_end`): the status and the "now :" subtask of the
 thought memory the last action was conditioned on, whether the gripper still held the primary
-object, and how far that object was from its target. A failure that ends holding the object with
+object, and, where it let go, how far that object was from its target then. A failure that ends holding the object with
 its target within tolerance in xy is the policy stopping one subtask short (W_base's stacking: cube
 A hovering above cube B, 'now : move above cube b' in memory). Last line: one JSON object, `rows`
 with `model`, `setting`, `episodes`, `successes`, `kinds` (count per kind) and `stuck_on` (count per
@@ -30,9 +30,13 @@ from envs.settings import Setting, load_grid
 from envs.thoughts import ERROR
 from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
 
-KINDS = ("success", "holding_stale_subtask", "holding_stale_error", "released_off_target", "never_grasped",
-         "not_at_goal")
-"""How an episode ends (`episode_end`); 'not_at_goal': a failure of a family that does not grasp (push, pull)."""
+KINDS = ("success", "holding_stale_subtask", "holding_stale_error", "released_at_target", "released_off_target",
+         "never_grasped", "not_at_goal")
+"""How an episode ends (`episode_end`). 'released_at_target': let go with the object at its target (within
+the goal tolerance in xy, `AT_TARGET_Z` in height), which then moved off it; 'not_at_goal': a failure of a
+family that does not grasp (push, pull)."""
+AT_TARGET_Z = 0.01
+"""Height slack (m) of 'released_at_target'."""
 
 
 def now_subtask(memory: str) -> str:
@@ -55,14 +59,19 @@ def episode_end(r, grasps: bool) -> tuple[str, str]:
     held = obs[:, LAYOUT["is_grasped"]][:, 0] > 0.5
     if held[r.steps]:
         return ("holding_stale_error" if int(r.status[last]) == ERROR else "holding_stale_subtask"), subtask
-    return ("released_off_target" if held.any() else "never_grasped"), subtask
+    if not held.any():
+        return "never_grasped", subtask
+    t = int(np.flatnonzero(held)[-1]) + 1                            # the first observation after letting go
+    off = obs[t, LAYOUT["target_minus_object"]]
+    at = np.linalg.norm(off[:2]) <= obs[t, LAYOUT["goal_tolerance"]][0] and abs(off[2]) <= AT_TARGET_Z
+    return ("released_at_target" if at else "released_off_target"), subtask
 
 
-def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int) -> list[tuple[bool, str, str]]:
+def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int,
+              rollout: RolloutConfig) -> list[tuple[bool, str, str]]:
     from sentinel import workers
     from sentinel.rollout import run_episodes
 
-    rollout = RolloutConfig()
     policy = workers.deployed_policy(ckpt)
     grasps = setting.family in ("pick_cube", "stack_cube")
     with workers.env_batch(setting, rollout, episodes) as envs:
@@ -85,10 +94,15 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--settings", default="stack_nominal,stack_wide_spawn")
     ap.add_argument("--episodes", type=int, default=30, help="episodes per setting")
     ap.add_argument("--block", default="dev", choices=("dev", "confirm"), help="seed block (never the test block)")
+    ap.add_argument("--flow-steps", type=int, default=None,
+                    help="Euler steps of the action expert (default: rollout.flow_steps, what the loop deploys)")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         ap.error(f"--episodes must be > 0, got {args.episodes}")
+    if args.flow_steps is not None and args.flow_steps <= 0:
+        ap.error(f"--flow-steps must be > 0, got {args.flow_steps}")
+    rollout = RolloutConfig() if args.flow_steps is None else RolloutConfig(flow_steps=args.flow_steps)
     grid = load_grid(args.grid)
     by_name = {s.name: s for s in grid.settings}
     names = [n for n in args.settings.split(",") if n]
@@ -99,12 +113,12 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     jobs = [(c, by_name[n]) for c in ckpts for n in names]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_episodes, c, s, args.episodes, offset) for c, s in jobs]
+        futures = [pool.submit(_episodes, c, s, args.episodes, offset, rollout) for c, s in jobs]
         rows = [summary(c, s.name, f.result()) for (c, s), f in zip(jobs, futures)]
     for row in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in row["kinds"].items() if v)
         print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}")
-    out = {"block": args.block, "episodes": args.episodes, "rows": rows,
+    out = {"block": args.block, "episodes": args.episodes, "flow_steps": rollout.flow_steps, "rows": rows,
            "minutes": round((time.perf_counter() - t0) / 60, 1)}
     print(json.dumps(out))
     return out

@@ -13,10 +13,13 @@ MOVE = "plan : reach above cube a ; lift ; move above cube b ; lower onto cube b
 BACK_OFF = "plan : back off from the green cube ; lower onto cube b now : back off from the green cube reflect : off"
 
 
-def roll(held: list[int], status: int = NEW_SUBTASK, memory: str = MOVE, success: bool = False) -> Rollout:
+def roll(held: list[int], status: int = NEW_SUBTASK, memory: str = MOVE, success: bool = False,
+         offset: tuple[float, float, float] = (0.05, 0.0, 0.0)) -> Rollout:
     T = len(held) - 1
     obs = np.zeros((T + 1, 32), np.float32)
     obs[:, LAYOUT["is_grasped"]] = np.asarray(held, np.float32)[:, None]
+    obs[:, LAYOUT["target_minus_object"]] = offset
+    obs[:, LAYOUT["goal_tolerance"]] = 0.033
     return Rollout("stack_nominal", "stack", 0, 0, success, T, obs, np.zeros((T, 4), np.float32),
                    np.full(T, status, np.int8), tuple([memory] * T), ())
 
@@ -27,6 +30,8 @@ def test_each_way_an_episode_ends_is_told_apart():
     assert anatomy.episode_end(roll([0, 1, 1], ERROR, BACK_OFF), grasps=True) == \
         ("holding_stale_error", "back off from the green cube")
     assert anatomy.episode_end(roll([0, 1, 0]), grasps=True)[0] == "released_off_target"
+    assert anatomy.episode_end(roll([0, 1, 0], offset=(0.02, 0.01, -0.005)), grasps=True)[0] == "released_at_target"
+    assert anatomy.episode_end(roll([0, 1, 0], offset=(0.02, 0.01, -0.03)), grasps=True)[0] == "released_off_target"
     assert anatomy.episode_end(roll([0, 0, 0]), grasps=True)[0] == "never_grasped"
     assert anatomy.episode_end(roll([0, 0, 0]), grasps=False)[0] == "not_at_goal"
     assert anatomy.now_subtask("plan : a ; b") == ""
@@ -47,3 +52,5 @@ def test_bad_arguments_are_refused_before_anything_runs():
         anatomy.main(["--episodes", "0"])
     with pytest.raises(SystemExit):
         anatomy.main(["--block", "test"])
+    with pytest.raises(SystemExit):
+        anatomy.main(["--flow-steps", "0"])
