@@ -1,25 +1,22 @@
 """Can one setting be learnt from its own kept successes? An adapter on that setting's rollouts alone.
 
-    python -m bench.learnable --setting stack_nominal \
-        --datasets 'STORE/work/bench-default*/from-v*/boundary_successes.npz'
+    python -m bench.learnable --setting stack_nominal --work .secl/bench-secl [--lineages 'bench-default*']
                               [--checkpoint DIR] [--scope action] [--r 8] [--steps 1500] [--alphas 0,0.5]
                               [--episodes 60]
 
 A round trains one adapter on every boundary setting's rollouts together, at `lora.scope` and the
-round's `train.*`. This takes the rollouts of one setting from any number of collected datasets
-(a store's round work directories hold them, `boundary_successes.npz`), trains one online adapter
-on them alone from the checkpoint (W_base by default), fuses it at each alpha (residual rule) and
-pairs each fused model with the checkpoint on the same dev seeds of that setting. If an adapter
-trained on ten rounds' worth of one setting's successes does not lift it, the setting's rounds are
-not short of data; a scope or a capacity that does lift it says what they lack. Last line: one JSON
-object, `rows` with `alpha`, `sr`, `diff` and its paired bootstrap interval, `gained`, `lost`, `p` (exact
-McNemar), beside `base_sr`,
-`trajectories`, `train_s`.
+round's `train.*`. This takes the rollouts of one setting from the fresh collections of every round
+of the given lineages in a `bench.secl` store (`--work`; `collected_datasets`), trains one online
+adapter on them alone from the checkpoint (W_base by default), fuses it at each alpha (residual
+rule) and pairs each fused model with the checkpoint on the same dev seeds of that setting. If an
+adapter trained on ten rounds' worth of one setting's successes does not lift it, the setting's
+rounds are not short of data; a scope or a capacity that does lift it says what they lack. Last
+line: one JSON object, `rows` with `alpha`, `sr`, `diff` and its paired bootstrap interval,
+`gained`, `lost`, `p` (exact McNemar), beside `base_sr`, `trajectories`, `train_s`.
 """
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import tempfile
 import time
@@ -30,10 +27,18 @@ from sentinel import verdict
 from sentinel.config import SMOKE_CHECKPOINT, AdapterTrainConfig, LoopConfig, LoraConfig, RolloutConfig
 
 
+def collected_datasets(work: Path, lineages: str) -> list[Path]:
+    """The fresh collection of every round of the lineages matching `lineages` (a glob) in a
+    `bench.secl` store: `run_round` writes it as `boundary_successes.npz` in its round's work
+    directory, the store's `work` folder, then `<lineage>/from-v<deployed version>/`."""
+    return sorted((work / "work").glob(f"{lineages}/from-v*/boundary_successes.npz"))
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.learnable", description=__doc__.split("\n\n")[0])
     ap.add_argument("--setting", required=True)
-    ap.add_argument("--datasets", required=True, help="comma-separated paths or globs of collected .npz datasets")
+    ap.add_argument("--work", required=True, help="a bench.secl store (its --work)")
+    ap.add_argument("--lineages", default="bench-default*", help="glob of the lineages whose collections to read")
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
     ap.add_argument("--grid", default="default")
     ap.add_argument("--scope", default="action", choices=("action", "all"))
@@ -45,9 +50,9 @@ def main(argv: list[str] | None = None) -> dict:
     setting = {s.name: s for s in load_grid(args.grid).settings}.get(args.setting)
     if setting is None:
         ap.error(f"--setting: not in grid {args.grid!r}: {args.setting!r}")
-    files = sorted({f for pattern in args.datasets.split(",") if pattern for f in glob.glob(pattern)})
+    files = collected_datasets(Path(args.work), args.lineages)
     if not files:
-        ap.error(f"--datasets: no file matches {args.datasets!r}")
+        ap.error(f"--work/--lineages: no round collection of a lineage matching {args.lineages!r} in {args.work!r}")
     try:
         alphas = [float(a) for a in args.alphas.split(",")]
     except ValueError:
@@ -63,7 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
     loop = LoopConfig()
     rolls = [r for f in files for r in workers.load_rollouts(f) if r.setting == args.setting]
     if not rolls:
-        ap.error(f"--datasets: no rollout of {args.setting!r} in the {len(files)} file(s)")
+        ap.error(f"--lineages: no rollout of {args.setting!r} in the {len(files)} collection(s)")
     rollout = RolloutConfig()
     base = workers.measure_setting(args.checkpoint, setting, args.episodes, rollout=rollout)
     t0 = time.perf_counter()
