@@ -66,8 +66,7 @@ if TYPE_CHECKING:
     import pandas as pd
 
 ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged",
-        "plain_lora", "paper",
-        "control", "advantage", "sharpen", "none")
+        "plain_lora", "paper", "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
