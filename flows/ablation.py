@@ -65,7 +65,7 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged",
+ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged", "reasoner",
         "plain_lora", "paper", "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
@@ -79,6 +79,8 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "branch": {"collect.branch_failures": 24},
     "balanced": {"train.balance": "setting"},
     "lagged": {"train.memory_lag": 2},
+    "reasoner": {"collect.state_labels": True, "collect.reasoner_failures": 24, "lora.scope": "all",
+                 "train.context_anchor": 10.0},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
     "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure

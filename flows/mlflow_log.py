@@ -134,6 +134,7 @@ class MlflowRoundLog:
                             f"collect/kept_failures/{st.setting}": st.kept_failures,
                             f"collect/relabelled/{st.setting}": st.relabelled,
                             f"collect/branched/{st.setting}": st.branched,
+                            f"collect/reasoner_failures/{st.setting}": st.reasoner_failures,
                             f"collect/starts/{st.setting}": st.starts,
                             f"collect/always_success_starts/{st.setting}": st.always_success_starts,
                             f"collect/never_success_starts/{st.setting}": st.never_success_starts}
@@ -144,7 +145,10 @@ class MlflowRoundLog:
             fails += f" and {st.relabelled} failures relabelled with the goal they reached" if st.relabelled else ""
             fails += f" and {st.branched} successes from points of earlier episodes (reverse curriculum or failure " \
                      "branches)" if st.branched else ""
-            print(f"  collect {st.setting}: kept {st.kept - st.kept_failures - st.relabelled - st.branched} of "
+            fails += f" and {st.reasoner_failures} failures for the reasoner alone (labelled from their states)" \
+                if st.reasoner_failures else ""
+            own = st.kept - st.kept_failures - st.relabelled - st.branched - st.reasoner_failures
+            print(f"  collect {st.setting}: kept {own} of "
                   f"{st.successes} "
                   f"successes{fails} from {st.starts} starts; outcome varies across attempts on {vary} of starts")
         self._metrics(per_setting | {"collect/kept": dataset.episodes})

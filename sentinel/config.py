@@ -102,6 +102,11 @@ class AdapterTrainConfig(TrainConfig):
         "effect before each of its last `memory_lag` changes (the same state, status and actions), so the action "
         "expert does what the success did when the reasoner has not yet moved on (W_base's stacking failures hover "
         "above cube B with 'now : move above cube b' in memory). 0: off.")
+    context_anchor: float = Field(
+        0.0, ge=0, description="With lora.scope 'all': weight of a penalty on how far each row's action context (what "
+        "the action expert reads from the encoder) moves from the deployed model's, as a share of its mean square, so "
+        "the reasoner losses of state-labelled rows (`collect.state_labels`) change the thoughts without moving the "
+        "action expert's input under it. 0: off.")
 
 
 class LoraConfig(_Cfg):
@@ -209,6 +214,16 @@ class CollectConfig(_Cfg):
                           "this many episodes (one attempt per start, on the round's collection block) in each "
                           "setting the round measured at SR >= `gate.mastered` outside its boundary; their successes "
                           "join the round's training set. 0: off.")
+    state_labels: bool = Field(False, description="Label the kept rollouts' statuses and thoughts from their states "
+                               "(`envs/subtasks.py`: at each decision step, New-subtask with the subtask an expert "
+                               "would be in where it is not the memory's), so their rows train the monitor and the "
+                               "thought head, not only the action expert; for the families that have a state "
+                               "labeller. How often a model's own memory names its state's subtask, and what that "
+                               "would be worth: `python -m bench.reasoner`. Needs lora.scope 'all'.")
+    reasoner_failures: int = Field(0, ge=0, le=256, description="With `state_labels`: up to this many failed "
+                                   "attempts per boundary setting also join the training set, labelled from their "
+                                   "states, for the reasoner alone (none of their actions imitated): the states where "
+                                   "the policy's reasoner did not move on. 0: none.")
     rows: Literal["every_step", "decisions"] = Field(
         "decisions", description="Training rows from the kept rollouts. 'every_step': one row per env step with the "
         "next `chunk` executed actions (the paper's dataset; 3 rows in 4 splice actions of two sampled chunks). "
@@ -238,6 +253,13 @@ class CollectConfig(_Cfg):
             raise ValueError(f"collect.rehearse adds the deployed model's successes in mastered settings to the "
                              f"training set; it needs strategy 'successes' or 'multi_attempt', got "
                              f"strategy={self.strategy!r}, rehearse={self.rehearse}")
+        if self.reasoner_failures and not self.state_labels:
+            raise ValueError(f"collect.reasoner_failures trains the reasoner on failures labelled from their states; "
+                             f"it needs collect.state_labels true, got reasoner_failures={self.reasoner_failures}, "
+                             f"state_labels=false")
+        if self.state_labels and self.strategy in ("advantage", "expert"):
+            raise ValueError(f"collect.state_labels labels the policy's own kept rollouts; it needs strategy "
+                             f"'successes' or 'multi_attempt', got strategy={self.strategy!r}")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")
@@ -537,6 +559,13 @@ class LoopConfig(_Cfg):
         if self.collect.strategy == "advantage" and self.lora.scope != "action":
             raise ValueError(f"collect.strategy 'advantage' trains the action expert on frozen contexts and needs "
                              f"lora.scope 'action', got lora.scope={self.lora.scope!r}")
+        if self.collect.state_labels and self.lora.scope != "all":
+            raise ValueError(f"collect.state_labels trains the monitor and the thought head, which lora.scope 'action' "
+                             f"leaves frozen; it needs lora.scope 'all', got lora.scope={self.lora.scope!r}")
+        if self.train.context_anchor and self.lora.scope != "all":
+            raise ValueError(f"train.context_anchor keeps the encoder's action context in place while it trains; with "
+                             f"lora.scope={self.lora.scope!r} the encoder does not train (set it to 0, or lora.scope "
+                             f"'all'), got context_anchor={self.train.context_anchor}")
         if self.selection.max_boundary and self.selection.max_boundary < self.frontier.min_settings:
             raise ValueError(f"selection.max_boundary ({self.selection.max_boundary}) must be at least "
                              f"frontier.min_settings ({self.frontier.min_settings}), or 0 (no cap)")

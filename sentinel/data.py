@@ -8,7 +8,9 @@ optionally:
   each step follows from them by `envs.thoughts.apply_thought`; these rows are `supervised`
   (they train the monitor and the thoughts);
 * `step_memory` (T strings) with `status`, and `self_labelled = True`: a SECL rollout, whose
-  statuses and memories are the policy's own; only the action loss learns from them.
+  statuses and memories are the policy's own; only the action loss learns from them;
+* `label_thoughts` (T strings or None) with `status`, `self_labelled = False`: a SECL rollout
+  labelled from its states (`collect.state_labels`), supervised like EC-Gen's.
 
 Sample t: state_t, the next `chunk` actions (padded past the end with mask 0), status_t, the
 thought generated at t, and the memory before (M_{t-1}) and after (M_t) it. Memories and
@@ -79,16 +81,19 @@ class ChunkDataset:
         the anchor's memory, so every slot is still uniform over the dataset while the batch
         holds few distinct memories (each distinct prefix costs one encoder pass). With `weight`,
         rows are drawn by it and `groups` is ignored."""
+        return self.batch(self.sample_rows(batch_size, generator, groups))
+
+    def sample_rows(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> torch.Tensor:
+        """The row indices of `sample`'s batch."""
         if self.weight is not None:
-            return self.batch(weighted_rows(self.weight, batch_size, generator))
+            return weighted_rows(self.weight, batch_size, generator)
         if groups is None or groups >= batch_size:
-            return self.batch(torch.randint(len(self), (batch_size,), generator=generator))
+            return torch.randint(len(self), (batch_size,), generator=generator)
         order, starts, counts = self._groups()
         anchors = self.mem_in[torch.randint(len(self), (groups,), generator=generator)]
         per = -(-batch_size // groups)
         offs = (torch.rand(groups, per, generator=generator) * counts[anchors, None]).long()
-        idx = order[starts[anchors, None] + offs].flatten()[:batch_size]
-        return self.batch(idx)
+        return order[starts[anchors, None] + offs].flatten()[:batch_size]
 
     def _groups(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if not hasattr(self, "_group_index"):
@@ -156,7 +161,8 @@ def step_labels(ep) -> tuple[np.ndarray, list[str | None], list[str], list[str],
     if getattr(ep, "self_labelled", False):
         mem = list(ep.step_memory)
         return status, [None] * T, mem, mem, False
-    thoughts = list(ep.thoughts)
+    labels = getattr(ep, "label_thoughts", None)  # a SECL rollout labelled from its states (`collect.state_labels`)
+    thoughts = list(ep.thoughts if labels is None else labels)
     before, after, m = [], [], Memory()
     for s, th in zip(status.tolist(), thoughts):
         before.append(m.render())

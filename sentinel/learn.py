@@ -197,9 +197,44 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
         loss = (FPOLoss(model, ctx_rows, balanced_advantage(data.advantage, data.episode), clip, draws,
                         seed=train_cfg.seed) if objective == "fpo" else ActionLoss(model))
         metrics = train(loss, ctx_rows, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
+    elif anchor := getattr(train_cfg, "context_anchor", 0.0):  # AdapterTrainConfig
+        core.eval()
+        rows_ = AnchoredRows(data, ContextRows(core, data).ctx)  # the online adapter is still 0: the deployed model's
+        metrics = train(AnchoredLoss(model, anchor, rows_.scale), rows_, train_cfg, extra_loss=ortho, log_fn=log_fn,
+                        progress=progress)
     else:
         metrics = train(model, data, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     return model, metrics
+
+
+class AnchoredRows:
+    """Training rows with each row's action context under the deployed model (`train.context_anchor`)."""
+
+    def __init__(self, data, anchor: torch.Tensor):
+        self.data, self.anchor = data, anchor
+        self.scale = float(anchor.pow(2).mean())
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def sample(self, batch_size: int, generator: torch.Generator, groups: int | None = None) -> dict:
+        idx = self.data.sample_rows(batch_size, generator, groups)
+        return self.data.batch(idx) | {"anchor": self.anchor[idx]}
+
+
+class AnchoredLoss(nn.Module):
+    """The policy's loss plus `weight` x the mean squared move of the rows' action context from the
+    deployed model's, over its mean square (`train.context_anchor`): the encoder learns the
+    thoughts of state-labelled rows while what the action expert reads stays where it was."""
+
+    def __init__(self, model: nn.Module, weight: float, scale: float):
+        super().__init__()
+        self.model, self.weight, self.scale = model, weight, scale
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        loss, metrics, ctx = core_policy(self.model).losses(batch)
+        drift = (ctx - batch["anchor"]).pow(2).mean() / self.scale
+        return loss + self.weight * drift, metrics | {"context_drift": float(drift.detach())}
 
 
 def setting_weights(episodes: Sequence, episode_of_row: torch.Tensor) -> torch.Tensor:

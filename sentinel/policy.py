@@ -414,6 +414,11 @@ class SentinelPolicy(nn.Module):
         the step's thought, status (B,), thought (B,Lt) thought ids ending in <eos> (all <pad>: none),
         supervised (B,) 1 where status/thought are labels (EC-Gen) and 0 where they are the
         policy's own (SECL rollouts), actions (B,chunk,4), action_mask (B,chunk)."""
+        loss, metrics, _ = self.losses(batch)
+        return loss, metrics
+
+    def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
+        """`forward`'s loss and metrics, and the rows' action context (what the action expert read)."""
         state, instr, status = batch["state"], batch["instr"], batch["status"]
         feats, context = self.encode(state, self.prefix_tokens(instr, batch["mem_in"]))
         sup = batch["supervised"] > 0
@@ -428,9 +433,10 @@ class SentinelPolicy(nn.Module):
             idx = changed.nonzero().flatten()
             f2, _ = self.encode(state[idx], self.prefix_tokens(instr[idx], batch["mem_out"][idx]))
             feats = feats.index_copy(0, idx, f2)
-        l_flow = self._flow_loss(self.act_context(feats, status), batch["actions"], batch["action_mask"])
+        ctx = self.act_context(feats, status)
+        l_flow = self._flow_loss(ctx, batch["actions"], batch["action_mask"])
         loss = l_flow + self.cfg.reason_weight * aux
-        return loss, metrics | {"flow_loss": float(l_flow.detach())}
+        return loss, metrics | {"flow_loss": float(l_flow.detach())}, ctx
 
     def _flow_loss(self, ctx, actions, mask) -> torch.Tensor:
         noise = torch.randn_like(actions)

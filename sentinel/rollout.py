@@ -51,7 +51,14 @@ class Rollout:
     relabelled: bool = False  # a failure relabelled with the goal it reached (`sentinel.hindsight`)
     states: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, D) env.get_state() (`states=True`)
     start_step: int = 0  # > 0: started from this step of another episode's recorded state (`collect.reverse_starts`)
-    self_labelled = True  # statuses and memories are the policy's own, not labels
+    label_thoughts: tuple[str | None, ...] | None = field(default=None, repr=False)
+    """`collect.state_labels`: the thought of each step from the state (`envs.subtasks.state_labels`, None: no
+    thought), with `status` then the matching labels; None: `status` and `step_memory` are the policy's own."""
+
+    @property
+    def self_labelled(self) -> bool:
+        """Statuses and memories are the policy's own, not labels (they train no reasoner loss)."""
+        return self.label_thoughts is None
 
 
 @dataclass(frozen=True)

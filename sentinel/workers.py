@@ -23,6 +23,7 @@ from envs.factory import make_env
 from envs.observation import LAYOUT
 from envs.seeds import namespace_of
 from envs.settings import Setting
+from envs.subtasks import LABELLED_FAMILIES, state_labels
 from sentinel.boundary import SettingResult
 from sentinel.checkpoint import load_deployed
 from sentinel.config import CollectConfig, RolloutConfig
@@ -131,6 +132,12 @@ class CollectStats:
         return sum(r.relabelled for r in self.rollouts)
 
     @property
+    def reasoner_failures(self) -> int:
+        """`collect.reasoner_failures`: failed attempts kept for the reasoner alone (labelled from their states,
+        their actions not imitated)."""
+        return sum(not r.success and r.advantage is None and not r.self_labelled for r in self.rollouts)
+
+    @property
     def branched(self) -> int:
         """`collect.reverse_starts` / `branch_failures`: kept successes that started from a point of
         another episode (its recorded state, or its replay)."""
@@ -183,6 +190,10 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         kept = kept[: cfg.budget]
     kept = [dataclasses.replace(r, states=None) for r in kept + kept_branches(branched, cfg)] + relabelled
     kept += [r for r in forked if r.success]
+    if cfg.state_labels and setting.family in LABELLED_FAMILIES:
+        failed = [dataclasses.replace(r, states=None) for r in rolls if not r.success][: cfg.reasoner_failures]
+        kept = [state_labelled(r, setting.family, policy.cfg.execute) for r in kept] + \
+            [state_labelled(r, setting.family, policy.cfg.execute, imitate=False) for r in failed]
     varying = [0 < sum(s) < len(s) for s in per_start] if cfg.strategy != "successes" else None
     return CollectStats(
         setting=setting.name, strategy=cfg.strategy, starts=len(per_start),
@@ -191,9 +202,19 @@ def collect_setting(checkpoint: str | Path, setting: Setting, cfg: CollectConfig
         varying_start_fraction=(sum(varying) / len(varying)) if varying else None,
         always_success_starts=sum(all(s) for s in per_start),
         never_success_starts=sum(not any(s) for s in per_start),
-        seconds=time.perf_counter() - t0, rollouts=kept, kept_failures=sum(not r.success for r in kept),
+        seconds=time.perf_counter() - t0, rollouts=kept,
+        kept_failures=sum(not r.success and r.advantage is not None for r in kept),
         episodes=[(r.env_seed, namespace_of(r.env_seed - setting.seed), r.success) for r in rolls + branched + forked],
     )  # the recorded simulator states stay in the worker
+
+
+def state_labelled(r: Rollout, family: str, execute: int, imitate: bool = True) -> Rollout:
+    """`r` with its statuses and thoughts labelled from its states (`envs.subtasks.state_labels`, at the
+    policy's decision steps every `execute` steps), so its rows train the monitor and the thoughts; with
+    `imitate=False` (a failure kept for the reasoner alone) none of its actions is imitated."""
+    status, thoughts = state_labels(family, r.obs, r.steps, execute)
+    mask = r.action_mask if imitate else np.zeros(r.steps, np.float32)
+    return dataclasses.replace(r, status=status, label_thoughts=tuple(thoughts), action_mask=mask)
 
 
 REVERSE_FRACTIONS = (0.75, 0.5, 0.25)
@@ -399,6 +420,7 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         advantage=np.array([np.nan if r.advantage is None else r.advantage for r in rolls], np.float64),
         relabelled=np.array([r.relabelled for r in rolls], bool),
         start_step=np.array([r.start_step for r in rolls], np.int64),
+        label_thoughts=np.array([json.dumps(r.label_thoughts) for r in rolls]),
     )
     return path
 
@@ -418,9 +440,16 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
                            z["action_mask"][a:a + T] if "action_mask" in z else None,
                            None if np.isnan(adv) else adv,
                            bool(z["relabelled"][i]) if "relabelled" in z else False,
-                           start_step=int(z["start_step"][i]) if "start_step" in z else 0))
+                           start_step=int(z["start_step"][i]) if "start_step" in z else 0,
+                           label_thoughts=labels(z, i)))
         o, a = o + T + 1, a + T
     return out
+
+
+def labels(z: dict, i: int) -> tuple[str | None, ...] | None:
+    """Rollout i's `label_thoughts` from a saved dataset's arrays (None: the policy's own labels)."""
+    got = json.loads(str(z["label_thoughts"][i])) if "label_thoughts" in z else None
+    return None if got is None else tuple(got)
 
 
 def resolve_checkpoint(checkpoint: str | Path, digest: str, artifact_uri: str | None = None) -> Path:
