@@ -31,9 +31,9 @@ from envs.settings import Setting, load_grid
 from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
 from sentinel.controller import SentinelController
 
-ROUND0_BOUNDARY = ("stack_nominal", "stack_wide_spawn", "pick_tight_goal", "pick_wide_spawn_heavy",
-                   "push_wide_spawn_disturbed", "pull_distractor_qpos_noise")
-"""The committed W_base's round-0 boundary on the default grid (docs/results.md)."""
+ROUND0_BOUNDARY = ("pick_tight_goal", "pick_distractor", "pick_wide_spawn_heavy", "pull_distractor_qpos_noise",
+                   "stack_nominal", "stack_wide_spawn")
+"""The round-0 boundary of the study's Table 4 (the committed W_base, docs/results.md)."""
 
 
 class StateSubtaskController(SentinelController):
