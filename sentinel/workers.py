@@ -405,6 +405,8 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     obs = np.concatenate([r.obs for r in rolls]) if rolls else np.zeros((0, 32), np.float32)
     act = np.concatenate([r.actions for r in rolls]) if rolls else np.zeros((0, 4), np.float32)
+    labelled = {"label_thoughts": np.array([json.dumps(r.label_thoughts) for r in rolls])} \
+        if any(r.label_thoughts is not None for r in rolls) else {}  # absent: a dataset's digest as before
     np.savez_compressed(
         path, obs=obs, actions=act, steps=np.array([r.steps for r in rolls], np.int64),
         env_seed=np.array([r.env_seed for r in rolls], np.int64),
@@ -420,7 +422,7 @@ def save_rollouts(rolls: list[Rollout], path: str | Path) -> Path:
         advantage=np.array([np.nan if r.advantage is None else r.advantage for r in rolls], np.float64),
         relabelled=np.array([r.relabelled for r in rolls], bool),
         start_step=np.array([r.start_step for r in rolls], np.int64),
-        label_thoughts=np.array([json.dumps(r.label_thoughts) for r in rolls]),
+        **labelled,
     )
     return path
 
