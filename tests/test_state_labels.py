@@ -49,7 +49,7 @@ def test_labelled_rollouts_carry_their_labels_through_the_dataset_file(tmp_path)
     assert back[0].label_thoughts is None and back[0].self_labelled
     assert back[1].label_thoughts == good.label_thoughts and np.array_equal(back[1].status, good.status)
     assert back[2].action_mask.sum() == 0
-    with np.load(workers.save_rollouts([own], tmp_path / "own.npz")) as f:   # no labels: the file (and digest) as before
+    with np.load(workers.save_rollouts([own], tmp_path / "own.npz")) as f:   # no labels: the file as before
         assert "label_thoughts" not in f.files
     stats = workers.CollectStats("stack_nominal", "multi_attempt", 3, 4, 2, 3, 0.5, 0, 0, 1.0, back)
     assert stats.reasoner_failures == 1
