@@ -75,12 +75,8 @@ def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int, mode: str
 
     rollout = RolloutConfig()
     policy = workers.deployed_policy(ckpt)
-    if mode == "own":
-        ctl = workers.controller(policy, setting, rollout)
-    else:
-        ctl = StateSubtaskController(policy, policy.cfg, setting.instruction, precision=rollout.precision,
-                                     thought_reuse=rollout.thought_reuse, stale_errors=rollout.stale_errors,
-                                     flow_steps=rollout.flow_steps, solver=rollout.solver, family=setting.family)
+    ctl = (workers.controller(policy, setting, rollout) if mode == "own" else
+           workers.controller(policy, setting, rollout, kind=StateSubtaskController, family=setting.family))
     env_seeds = [setting.seed + offset + i for i in range(episodes)]
     with workers.env_batch(setting, rollout, episodes) as envs:
         rolls = run_episodes(envs, ctl, setting, env_seeds, record=mode == "own")

@@ -12,9 +12,9 @@ comes back (the cube dropped: 'lift' -> 'reach above cube A') is a new subtask l
 
 Why: W_base's stacking failures hover with cube A above cube B while its memory still says an earlier
 subtask ('now : move above cube b'); with the memory's subtask set from the state instead, the same
-W_base stacks 38 of 60 dev starts of stack_nominal against 21 (docs/results.md, "The reasoner is what
-holds stacking back"). Labels from the state teach the reasoner where each subtask ends on the states
-the policy itself visits, its failures included.
+W_base succeeds far more often (`python -m bench.reasoner`; docs/results.md, "The reasoner holds the
+boundary back"). Labels from the state teach the reasoner where each subtask ends on the states the
+policy itself visits, its failures included.
 """
 from __future__ import annotations
 
@@ -109,11 +109,11 @@ def state_labels(family: str, obs: np.ndarray, steps: int, execute: int) -> tupl
     plan = TASK_PLANS[family]
     status = np.full(steps, NORMAL, np.int8)
     thoughts: list[str | None] = [None] * steps
+    if steps:
+        status[0], thoughts[0] = INITIAL, plan_thought(plan)   # the plan's first subtask is current
     now = plan[0]
-    for t in range(0, steps, execute):
+    for t in range(execute, steps, execute):
         here = subtask_of(family, obs[t])
-        if t == 0:
-            status[t], thoughts[t], now = INITIAL, plan_thought(plan), plan[0]
-        elif here != now:
+        if here != now:
             status[t], thoughts[t], now = NEW_SUBTASK, subtask_thought(here), here
     return status, thoughts

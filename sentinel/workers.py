@@ -90,11 +90,14 @@ def env_batch(setting: Setting, rollout: RolloutConfig, episodes: int):
 
 
 def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
-               temperature: float = 1.0) -> SentinelController:
-    return SentinelController(policy, policy.cfg, setting.instruction, temperature=temperature,
-                              precision=rollout.precision, thought_reuse=rollout.thought_reuse,
-                              stale_errors=rollout.stale_errors, flow_steps=rollout.flow_steps,
-                              solver=rollout.solver, engine=rollout.engine, batch_rows=rollout.envs_per_worker)
+               temperature: float = 1.0, kind: type[SentinelController] = SentinelController,
+               **extra) -> SentinelController:
+    """The deployed inference of `rollout` for `setting`; `kind` (a SentinelController subclass, with its
+    own `extra` arguments) changes one part of it (e.g. bench.reasoner's state-subtask memory)."""
+    return kind(policy, policy.cfg, setting.instruction, temperature=temperature,
+                precision=rollout.precision, thought_reuse=rollout.thought_reuse,
+                stale_errors=rollout.stale_errors, flow_steps=rollout.flow_steps,
+                solver=rollout.solver, engine=rollout.engine, batch_rows=rollout.envs_per_worker, **extra)
 
 
 def measure_setting(checkpoint: str | Path, setting: Setting, episodes: int | None = None,
@@ -443,12 +446,12 @@ def load_rollouts(path: str | Path) -> list[Rollout]:
                            None if np.isnan(adv) else adv,
                            bool(z["relabelled"][i]) if "relabelled" in z else False,
                            start_step=int(z["start_step"][i]) if "start_step" in z else 0,
-                           label_thoughts=labels(z, i)))
+                           label_thoughts=_saved_label_thoughts(z, i)))
         o, a = o + T + 1, a + T
     return out
 
 
-def labels(z: dict, i: int) -> tuple[str | None, ...] | None:
+def _saved_label_thoughts(z: dict, i: int) -> tuple[str | None, ...] | None:
     """Rollout i's `label_thoughts` from a saved dataset's arrays (None: the policy's own labels)."""
     got = json.loads(str(z["label_thoughts"][i])) if "label_thoughts" in z else None
     return None if got is None else tuple(got)
