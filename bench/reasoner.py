@@ -2,14 +2,16 @@
 memory's current subtask set from the state at every policy call.
 
     python -m bench.reasoner [--checkpoint DIR ...] [--settings a,b,...] [--episodes 60] [--block dev]
-                             [--workers 2]
+                             [--workers 2] [--confusion]
 
 Both runs of a checkpoint use the same seeds and the deployed inference; in the second, before every
 encoding of a row's memory (the policy call's, and the re-encoding after a thought) the memory's
 "now :" field is replaced by `envs.subtasks.subtask_of` of the row's state, the subtask an expert would
 be executing there. The monitor, the thoughts, the plan and the reflections stay the policy's own. The
 gap is what a reasoner that tracked the state would be worth to this action expert; `agreement` is the
-share of the policy's own decision steps whose memory already named the state's subtask. Paired per
+share of the policy's own decision steps whose memory already named the state's subtask; `--confusion`
+prints, per setting, where the own memory stood against the state's subtask (the same subtask, k plan
+steps behind or ahead, no thought yet) and its most frequent (state, memory) mismatches. Paired per
 seed (stratified bootstrap 95% interval, exact McNemar). Refuses the test block. Last line: one JSON
 object, `rows` per checkpoint and setting (`sr_own`, `sr_state`, `agreement`) and `pooled` per
 checkpoint.
@@ -56,17 +58,43 @@ class StateSubtaskController(SentinelController):
         return super()._encode(state, rows)
 
 
-def agreement(rolls, family: str, execute: int) -> tuple[int, int]:
-    """(decision steps whose memory names the state's subtask, decision steps) over recorded rollouts."""
+def decisions(rolls, family: str, execute: int) -> list[tuple[str, str]]:
+    """(the state's subtask, the memory's "now :" subtask, '' before the first thought) at every decision
+    step of recorded rollouts, both lower case."""
     from bench.anatomy import now_subtask
     from envs.subtasks import subtask_of
 
-    hit = n = 0
-    for r in rolls:
-        for t in range(0, r.steps, execute):
-            hit += now_subtask(r.step_memory[t]) == subtask_of(family, r.obs[t]).lower()
-            n += 1
-    return hit, n
+    return [(subtask_of(family, r.obs[t]).lower(), now_subtask(r.step_memory[t]))
+            for r in rolls for t in range(0, r.steps, execute)]
+
+
+def agreement(pairs: list[tuple[str, str]]) -> tuple[int, int]:
+    """(decision steps whose memory names the state's subtask, decision steps)."""
+    return sum(state == memory for state, memory in pairs), len(pairs)
+
+
+def confusion(pairs: list[tuple[str, str]], family: str, top: int = 5) -> dict:
+    """Where the memory stood against the state's plan position: shares of decision steps `same`,
+    `behind_k` / `ahead_k` (k plan steps), `empty` (no thought yet) and `off_plan` (a subtask not in the
+    family's plan), and the `top` most frequent (state, memory) mismatches with their counts."""
+    from collections import Counter
+
+    from envs.ecgen import TASK_PLANS
+
+    index = {p.lower(): i for i, p in enumerate(TASK_PLANS[family])}
+    where: Counter[str] = Counter()
+    for state, memory in pairs:
+        if not memory:
+            where["empty"] += 1
+        elif memory not in index:
+            where["off_plan"] += 1
+        else:
+            k = index[memory] - index[state]
+            where["same" if k == 0 else f"behind_{-k}" if k < 0 else f"ahead_{k}"] += 1
+    n = max(len(pairs), 1)
+    mismatches = Counter((s, m) for s, m in pairs if s != m).most_common(top)
+    return {"shares": {k: round(v / n, 3) for k, v in sorted(where.items())},
+            "mismatches": [{"state": s, "memory": m, "steps": c} for (s, m), c in mismatches]}
 
 
 def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int, mode: str) -> dict:
@@ -82,7 +110,8 @@ def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int, mode: str
         rolls = run_episodes(envs, ctl, setting, env_seeds, record=mode == "own")
     out = {"seeds": env_seeds, "success": [bool(r.success) for r in rolls]}
     if mode == "own":
-        out["agreement"] = agreement(rolls, setting.family, policy.cfg.execute)
+        pairs = decisions(rolls, setting.family, policy.cfg.execute)
+        out["agreement"], out["confusion"] = agreement(pairs), confusion(pairs, setting.family)
     return out
 
 
@@ -102,6 +131,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--episodes", type=int, default=60, help="episodes per setting and run")
     ap.add_argument("--block", default="dev", choices=("dev", "confirm"), help="seed block (never the test block)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--confusion", action="store_true",
+                    help="print where the own memory stood against the state's subtask, per setting")
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         ap.error(f"--episodes must be > 0, got {args.episodes}")
@@ -131,10 +162,15 @@ def main(argv: list[str] | None = None) -> dict:
             hit, steps = own["agreement"]
             rows.append({"model": c, "setting": n, "episodes": args.episodes, "sr_own": float(frame["before"].mean()),
                          "sr_state": float(frame["after"].mean()), "agreement": round(hit / steps, 3),
-                         "decision_steps": steps})
+                         "decision_steps": steps, "confusion": own["confusion"]})
             print(f"{c} {n}: SR {rows[-1]['sr_own']:.3f} own memory, {rows[-1]['sr_state']:.3f} with the state's "
                   f"subtask; the own memory named the state's subtask at {rows[-1]['agreement']:.1%} of {steps} "
                   f"decision steps")
+            if args.confusion:
+                shares = ", ".join(f"{k} {v:.0%}" for k, v in own["confusion"]["shares"].items())
+                print(f"  memory against the state's subtask: {shares}")
+                for m in own["confusion"]["mismatches"]:
+                    print(f"    state {m['state']!r}, memory {m['memory'] or '(none)'!r}: {m['steps']} steps")
         pooled[c] = paired(pd.concat(frames, ignore_index=True))
         p = pooled[c]
         print(f"{c} pooled: {p['sr_own']:.3f} -> {p['sr_state']:.3f}, {p['diff']:+.3f} [{p['ci_low']:+.3f}, "

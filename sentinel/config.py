@@ -107,6 +107,22 @@ class AdapterTrainConfig(TrainConfig):
         "the action expert reads from the encoder) moves from the deployed model's, as a share of its mean square, so "
         "the reasoner losses of state-labelled rows (`collect.state_labels`) change the thoughts without moving the "
         "action expert's input under it. 0: off.")
+    encoder_rows: int | None = Field(
+        None, gt=0, description="With `context_anchor`: rows of each batch (spread evenly over it) that run through "
+        "the trainable encoder (the reasoner's losses, the anchor and their flow loss); the batch's other rows train "
+        "the action expert on their deployed contexts, cached once. Each step then costs about encoder_rows / "
+        "batch_size of a full one (`python -m bench.train`). None: every row.")
+
+    @model_validator(mode="after")
+    def _encoder_rows(self) -> AdapterTrainConfig:
+        if self.encoder_rows is not None and not self.context_anchor:
+            raise ValueError(f"train.encoder_rows trains the other rows on the deployed model's cached action "
+                             f"contexts, which only train.context_anchor computes; set context_anchor > 0, got "
+                             f"encoder_rows={self.encoder_rows}, context_anchor={self.context_anchor}")
+        if self.encoder_rows is not None and self.encoder_rows > self.batch_size:
+            raise ValueError(f"train.encoder_rows must be at most train.batch_size ({self.batch_size}), got "
+                             f"{self.encoder_rows}")
+        return self
 
 
 class LoraConfig(_Cfg):

@@ -147,7 +147,7 @@ class ActionLoss(nn.Module):
         self.model = model
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
-        loss = core_policy(self.model)._flow_loss(batch["ctx"], batch["actions"], batch["action_mask"])
+        loss = core_policy(self.model).flow_loss(batch["ctx"], batch["actions"], batch["action_mask"])
         return loss, {"flow_loss": float(loss.detach())}
 
 
@@ -200,8 +200,8 @@ def train_online_adapter(checkpoint: str | Path, episodes: Sequence, lora_cfg: L
     elif anchor := getattr(train_cfg, "context_anchor", 0.0):  # AdapterTrainConfig
         core.eval()
         rows_ = AnchoredRows(data, ContextRows(core, data).ctx)  # the online adapter is still 0: the deployed model's
-        metrics = train(AnchoredLoss(model, anchor, rows_.scale), rows_, train_cfg, extra_loss=ortho, log_fn=log_fn,
-                        progress=progress)
+        loss = AnchoredLoss(model, anchor, rows_.scale, getattr(train_cfg, "encoder_rows", None))
+        metrics = train(loss, rows_, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     else:
         metrics = train(model, data, train_cfg, extra_loss=ortho, log_fn=log_fn, progress=progress)
     return model, metrics
@@ -225,16 +225,34 @@ class AnchoredRows:
 class AnchoredLoss(nn.Module):
     """The policy's loss plus `weight` x the mean squared move of the rows' action context from the
     deployed model's, over its mean square (`train.context_anchor`): the encoder learns the
-    thoughts of state-labelled rows while what the action expert reads stays where it was."""
+    thoughts of state-labelled rows while what the action expert reads stays where it was.
 
-    def __init__(self, model: nn.Module, weight: float, scale: float):
+    `encoder_rows` (`train.encoder_rows`): only that many rows of each batch, spread evenly over it
+    (so over its memory groups), run through the trainable encoder (the reasoner's losses, the anchor
+    and their flow loss); the other rows train the action expert on their deployed contexts, which the
+    anchor keeps close to the live ones. L_flow stays the mean over every row of the batch."""
+
+    def __init__(self, model: nn.Module, weight: float, scale: float, encoder_rows: int | None = None):
         super().__init__()
-        self.model, self.weight, self.scale = model, weight, scale
+        self.model, self.weight, self.scale, self.encoder_rows = model, weight, scale, encoder_rows
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
-        loss, metrics, ctx = core_policy(self.model).losses(batch)
-        drift = (ctx - batch["anchor"]).pow(2).mean() / self.scale
-        return loss + self.weight * drift, metrics | {"context_drift": float(drift.detach())}
+        core = core_policy(self.model)
+        n = len(batch["anchor"])
+        e = min(self.encoder_rows or n, n)
+        if e == n:
+            loss, metrics, ctx = core.losses(batch)
+            drift = (ctx - batch["anchor"]).pow(2).mean() / self.scale
+            return loss + self.weight * drift, metrics | {"context_drift": float(drift.detach())}
+        live = torch.arange(e) * n // e
+        rest = torch.ones(n, dtype=torch.bool)
+        rest[live] = False
+        l_live, aux, metrics, ctx = core.loss_terms({k: v[live] for k, v in batch.items()})
+        l_rest = core.flow_loss(batch["anchor"][rest], batch["actions"][rest], batch["action_mask"][rest])
+        l_flow = (e * l_live + (n - e) * l_rest) / n
+        drift = (ctx - batch["anchor"][live]).pow(2).mean() / self.scale
+        loss = l_flow + core.cfg.reason_weight * aux + self.weight * drift
+        return loss, metrics | {"flow_loss": float(l_flow.detach()), "context_drift": float(drift.detach())}
 
 
 def setting_weights(episodes: Sequence, episode_of_row: torch.Tensor) -> torch.Tensor:

@@ -419,6 +419,12 @@ class SentinelPolicy(nn.Module):
 
     def losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float], torch.Tensor]:
         """`forward`'s loss and metrics, and the rows' action context (what the action expert read)."""
+        l_flow, aux, metrics, ctx = self.loss_terms(batch)
+        return l_flow + self.cfg.reason_weight * aux, metrics, ctx
+
+    def loss_terms(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, dict[str, float],
+                                                                  torch.Tensor]:
+        """(L_flow, L_monitor + L_thought, metrics, the rows' action context): `losses` before weighting."""
         state, instr, status = batch["state"], batch["instr"], batch["status"]
         feats, context = self.encode(state, self.prefix_tokens(instr, batch["mem_in"]))
         sup = batch["supervised"] > 0
@@ -434,11 +440,11 @@ class SentinelPolicy(nn.Module):
             f2, _ = self.encode(state[idx], self.prefix_tokens(instr[idx], batch["mem_out"][idx]))
             feats = feats.index_copy(0, idx, f2)
         ctx = self.act_context(feats, status)
-        l_flow = self._flow_loss(ctx, batch["actions"], batch["action_mask"])
-        loss = l_flow + self.cfg.reason_weight * aux
-        return loss, metrics | {"flow_loss": float(l_flow.detach())}, ctx
+        l_flow = self.flow_loss(ctx, batch["actions"], batch["action_mask"])
+        return l_flow, aux, metrics | {"flow_loss": float(l_flow.detach())}, ctx
 
-    def _flow_loss(self, ctx, actions, mask) -> torch.Tensor:
+    def flow_loss(self, ctx, actions, mask) -> torch.Tensor:
+        """L_flow of action chunks given their action contexts (rows' masked mean)."""
         noise = torch.randn_like(actions)
         t = torch.rand(actions.shape[0])
         x_t = (1 - t)[:, None, None] * noise + t[:, None, None] * actions

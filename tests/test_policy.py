@@ -481,7 +481,7 @@ def test_action_scope_adapts_only_the_action_expert_and_keeps_status_and_thought
         torch.manual_seed(5)
         fast, _ = ActionLoss(model)({"ctx": rows.ctx, "actions": data.actions, "action_mask": data.action_mask})
         torch.manual_seed(5)
-        full = core._flow_loss(core.act_context(core.encode(data.state, core.prefix_tokens(
+        full = core.flow_loss(core.act_context(core.encode(data.state, core.prefix_tokens(
             data.instr, data.memories[data.mem_out]))[0], data.status), data.actions, data.action_mask)
         assert torch.allclose(fast, full, atol=1e-6)
 

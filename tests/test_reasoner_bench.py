@@ -28,8 +28,19 @@ def test_agreement_counts_the_decision_steps_whose_memory_names_the_states_subta
     memory = tuple([HOVER] * 4 + [HOVER.replace("now : move above cube b", "now : lower onto cube b")] * 4)
     r = Rollout("stack_nominal", "stack", 0, 0, False, T, hovering(T), np.zeros((T, 4), np.float32),
                 np.full(T, NEW_SUBTASK, np.int8), memory, ())
-    assert reasoner.agreement([r], "stack_cube", execute=4) == (1, 2)       # steps 0 and 4: wrong, then right
-    assert reasoner.agreement([r], "stack_cube", execute=1) == (4, 8)
+    assert reasoner.agreement(reasoner.decisions([r], "stack_cube", 4)) == (1, 2)  # steps 0, 4: wrong, right
+    assert reasoner.agreement(reasoner.decisions([r], "stack_cube", 1)) == (4, 8)
+
+
+def test_confusion_places_the_memory_against_the_states_plan_position():
+    pairs = [("lower onto cube b", "move above cube b")] * 3 + [("lower onto cube b", "lower onto cube b"),
+             ("release", "lift"), ("grasp", ""), ("grasp", "wave")]
+    c = reasoner.confusion(pairs, "stack_cube", top=2)
+    assert c["shares"] == {"behind_1": 0.429, "same": 0.143, "behind_3": 0.143, "empty": 0.143,
+                           "off_plan": 0.143}
+    assert sum(c["shares"].values()) == pytest.approx(1.0, abs=0.01)
+    assert c["mismatches"][0] == {"state": "lower onto cube b", "memory": "move above cube b", "steps": 3}
+    assert len(c["mismatches"]) == 2
 
 
 def test_the_state_subtask_controller_rewrites_only_the_current_subtask_of_a_memory(monkeypatch):

@@ -103,3 +103,55 @@ def test_the_anchor_keeps_the_action_context_closer_to_the_deployed_models(tmp_p
     assert "context_drift" in m_held and "context_drift" not in m_free
     assert np.isfinite(m_held["thought_loss"])
     assert held < free / 4, (held, free)
+
+
+def anchored_setup(tmp_path, encoder_rows: int | None, n: int = 16):
+    """An anchored loss on a fresh online adapter (still 0: live contexts equal the cached ones), and a batch."""
+    from sentinel import adapters
+    from sentinel.learn import AnchoredLoss, AnchoredRows, lora_spec
+
+    torch.manual_seed(0)
+    save_base(SentinelPolicy(CFG, TOK).eval(), tmp_path / "ck")
+    eps = [workers.state_labelled(stack_rollout(i, True), "stack_cube", execute=CFG.execute) for i in range(4)]
+    model = load_for_training(tmp_path / "ck")
+    model = adapters.attach(model, lora_spec(LoraConfig(r=4, scope="all"), model))
+    core = core_policy(model)
+    data = build_dataset(eps, TOK, CFG, rows="decisions")
+    core.eval()
+    rows = AnchoredRows(data, ContextRows(core, data).ctx)
+    batch = rows.sample(n, torch.Generator().manual_seed(1), groups=4)
+    return AnchoredLoss(model, 10.0, rows.scale, encoder_rows), model, batch
+
+
+def test_encoder_rows_of_the_whole_batch_is_the_full_anchored_loss(tmp_path):
+    full, _, batch = anchored_setup(tmp_path / "a", None)
+    whole, _, _ = anchored_setup(tmp_path / "b", 16)
+    torch.manual_seed(3)
+    a, ma = full(batch)
+    torch.manual_seed(3)
+    b, mb = whole(batch)
+    assert torch.equal(a, b) and ma == mb
+
+
+def test_encoder_rows_run_only_those_rows_through_the_encoder_and_train_both_parts(tmp_path, monkeypatch):
+    loss_fn, model, batch = anchored_setup(tmp_path, 4)
+    core = core_policy(model)
+    seen = []
+    terms = core.loss_terms
+    monkeypatch.setattr(core, "loss_terms", lambda b: seen.append(len(b["state"])) or terms(b))
+    loss, metrics = loss_fn(batch)
+    assert seen == [4]                                    # 4 of the 16 rows through the encoder
+    assert metrics["context_drift"] == pytest.approx(0.0, abs=1e-10)  # those rows' cached contexts line up
+    assert np.isfinite(metrics["flow_loss"]) and np.isfinite(float(loss.detach()))
+    loss.backward()
+    grads = {n: p.grad for n, p in model.named_parameters() if "lora_B" in n and p.requires_grad}
+    moved = {n for n, g in grads.items() if g is not None and g.abs().sum() > 0}
+    assert any("expert" in n for n in moved) and any("encoder" in n for n in moved)
+
+
+def test_encoder_rows_are_refused_without_the_anchor_or_beyond_the_batch():
+    with pytest.raises(ValueError, match="train.encoder_rows .* context_anchor > 0"):
+        AdapterTrainConfig(encoder_rows=64)
+    with pytest.raises(ValueError, match="train.encoder_rows must be at most train.batch_size \\(256\\), got 512"):
+        AdapterTrainConfig(encoder_rows=512, context_anchor=10.0)
+    assert AdapterTrainConfig(encoder_rows=64, context_anchor=10.0).encoder_rows == 64
