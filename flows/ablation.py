@@ -24,6 +24,12 @@ lineage's alias is never moved. Arms:
 - `lagged`: the default with rows whose memory lags the state (`train.memory_lag` 2: each row of a
   kept rollout also trains under the memory before its last one and two thought changes, so the
   action expert finishes a subtask the reasoner has not yet moved on from);
+- `reasoner`: the default with the kept rollouts' statuses and thoughts labelled from their states
+  (`collect.state_labels`), 24 failed attempts per setting for the reasoner alone
+  (`collect.reasoner_failures`), adapters on every layer (`lora.scope: all`) and the action context
+  held near the deployed model's (`train.context_anchor` 10): the reasoner learns where subtasks end;
+- `reasoner_e64`: `reasoner` with 64 of each batch's 256 rows through the trainable encoder
+  (`train.encoder_rows`; the others train the action expert on cached contexts): its cost;
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
 - `control`: the positive control, `collect.strategy: expert` (EC-Gen episodes);
@@ -66,10 +72,12 @@ if TYPE_CHECKING:
     import pandas as pd
 
 ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged", "reasoner",
-        "plain_lora", "paper", "control", "advantage", "sharpen", "none")
+        "reasoner_e64", "plain_lora", "paper", "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
+REASONER = {"collect.state_labels": True, "collect.reasoner_failures": 24, "lora.scope": "all",
+            "train.context_anchor": 10.0}
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
     "default": {},
     "successes_only": {"collect.hindsight": 0},
@@ -79,8 +87,8 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "branch": {"collect.branch_failures": 24},
     "balanced": {"train.balance": "setting"},
     "lagged": {"train.memory_lag": 2},
-    "reasoner": {"collect.state_labels": True, "collect.reasoner_failures": 24, "lora.scope": "all",
-                 "train.context_anchor": 10.0},
+    "reasoner": REASONER,
+    "reasoner_e64": {**REASONER, "train.encoder_rows": 64},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
     "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure

@@ -38,13 +38,14 @@ def test_no_module_imports_a_layer_above_its_own():
 
 def test_bench_uses_no_flow_internals_but_the_flows_themselves():
     """bench/ may run a flow (`flows.secl.secl`, `flows.pretrain.pretrain`, `flows.ablation`) as a
-    user does, but measures with the core's functions, not a flow's private helpers."""
+    user does and read the ablation's public table of arms, but measures with the core's functions,
+    not a flow's private helpers."""
     bad = []
     for path in sorted((REPO / "bench").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("flows"):
                 names = {a.name for a in node.names}
                 if node.module not in ("flows.secl", "flows.pretrain", "flows.ablation") or \
-                        names - {"secl", "pretrain", "ablation", "ARMS", "check_arms"}:
+                        names - {"secl", "pretrain", "ablation", "ARMS", "ARM_CHANGES", "check_arms"}:
                     bad.append(f"{path.relative_to(REPO)}:{node.lineno} from {node.module} import {sorted(names)}")
     assert not bad, "\n".join(bad)
