@@ -1,0 +1,137 @@
+"""How the reasoner reads the state, offline: each checkpoint's status monitor and thought head on the
+decision rows of collected rollouts, labelled from their states.
+
+    python -m bench.thoughts --dataset DIR/boundary_successes.npz [--checkpoint A ...] [--settings a,b,...]
+
+`--dataset` is a round's collection (`boundary_successes.npz` in a `bench.secl` store's
+`work/<lineage>/from-v*`) that the checkpoints did not train on, e.g. another replicate's round-1
+collection. Every rollout of a family with a state labeller is labelled from its states as
+`collect.state_labels` labels it (`envs.subtasks.state_labels`, at the checkpoint's decision steps):
+Normal, or New-subtask with the subtask an expert would be in, where that is not the labelled
+memory's. Each row is encoded with its labelled memory, as a reasoner that had tracked the state so
+far would hold it, and the checkpoint is asked what it would do next:
+
+- `normal_kept`: the share of Normal rows whose monitor says Normal (the rest would think for
+  nothing, and a thought there can move the memory on early);
+- `new_found`: the share of New-subtask rows whose monitor says New-subtask;
+- `next`, `skip`, `back`: on New-subtask rows, given that status, the share whose greedy thought
+  names the labelled subtask, by how the label moves in the task plan: one subtask on, more than one
+  on, or back to an earlier one (the object dropped or let go); `n_next`, `n_skip`, `n_back` count
+  them.
+
+No simulator runs. Last line: one JSON object, `rows` per checkpoint and family.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from sentinel.config import SMOKE_CHECKPOINT
+
+CHUNK = 512
+"""Rows encoded at a time."""
+
+
+def move(plan: list[str], memory: str, label: str) -> str:
+    """'next', 'skip' or 'back': how the labelled subtask moves from the memory's in the plan."""
+    if memory not in plan or label not in plan:
+        return "skip"
+    k = plan.index(label) - plan.index(memory)
+    return "next" if k == 1 else "back" if k < 0 else "skip"
+
+
+def read_rows(policy, data, plan: list[str]) -> dict:
+    """The monitor's and thought head's answers on `data`'s rows (a `build_dataset`), as counts."""
+    from bench.anatomy import now_subtask
+    from envs.thoughts import NEW_SUBTASK, NORMAL
+
+    tok = policy.tokenizer
+    counts = {"normal": 0, "normal_kept": 0, "new": 0, "new_found": 0,
+              **{f"n_{k}": 0 for k in ("next", "skip", "back")}, **{k: 0 for k in ("next", "skip", "back")}}
+    with torch.inference_mode():
+        for lo in range(0, len(data), CHUNK):
+            idx = torch.arange(lo, min(lo + CHUNK, len(data)))
+            status = data.status[idx]
+            _, ctx = policy.encode(data.state[idx], policy.prefix_tokens(data.instr[idx],
+                                                                         data.memories[data.mem_in[idx]]))
+            said = policy.status_logits(ctx).argmax(-1)
+            normal, new = status == NORMAL, status == NEW_SUBTASK
+            counts["normal"] += int(normal.sum())
+            counts["normal_kept"] += int((said[normal] == NORMAL).sum())
+            counts["new"] += int(new.sum())
+            counts["new_found"] += int((said[new] == NEW_SUBTASK).sum())
+            rows = new.nonzero().flatten()
+            if not len(rows):
+                continue
+            thoughts = policy.generate_thought([c.rows(rows) for c in ctx], status[rows])
+            for j, r in enumerate(idx[rows].tolist()):
+                memory = now_subtask(tok.decode(data.memories[data.mem_in[r]].tolist()))
+                label = now_subtask(tok.decode(data.memories[data.mem_out[r]].tolist()))
+                kind = move(plan, memory, label)
+                counts[f"n_{kind}"] += 1
+                counts[kind] += int(now_subtask(tok.decode(thoughts[j])) == label)
+    return counts
+
+
+def shares(c: dict) -> dict:
+    out = {"normal_rows": c["normal"], "normal_kept": round(c["normal_kept"] / max(c["normal"], 1), 3),
+           "new_rows": c["new"], "new_found": round(c["new_found"] / max(c["new"], 1), 3)}
+    for k in ("next", "skip", "back"):
+        out[f"n_{k}"] = c[f"n_{k}"]
+        out[k] = round(c[k] / c[f"n_{k}"], 3) if c[f"n_{k}"] else None
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(prog="python -m bench.thoughts", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", required=True, help="a round's boundary_successes.npz the checkpoints did not train on")
+    ap.add_argument("--checkpoint", action="append", help=f"repeatable; default {SMOKE_CHECKPOINT}")
+    ap.add_argument("--grid", default="default", help="the grid that names the rollouts' settings")
+    ap.add_argument("--settings", default="", help="only these settings' rollouts (default: every labelled one)")
+    args = ap.parse_args(argv)
+    if not Path(args.dataset).is_file():
+        ap.error(f"--dataset: no file {args.dataset!r}")
+
+    from envs.ecgen import TASK_PLANS
+    from envs.settings import load_grid
+    from envs.subtasks import LABELLED_FAMILIES
+    from sentinel import workers
+    from sentinel.data import build_dataset
+    from sentinel.policy import core_policy
+
+    family = {s.name: s.family for s in load_grid(args.grid).settings}
+    wanted = [n for n in args.settings.split(",") if n]
+    if bad := [n for n in wanted if n not in family]:
+        ap.error(f"--settings: not in grid {args.grid!r}: {bad}")
+    rolls = [r for r in workers.load_rollouts(args.dataset) if (not wanted or r.setting in wanted)]
+    if unknown := sorted({r.setting for r in rolls} - set(family)):
+        ap.error(f"--grid {args.grid!r} does not name the dataset's settings {unknown}")
+    rolls = [r for r in rolls if family[r.setting] in LABELLED_FAMILIES]
+    if not rolls:
+        ap.error(f"--dataset/--settings: no rollout of a family with a state labeller in {args.dataset!r}")
+    t0 = time.perf_counter()
+    out_rows = []
+    for ckpt in args.checkpoint or [SMOKE_CHECKPOINT]:
+        policy = core_policy(workers.deployed_policy(ckpt))
+        for fam in sorted({family[r.setting] for r in rolls}):
+            mine = [workers.state_labelled(r, fam, policy.cfg.execute) for r in rolls if family[r.setting] == fam]
+            data = build_dataset(mine, policy.tokenizer, policy.cfg, rows="decisions")
+            row = {"model": ckpt, "family": fam, "rollouts": len(mine),
+                   **shares(read_rows(policy, data, [p.lower() for p in TASK_PLANS[fam]]))}
+            out_rows.append(row)
+            fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+            print(f"{ckpt} {fam} ({len(mine)} rollouts): monitor keeps {row['normal_kept']:.2f} of "
+                  f"{row['normal_rows']} Normal rows, finds {row['new_found']:.2f} of {row['new_rows']} New-subtask "
+                  f"rows; thought names the subtask: next {fmt(row['next'])} ({row['n_next']}), skip "
+                  f"{fmt(row['skip'])} ({row['n_skip']}), back {fmt(row['back'])} ({row['n_back']})", flush=True)
+    out = {"dataset": args.dataset, "rows": out_rows, "minutes": round((time.perf_counter() - t0) / 60, 1)}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
