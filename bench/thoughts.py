@@ -88,7 +88,7 @@ def shares(c: dict) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.thoughts", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dataset", required=True, help="a round's boundary_successes.npz the checkpoints did not train on")
+    ap.add_argument("--dataset", required=True, help="a boundary_successes.npz the checkpoints did not train on")
     ap.add_argument("--checkpoint", action="append", help=f"repeatable; default {SMOKE_CHECKPOINT}")
     ap.add_argument("--grid", default="default", help="the grid that names the rollouts' settings")
     ap.add_argument("--settings", default="", help="only these settings' rollouts (default: every labelled one)")
