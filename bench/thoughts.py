@@ -2,6 +2,8 @@
 decision rows of collected rollouts, labelled from their states.
 
     python -m bench.thoughts --dataset DIR/boundary_successes.npz [--checkpoint A ...] [--settings a,b,...]
+    python -m bench.thoughts --dataset HELD_OUT.npz --train ROUND.npz [--variant 'reasoner:train.steps=3000']
+                             [--alphas 0.5,0]
 
 `--dataset` is a round's collection (`boundary_successes.npz` in a `bench.secl` store's
 `work/<lineage>/from-v*`) that the checkpoints did not train on, e.g. another replicate's round-1
@@ -18,6 +20,12 @@ far would hold it, and the checkpoint is asked what it would do next:
   names the labelled subtask, by how the label moves in the task plan: one subtask on, more than one
   on, or back to an earlier one (the object dropped or let go); `n_next`, `n_skip`, `n_back` count
   them.
+
+With `--train`, the first checkpoint (W_base by default) first trains a round's online adapter on
+that collection as the `--variant` (an ablation arm with `field=value` overrides, as in `bench.train`;
+default `reasoner`) would, the collection's rollouts labelled from their states where they carry no
+labels, and the fused models at each of `--alphas` (the variant's `secl.fusion`) are read beside it:
+what one round teaches the reasoner, in minutes and without a simulator.
 
 No simulator runs. Last line: one JSON object, `rows` per checkpoint and family.
 """
@@ -86,15 +94,56 @@ def shares(c: dict) -> dict:
     return out
 
 
+def trained(checkpoint: str, path: str, cfg, alphas: list[float], family: dict[str, str]) -> list[str]:
+    """Checkpoints fused from an online adapter trained from `checkpoint` on the collection `path` as a
+    round of `cfg` would train it (unlabelled rollouts of a labelled family labelled from their states)."""
+    import tempfile
+
+    from envs.subtasks import LABELLED_FAMILIES
+    from sentinel import learn, workers
+    from sentinel.checkpoint import save_adapter_dir
+
+    policy_cfg = workers.deployed_policy(checkpoint).cfg
+    rolls = [r if not r.self_labelled or family.get(r.setting) not in LABELLED_FAMILIES
+             else workers.state_labelled(r, family[r.setting], policy_cfg.execute) for r in workers.load_rollouts(path)]
+    t0 = time.perf_counter()
+    model, _ = learn.train_online_adapter(checkpoint, rolls, cfg.lora, cfg.train, cfg.secl.beta, progress=None,
+                                          rows=cfg.collect.rows)
+    print(f"trained an online adapter on {len(rolls)} rollouts in {time.perf_counter() - t0:.0f} s", flush=True)
+    out = Path(tempfile.mkdtemp(prefix="thoughts-"))
+    online = save_adapter_dir(model, "online", out / "online")
+    fused = []
+    for a in alphas:
+        ckpt, _ = learn.fuse_into_checkpoint(checkpoint, learn.load_with_online(checkpoint, online), a,
+                                             cfg.secl.rank_cap, out / f"alpha_{a}", 1, rule=cfg.secl.fusion)
+        fused.append(str(ckpt))
+    return fused
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.thoughts", description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="a boundary_successes.npz the checkpoints did not train on")
     ap.add_argument("--checkpoint", action="append", help=f"repeatable; default {SMOKE_CHECKPOINT}")
     ap.add_argument("--grid", default="default", help="the grid that names the rollouts' settings")
     ap.add_argument("--settings", default="", help="only these settings' rollouts (default: every labelled one)")
+    ap.add_argument("--train", help="a round's collection to train an online adapter on first (see above)")
+    ap.add_argument("--variant", default="reasoner", help="with --train: arm[:field=value,...]")
+    ap.add_argument("--alphas", default="", help="with --train: fusion alphas (default: the variant's secl.alpha, 0)")
     args = ap.parse_args(argv)
-    if not Path(args.dataset).is_file():
-        ap.error(f"--dataset: no file {args.dataset!r}")
+    for name in ("dataset", "train"):
+        if getattr(args, name) is not None and not Path(getattr(args, name)).is_file():
+            ap.error(f"--{name}: no file {getattr(args, name)!r}")
+    cfg = None
+    if args.train:
+        from bench.train import variant_config
+        try:
+            cfg = variant_config(args.variant)
+            alphas = [float(a) for a in args.alphas.split(",") if a] or [cfg.secl.alpha, 0.0]
+        except ValueError as e:
+            ap.error(f"--variant/--alphas: {e}")
+        if cfg.lora.scope != "all" or any(not 0 <= a <= 1 for a in alphas):
+            ap.error(f"--variant must train every layer (lora.scope 'all', got {cfg.lora.scope!r}) and --alphas lie "
+                     f"in [0, 1] (got {alphas}): an action-only round leaves the reasoner as it was")
 
     from envs.ecgen import TASK_PLANS
     from envs.settings import load_grid
@@ -114,8 +163,11 @@ def main(argv: list[str] | None = None) -> dict:
     if not rolls:
         ap.error(f"--dataset/--settings: no rollout of a family with a state labeller in {args.dataset!r}")
     t0 = time.perf_counter()
+    ckpts = args.checkpoint or [SMOKE_CHECKPOINT]
+    if cfg is not None:
+        ckpts += trained(ckpts[0], args.train, cfg, alphas, family)
     out_rows = []
-    for ckpt in args.checkpoint or [SMOKE_CHECKPOINT]:
+    for ckpt in ckpts:
         policy = core_policy(workers.deployed_policy(ckpt))
         for fam in sorted({family[r.setting] for r in rolls}):
             mine = [workers.state_labelled(r, fam, policy.cfg.execute) for r in rolls if family[r.setting] == fam]

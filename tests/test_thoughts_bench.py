@@ -35,3 +35,14 @@ def test_bad_arguments_are_refused_before_anything_loads(tmp_path):
         thoughts.main(["--dataset", str(path), "--settings", "stack_nowhere"])
     with pytest.raises(SystemExit):
         thoughts.main(["--dataset", str(path), "--settings", "pick_nominal"])   # no rollout of it
+
+
+def test_train_reads_the_fused_models_beside_the_checkpoint(tmp_path):
+    path = workers.save_rollouts([stack_rollout(i, True, T=16) for i in range(3)], tmp_path / "d.npz")
+    out = thoughts.main(["--dataset", str(path), "--train", str(path), "--alphas", "0.5,0",
+                         "--variant", "reasoner:train.steps=4,train.batch_size=16,train.log_every=2"])
+    models = [r["model"] for r in out["rows"]]
+    assert models[0] == SMOKE_CHECKPOINT and len(models) == 3
+    assert "alpha_0.5" in models[1] and "alpha_0.0" in models[2]
+    with pytest.raises(SystemExit):    # an action-only round leaves the reasoner as it was
+        thoughts.main(["--dataset", str(path), "--train", str(path), "--variant", "default"])
