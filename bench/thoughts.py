@@ -101,11 +101,11 @@ def trained(checkpoint: str, path: str, cfg, alphas: list[float], family: dict[s
 
     from envs.subtasks import LABELLED_FAMILIES
     from sentinel import learn, workers
-    from sentinel.checkpoint import save_adapter_dir
+    from sentinel.checkpoint import read_meta, save_adapter_dir
 
-    policy_cfg = workers.deployed_policy(checkpoint).cfg
+    execute = read_meta(checkpoint)["policy"]["execute"]
     rolls = [r if not r.self_labelled or family.get(r.setting) not in LABELLED_FAMILIES
-             else workers.state_labelled(r, family[r.setting], policy_cfg.execute) for r in workers.load_rollouts(path)]
+             else workers.state_labelled(r, family[r.setting], execute) for r in workers.load_rollouts(path)]
     t0 = time.perf_counter()
     model, _ = learn.train_online_adapter(checkpoint, rolls, cfg.lora, cfg.train, cfg.secl.beta, progress=None,
                                           rows=cfg.collect.rows)
@@ -167,10 +167,14 @@ def main(argv: list[str] | None = None) -> dict:
     if cfg is not None:
         ckpts += trained(ckpts[0], args.train, cfg, alphas, family)
     out_rows = []
+    labelled: dict[tuple[str, int], list] = {}    # (family, execute) -> its rollouts labelled from their states
     for ckpt in ckpts:
         policy = core_policy(workers.deployed_policy(ckpt))
         for fam in sorted({family[r.setting] for r in rolls}):
-            mine = [workers.state_labelled(r, fam, policy.cfg.execute) for r in rolls if family[r.setting] == fam]
+            key = (fam, policy.cfg.execute)
+            if key not in labelled:
+                labelled[key] = [workers.state_labelled(r, fam, key[1]) for r in rolls if family[r.setting] == fam]
+            mine = labelled[key]
             data = build_dataset(mine, policy.tokenizer, policy.cfg, rows="decisions")
             row = {"model": ckpt, "family": fam, "rollouts": len(mine),
                    **shares(read_rows(policy, data, [p.lower() for p in TASK_PLANS[fam]]))}

@@ -240,19 +240,18 @@ class AnchoredLoss(nn.Module):
         core = core_policy(self.model)
         n = len(batch["anchor"])
         e = min(self.encoder_rows or n, n)
-        if e == n:
-            loss, metrics, ctx = core.losses(batch)
-            drift = (ctx - batch["anchor"]).pow(2).mean() / self.scale
-            return loss + self.weight * drift, metrics | {"context_drift": float(drift.detach())}
-        live = torch.arange(e) * n // e
-        rest = torch.ones(n, dtype=torch.bool)
-        rest[live] = False
-        l_live, aux, metrics, ctx = core.loss_terms({k: v[live] for k, v in batch.items()})
-        l_rest = core.flow_loss(batch["anchor"][rest], batch["actions"][rest], batch["action_mask"][rest])
-        l_flow = (e * l_live + (n - e) * l_rest) / n
-        drift = (ctx - batch["anchor"][live]).pow(2).mean() / self.scale
+        live = torch.arange(e) * n // e if e < n else None
+        sub = batch if live is None else {k: v[live] for k, v in batch.items()}
+        l_flow, aux, metrics, ctx = core.loss_terms(sub)
+        if live is not None:
+            rest = torch.ones(n, dtype=torch.bool)
+            rest[live] = False
+            l_rest = core.flow_loss(batch["anchor"][rest], batch["actions"][rest], batch["action_mask"][rest])
+            l_flow = (e * l_flow + (n - e) * l_rest) / n
+            metrics["flow_loss"] = float(l_flow.detach())
+        drift = (ctx - sub["anchor"]).pow(2).mean() / self.scale
         loss = l_flow + core.cfg.reason_weight * aux + self.weight * drift
-        return loss, metrics | {"flow_loss": float(l_flow.detach()), "context_drift": float(drift.detach())}
+        return loss, metrics | {"context_drift": float(drift.detach())}
 
 
 def setting_weights(episodes: Sequence, episode_of_row: torch.Tensor) -> torch.Tensor:
