@@ -3,7 +3,7 @@ MLflow run (the candidate's SR and round metrics on the parent run too) and in t
 
 Metric names are `<stage>/<name>[/<setting>]` (sentinel/roundlog.py); artifacts: `thoughts/`,
 `dataset/` (and the run's dataset input), `adapters/`, the candidate's logged model,
-`evaluation/` (before_after, episodes, verdict, the unfused online policy), `videos/`. The
+`evaluation/` (before_after, episodes, verdict, the unfused online policy and its episodes), `videos/`. The
 outcome the flow returns (seconds, boundary, collect, before_after, verdict) goes into `rnd.info`.
 It lives in flows/, not sentinel/: it reads the round's run and the lineage's matrix, and uses
 reports/ (forgetting, the before / after table), which sentinel/ does not import for a round.
@@ -219,6 +219,8 @@ class MlflowRoundLog:
     def online_measured(self, results: list) -> None:
         describe(results)
         roundlog.log_results(self.client, [self.run_id], results, step=self.step, prefix="online_sr")
+        self.client.log_table(self.run_id, data=verdict_.outcomes_table(results, "online"),
+                              artifact_file="evaluation/online_episodes.json")
 
     def fused(self, report: dict, online_dir: str, checkpoint: str) -> str:
         """Both adapters, the fuse report and the candidate as a logged model; its URI."""
@@ -252,6 +254,14 @@ class MlflowRoundLog:
                     f"   (online adapter unfused: {rec.sr_online_unfused:.2f} {rec.ci_online_unfused})"
                 print(f"  {rec.setting}: {rec.sr_before:.2f} {rec.ci_before} -> {rec.sr_after:.2f} {rec.ci_after}"
                       f"{unfused}")
+        if online:
+            kept = summary.fusion_check(online, after)
+            self._metrics({f"fusion/vs_online/{k}": float(kept[k]) for k in ("diff", "ci_low", "ci_high", "n",
+                                                                             "p_value")}, model_uri)
+            self.rnd.info["fusion_vs_online"] = {k: kept[k] for k in ("diff", "ci_low", "ci_high", "p_value", "n")}
+            print(f"fusion: the candidate against the unfused online adapter, {kept['n']} paired boundary episodes: "
+                  f"{kept['sr_before']:.3f} -> {kept['sr_after']:.3f}, {kept['diff']:+.3f} "
+                  f"[{kept['ci_low']:+.3f}, {kept['ci_high']:+.3f}]")
 
     def videos(self, settings: list, results: list) -> int:
         return videos.log_videos(self.client, self.rnd, self.deployed.version, settings, results)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import pandas as pd
 
 from sentinel import forgetting
+from sentinel import verdict as verdict_
 from sentinel.boundary import SettingResult
 
 
@@ -28,6 +29,14 @@ def before_after_table(before: list[SettingResult], after: list[SettingResult], 
         "ci_online_unfused": _ci(online.get(b.setting))} for b, a in zip(before, after)])
 
 
+def fusion_check(online: list[SettingResult], after: list[SettingResult]) -> dict:
+    """What the fusion kept of the round's training: the candidate (fused) against the unfused online
+    model W_deploy + Delta W_online, paired per episode on the seeds both ran (all of the online
+    model's, the first of the candidate's), pooled over the settings the online model was measured
+    on (the round's boundary). `diff` < 0: the fusion gave back part of what the round learned."""
+    return verdict_.compare(verdict_.pair(online, after, [r.setting for r in online]), "fusion").as_dict()
+
+
 def summary_markdown(cfg, outcomes: list[dict], matrix: pd.DataFrame,
                      history: dict[int, list[str]], version: str) -> str:
     lines = [f"# SECL: {len(outcomes)} round(s), profile `{cfg.profile}`",
@@ -39,6 +48,9 @@ def summary_markdown(cfg, outcomes: list[dict], matrix: pd.DataFrame,
             lines += ["", f"Paired verdict, {scope} ({v['settings']} settings, {v['n']} held-out episode pairs): "
                       f"{v['diff']:+.3f}, 95% CI [{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], "
                       f"McNemar p = {v['p_value']:.3g}"]
+        if f := o.get("fusion_vs_online"):
+            lines += ["", f"The fused candidate against the unfused online adapter ({f['n']} paired boundary "
+                      f"episodes): {f['diff']:+.3f}, 95% CI [{f['ci_low']:+.3f}, {f['ci_high']:+.3f}]"]
         rows = [r for r in o.get("before_after", []) if r["boundary"]]
         if rows:
             lines += ["", "| boundary setting | SR before | 95% CI | SR after fusion | 95% CI | "

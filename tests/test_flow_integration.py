@@ -101,6 +101,12 @@ def test_a_round_end_to_end(harness, store):
     assert len(episodes) == 2 * 3 * cfg.verdict.boundary_episodes and set(episodes["model"]) == {"v1", "candidate"}
     seeds = episodes.groupby(["setting", "model"])["seed"].apply(sorted)
     assert all(seeds[(s, "v1")] == seeds[(s, "candidate")] for s, _ in seeds.index)  # identical starts
+    # what the fusion kept: the candidate against the unfused online model, paired on the online model's seeds
+    online = client.load_table(rnd.info.experiment_id, "evaluation/online_episodes.json", run_ids=[rnd.info.run_id])
+    assert set(online["model"]) == {"online"} and rnd.data.metrics["fusion/vs_online/n"] == len(online)
+    fused = episodes[episodes.model == "candidate"].merge(online, on=["setting", "seed"], suffixes=("", "_online"))
+    assert len(fused) == len(online) and rnd.data.metrics["fusion/vs_online/diff"] == pytest.approx(
+        fused.success.mean() - fused.success_online.mean())
     arts = {a.path for a in client.list_artifacts(rnd.info.run_id, "adapters")}
     assert {"adapters/online", "adapters/offline"} <= arts
     assert rnd.inputs.dataset_inputs, "the training dataset is logged as a run input"

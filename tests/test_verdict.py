@@ -1,5 +1,6 @@
 """Paired verdicts: exact McNemar, stratified paired bootstrap, pairing by (setting, seed)."""
 import numpy as np
+import pandas as pd
 import pytest
 
 from sentinel.boundary import Episode, SettingResult
@@ -103,3 +104,23 @@ def test_the_replicate_interval_is_the_stratified_one_for_one_replicate_and_wide
     assert spread["ci_high"] - spread["ci_low"] > 1.5 * (alike["ci_high"] - alike["ci_low"])
     with pytest.raises(ValueError, match="paired episodes"):
         replicate_interval([])
+
+
+def test_the_fusion_check_pairs_the_candidate_with_the_online_model_on_the_online_seeds_only():
+    from reports.summary import fusion_check, summary_markdown
+
+    online = [result("s1", [1, 1, 1, 0]), result("s2", [1, 0])]
+    after = [result("s1", [1, 0, 1, 0, 1, 1]), result("s2", [0, 0, 1, 1]), result("mastered", [1, 1])]
+    kept = fusion_check(online, after)
+    # the candidate's seeds 4, 5 of s1 and 2, 3 of s2 (its top-up) and the setting the online model
+    # did not run stay out: 6 pairs, 4 -> 2 successes
+    assert (kept["n"], kept["settings"], kept["gained"], kept["lost"]) == (6, 2, 0, 2)
+    assert kept["diff"] == pytest.approx(-2 / 6) and kept["ci_low"] <= kept["diff"] <= kept["ci_high"] <= 0
+    with pytest.raises(ValueError, match="'s3' has no after result"):
+        fusion_check([result("s3", [1])], after)
+
+    from sentinel.config import loop_config
+
+    outcome = {"round": 1, "status": "promoted", "reason": "r", "fusion_vs_online": kept}
+    text = summary_markdown(loop_config("smoke"), [outcome], pd.DataFrame({"s1": [0.5]}), {}, "2")
+    assert "unfused online adapter (6 paired boundary episodes): -0.333" in text
