@@ -230,7 +230,8 @@ class MlflowRoundLog:
         self.client.log_artifacts(self.run_id, online_dir, "adapters/online")
         self.client.log_artifacts(self.run_id, str(Path(checkpoint) / "offline"), "adapters/offline")
         model_uri = tracking.log_policy(self.run_id, Path(checkpoint))
-        print(f"fuse: {self.cfg.secl.fusion}, alpha={self.cfg.secl.alpha}; "
+        reasoner = "" if self.cfg.secl.reasoner_alpha is None else f", reasoner_alpha={self.cfg.secl.reasoner_alpha}"
+        print(f"fuse: {self.cfg.secl.fusion}, alpha={self.cfg.secl.alpha}{reasoner}; "
               + ", ".join(f"{k}={v:.3g}" for k, v in scalars.items()))
         return model_uri
 

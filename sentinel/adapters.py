@@ -72,6 +72,7 @@ class FuseReport:
     alpha: float
     rank_cap: int | None
     rule: str  # "ema" (old offline weighted by alpha) or "residual" (old offline kept whole)
+    layer_alpha: dict[str, float]  # layers fused at another alpha than `alpha` (`fuse(alphas=...)`)
     rank_before: dict[str, tuple[int, int]]  # layer -> (offline rank, online rank); 0 = absent
     rank_after: dict[str, int]  # layer -> rank of the new offline factors (before zero padding)
     max_abs_deviation: float  # max |realised dW - (keep dW_off + (1-alpha) dW_on)| over all layers
@@ -128,8 +129,11 @@ def dense_deltas(peft_model: PeftModel, adapter_name: str) -> dict[str, torch.Te
     return deltas
 
 
-def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None, rule: str = "ema") -> FuseReport:
+def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None, rule: str = "ema",
+         alphas: dict[str, float] | None = None) -> FuseReport:
     """EMA fusion dW_offline <- alpha * dW_offline + (1 - alpha) * dW_online, per layer.
+
+    `alphas` gives some layers (by name, as `layer_names` lists them) an alpha of their own.
 
     `rule="residual"` keeps the whole old adapter instead: dW_offline <- dW_offline + (1 - alpha)
     * dW_online. The online adapter is trained with the offline one active, so it learns a residual
@@ -147,15 +151,24 @@ def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None, rule:
         raise ValueError(f"alpha must be in [0, 1], got alpha={alpha!r}")
     if rule not in ("ema", "residual"):
         raise ValueError(f"rule must be 'ema' or 'residual', got rule={rule!r}")
-    keep = alpha if rule == "ema" else 1.0
     if rank_cap is not None and rank_cap < 1:
         raise ValueError(f"rank_cap must be >= 1 or None, got rank_cap={rank_cap!r}")
     if ONLINE not in peft_model.peft_config:
         raise ValueError(f"no {ONLINE!r} adapter to fuse")
+    alphas = dict(alphas or {})
+    if unknown := sorted(set(alphas) - set(layer_names(peft_model))):
+        raise ValueError(f"alphas: not adapted layers: {unknown}")
+    if bad := {k: a for k, a in alphas.items() if not 0.0 <= a <= 1.0}:
+        raise ValueError(f"alphas must be in [0, 1], got {bad}")
+
+    def weights(name: str) -> tuple[float, float]:  # (old offline, online) of one layer
+        a = alphas.get(name, alpha)
+        return (a if rule == "ema" else 1.0), 1.0 - a
+
     d_off, d_on = dense_deltas(peft_model, OFFLINE), dense_deltas(peft_model, ONLINE)
     factors, rank_before = {}, {}
     for name, layer in _lora_layers(peft_model):
-        parts = [(n, w) for n, w in ((OFFLINE, keep), (ONLINE, 1.0 - alpha)) if n in layer.lora_A]
+        parts = [(n, w) for n, w in zip((OFFLINE, ONLINE), weights(name), strict=True) if n in layer.lora_A]
         if not parts:
             continue
         rank_before[name] = (layer.r.get(OFFLINE, 0), layer.r.get(ONLINE, 0))
@@ -168,14 +181,16 @@ def fuse(peft_model: PeftModel, alpha: float, rank_cap: int | None = None, rule:
     deviation, trunc, err2_all, norm2_all = 0.0, {}, 0.0, 0.0
     for name in factors:
         zero = torch.zeros_like(realised[name])
-        target = keep * d_off.get(name, zero) + (1.0 - alpha) * d_on.get(name, zero)
+        keep, new = weights(name)
+        target = keep * d_off.get(name, zero) + new * d_on.get(name, zero)
         diff = realised[name] - target
         deviation = max(deviation, diff.abs().max().item())
         err2, norm2 = diff.square().sum().item(), target.square().sum().item()
         trunc[name] = _relative(err2, norm2) if rank_cap is not None else 0.0
         err2_all, norm2_all = err2_all + err2, norm2_all + norm2
     return FuseReport(
-        alpha=alpha, rank_cap=rank_cap, rule=rule, rank_before=rank_before,
+        alpha=alpha, rank_cap=rank_cap, rule=rule, layer_alpha={k: a for k, a in alphas.items() if a != alpha},
+        rank_before=rank_before,
         rank_after={name: b.shape[1] for name, (b, _) in factors.items()},
         max_abs_deviation=deviation, truncation_error=trunc,
         overall_truncation_error=_relative(err2_all, norm2_all) if rank_cap is not None else 0.0,
@@ -238,6 +253,11 @@ def adapter_parameter_count(peft_model: PeftModel, adapter_name: str) -> int:
         for _, layer in _lora_layers(peft_model)
         if adapter_name in layer.lora_A
     )
+
+
+def layer_names(peft_model: PeftModel) -> list[str]:
+    """The adapted layers' names in the base model (the keys of `dense_deltas`, `fuse(alphas=)`)."""
+    return [name for name, _ in _lora_layers(peft_model)]
 
 
 def _lora_layers(peft_model: PeftModel) -> list[tuple[str, LoraLinear]]:

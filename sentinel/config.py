@@ -154,6 +154,9 @@ class SECLConfig(_Cfg):
         "'residual': "
         "dW_offline <- dW_offline + (1 - alpha) dW_online, so a round never shrinks what earlier rounds learned (the "
         "online adapter is trained on top of the whole offline one).")
+    reasoner_alpha: float | None = Field(
+        None, ge=0, le=1, description="`alpha` of the adapters outside the action expert (the encoder, the status "
+        "monitor, the thought head; only `lora.scope` 'all' trains them). None: `alpha`, the same for every layer.")
     beta: float = Field(0.5, ge=0, description="Weight of the orthogonality penalty L_ortho.")
     rank_cap: int | None = Field(None, gt=0, description="Cap the fused offline adapter's rank by SVD (None: exact).")
 
@@ -582,6 +585,10 @@ class LoopConfig(_Cfg):
             raise ValueError(f"train.context_anchor keeps the encoder's action context in place while it trains; with "
                              f"lora.scope={self.lora.scope!r} the encoder does not train (set it to 0, or lora.scope "
                              f"'all'), got context_anchor={self.train.context_anchor}")
+        if self.secl.reasoner_alpha is not None and self.lora.scope != "all":
+            raise ValueError(f"secl.reasoner_alpha fuses the adapters outside the action expert, which "
+                             f"lora.scope={self.lora.scope!r} does not train; set lora.scope 'all' or leave it None, "
+                             f"got reasoner_alpha={self.secl.reasoner_alpha}")
         if self.selection.max_boundary and self.selection.max_boundary < self.frontier.min_settings:
             raise ValueError(f"selection.max_boundary ({self.selection.max_boundary}) must be at least "
                              f"frontier.min_settings ({self.frontier.min_settings}), or 0 (no cap)")

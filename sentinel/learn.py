@@ -6,7 +6,7 @@ train_online_adapter:  boundary successes -> online LoRA on W_base + Delta W_off
                        or, on rollouts with advantages (successes and failures), FPO's clipped
                        ratio objective + beta * L_ortho
 fuse_into_checkpoint:  Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online,
-                       saved as the next checkpoint
+                       saved as the next checkpoint (the reasoner's layers at an alpha of their own)
 save_with_online_merged: the unfused online model, for the evaluate_online diagnostic
 """
 from __future__ import annotations
@@ -270,11 +270,20 @@ def load_with_online(checkpoint: str | Path, online_dir: str | Path) -> nn.Modul
 
 
 def fuse_into_checkpoint(checkpoint: str | Path, model: nn.Module, alpha: float, rank_cap: int | None,
-                         out_dir: str | Path, round_: int, rule: str = "ema") -> tuple[Path, adapters.FuseReport]:
+                         out_dir: str | Path, round_: int, rule: str = "ema",
+                         reasoner_alpha: float | None = None) -> tuple[Path, adapters.FuseReport]:
     """Delta W_offline <- alpha Delta W_offline + (1 - alpha) Delta W_online (rule "ema"), or
-    Delta W_offline + (1 - alpha) Delta W_online (rule "residual"), saved as the next checkpoint."""
-    report = adapters.fuse(model, alpha, rank_cap, rule)
+    Delta W_offline + (1 - alpha) Delta W_online (rule "residual"), saved as the next checkpoint.
+    `reasoner_alpha` (None: `alpha`) is the alpha of every adapted layer outside the action expert
+    (the encoder, the status monitor, the thought head: `reasoner_layers`)."""
+    alphas = None if reasoner_alpha is None else dict.fromkeys(reasoner_layers(model), reasoner_alpha)
+    report = adapters.fuse(model, alpha, rank_cap, rule, alphas)
     return save_round(checkpoint, model, out_dir, round_), report
+
+
+def reasoner_layers(peft_model: nn.Module) -> list[str]:
+    """The adapted layers outside the action expert E_act (`expert.*`): what `lora.scope` 'all' adds."""
+    return [n for n in adapters.layer_names(peft_model) if not n.startswith("expert.")]
 
 
 def save_with_online_merged(checkpoint: str | Path, online_dir: str | Path, out_dir: str | Path, round_: int) -> Path:

@@ -188,6 +188,34 @@ def test_fuse_matches_its_formula_over_three_rounds(base, rule) -> None:
         assert not any(p.requires_grad for p in peft_model.parameters())
 
 
+@pytest.mark.parametrize("rule", ["ema", "residual"])
+def test_a_layer_with_an_alpha_of_its_own_follows_its_formula_and_the_others_the_common_one(base, rule) -> None:
+    alpha, own = 0.5, 0.0
+    peft_model = adapters.attach(base, SPEC)
+    for round_ in range(1, 3):
+        if round_ > 1:
+            adapters.add_online(peft_model, SPEC)
+        _pretend_trained(peft_model)
+        d_off = adapters.dense_deltas(peft_model, adapters.OFFLINE)
+        d_on = adapters.dense_deltas(peft_model, adapters.ONLINE)
+        report = adapters.fuse(peft_model, alpha=alpha, rule=rule, alphas={"enc": own, "mid": alpha})
+        fused = adapters.dense_deltas(peft_model, adapters.OFFLINE)
+        for name, a in (("enc", own), ("mid", alpha)):
+            keep = a if rule == "ema" else 1.0
+            assert torch.allclose(fused[name], keep * d_off.get(name, 0.0) + (1 - a) * d_on[name], atol=TOL, rtol=0)
+        assert report.layer_alpha == {"enc": own} and report.max_abs_deviation < TOL
+
+
+def test_alphas_naming_an_unadapted_layer_or_out_of_range_raise_and_leave_the_model_alone(base) -> None:
+    peft_model = adapters.attach(base, SPEC)
+    assert adapters.layer_names(peft_model) == ["enc", "mid"]
+    with pytest.raises(ValueError, match=r"not adapted layers: \['head'\]"):
+        adapters.fuse(peft_model, alpha=0.5, alphas={"head": 0.0})
+    with pytest.raises(ValueError, match=r"\{'enc': 1.5\}"):
+        adapters.fuse(peft_model, alpha=0.5, alphas={"enc": 1.5})
+    assert list(peft_model.peft_config) == [adapters.ONLINE]
+
+
 def test_alpha_outside_unit_interval_raises_and_leaves_model_alone(base) -> None:
     peft_model = adapters.attach(base, SPEC)
     for alpha in (-0.1, 1.5):

@@ -170,11 +170,18 @@ def test_tau_order():
         SECLConfig(tau_low=0.9, tau_high=0.1)
 
 
-@pytest.mark.parametrize("field,value", [("tau_low", -0.1), ("tau_high", 1.5), ("alpha", 1.1), ("alpha", -0.5)])
+@pytest.mark.parametrize("field,value", [("tau_low", -0.1), ("tau_high", 1.5), ("alpha", 1.1), ("alpha", -0.5),
+                                         ("reasoner_alpha", 1.5)])
 def test_out_of_range(field, value):
     with pytest.raises(ValidationError) as e:
         SECLConfig(**{field: value})
     assert field in str(e.value) and str(value) in str(e.value)
+
+
+def test_reasoner_alpha_needs_the_reasoner_to_train():
+    with pytest.raises(ValueError, match="secl.reasoner_alpha .* lora.scope='action' .* reasoner_alpha=0.0"):
+        loop_config("default", {"secl.reasoner_alpha": 0.0})
+    assert loop_config("default", {"secl.reasoner_alpha": 0.0, "lora.scope": "all"}).secl.reasoner_alpha == 0.0
 
 
 def test_episodes_must_be_positive():

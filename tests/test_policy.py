@@ -506,6 +506,30 @@ def test_action_scope_finds_the_action_layers_in_a_later_round(tmp_path):
             if p.requires_grad and "lora_A" in n} == expected
 
 
+def test_reasoner_alpha_fuses_the_layers_outside_the_action_expert_at_their_own_alpha(tmp_path):
+    """`secl.reasoner_alpha`: the encoder, monitor and thought head's adapters enter at 1 - reasoner_alpha,
+    the action expert's at 1 - alpha; the fused model's reasoner equals the fusion at reasoner_alpha."""
+    from sentinel.checkpoint import load_for_training
+    from sentinel.learn import fuse_into_checkpoint, load_with_online, reasoner_layers, train_online_adapter
+
+    torch.manual_seed(0)
+    save_base(SentinelPolicy(CFG, TOK).eval(), tmp_path / "ck")
+    lora, steps = LoraConfig(r=4, scope="all"), TrainConfig(steps=3, batch_size=8, log_every=3)
+    model, _ = train_online_adapter(tmp_path / "ck", [OwnEp(9, seed=i) for i in range(2)], lora, steps, beta=0.0,
+                                    progress=None)
+    adapters.save_adapter(model, adapters.ONLINE, tmp_path / "online")
+    on = adapters.dense_deltas(model, adapters.ONLINE)
+    names = reasoner_layers(model)
+    assert names and all(not n.startswith("expert.") for n in names) and len(names) < len(on)
+    _, report = fuse_into_checkpoint(tmp_path / "ck", load_with_online(tmp_path / "ck", tmp_path / "online"), 0.5,
+                                     None, tmp_path / "r1", 1, "residual", reasoner_alpha=0.0)
+    assert set(report.layer_alpha) == set(names) and report.max_abs_deviation < 1e-5
+    fused = adapters.dense_deltas(load_for_training(tmp_path / "r1"), adapters.OFFLINE)
+    for n, d in on.items():
+        weight = 1.0 if n in names else 0.5
+        assert torch.allclose(fused[n], weight * d, atol=1e-5), n
+
+
 def test_the_second_order_solvers_integrate_the_same_flow_closer_than_euler_at_equal_evaluations():
     """`rollout.solver`: midpoint and Heun at 2 steps (4 evaluations) land nearer the flow's exact
     end (Euler at 400 steps) than Euler at 4 steps; the merged-input fast path and the generic path

@@ -58,12 +58,14 @@ def online_model(model: Model, online_dir: str, round_: int, log: RoundLog) -> M
 
 
 def fuse(model: Model, online_dir: str, cfg: LoopConfig, round_: int, log: RoundLog) -> Candidate:
-    """The online adapter fused into the offline one (`secl.fusion`, `secl.alpha`, `secl.rank_cap`)."""
+    """The online adapter fused into the offline one (`secl.fusion`, `secl.alpha`, `secl.reasoner_alpha`,
+    `secl.rank_cap`)."""
     from sentinel import learn
 
     merged = learn.load_with_online(model.checkpoint, online_dir)
     ckpt, report = learn.fuse_into_checkpoint(model.checkpoint, merged, cfg.secl.alpha, cfg.secl.rank_cap,
-                                              Path(online_dir).parent / "candidate", round_, cfg.secl.fusion)
+                                              Path(online_dir).parent / "candidate", round_, cfg.secl.fusion,
+                                              cfg.secl.reasoner_alpha)
     rep = report.as_dict() if hasattr(report, "as_dict") else dict(vars(report))
     uri = log.fused(rep, online_dir, str(ckpt))
     return Candidate(str(ckpt), checkpoint_digest(ckpt), uri, rep)
