@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
         alphas = [parse_alpha(a) for a in args.alphas.split(",")]
     except ValueError:
         ap.error(f"--alphas: comma-separated numbers or 'action/reasoner' pairs, got {args.alphas!r}")
-    if bad := [a for a in alphas if not all(0 <= x <= 1 for x in a if x is not None)]:
+    if bad := [x for a in alphas for x in a if x is not None and not 0 <= x <= 1]:
         ap.error(f"--alphas: each in [0, 1], got {bad}")
     if not (Path(args.online) / "adapter_config.json").exists():
         ap.error(f"--online: no adapter_config.json in {args.online!r}")

@@ -50,6 +50,9 @@ def test_frontier_refuses_bad_input_before_any_compute(tmp_path, capsys):
     cases = [(["--online", str(tmp_path / "online"), "--boundary", "pick_nominal"], "adapter_config.json"),
              (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "0.5,x"], "--alphas"),
              (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "1.5"], "[1.5]"),
+             (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "0.5/x"], "--alphas"),
+             (["--online", CKPT, "--boundary", "pick_nominal", "--alphas", "0.5/1.5"], "[1.5]"),
+             (["--online", CKPT, "--boundary", "pick_nominal", "--settings", "pick_nowhere"], "pick_nowhere"),
              (["--online", CKPT, "--boundary", "pick_nominal,pick_nowhere"], "pick_nowhere")]
     (tmp_path / "fake").mkdir()
     (tmp_path / "fake" / "adapter_config.json").write_text("{}")
@@ -59,6 +62,12 @@ def test_frontier_refuses_bad_input_before_any_compute(tmp_path, capsys):
             frontier.main(argv + ["--cache", str(tmp_path / "w")])
         assert needle in capsys.readouterr().err
     assert not (tmp_path / "w").exists()  # nothing measured, nothing written
+
+
+def test_frontier_reads_an_alpha_or_an_action_and_reasoner_pair():
+    from bench.frontier import parse_alpha
+
+    assert parse_alpha("0.5") == (0.5, None) and parse_alpha("0.5/0") == (0.5, 0.0)
 
 
 def test_ablation_refuses_bad_arms_and_rounds_before_any_compute():
