@@ -330,7 +330,7 @@ class RolloutConfig(_Cfg):
                               "(Algorithm 1). `SentinelController`, docs/concepts.md.")
     stalled_normal: int = Field(0, ge=0, le=64, description="Give a row the New-subtask status after this many "
                                 "policy calls in a row whose status is Normal while the robot stood still "
-                                "(tool centre point within 5 mm of the previous call's) and the memory stayed as "
+                                "(tool centre point within 15 mm of the previous call's) and the memory stayed as "
                                 "it was: the thought head names the next subtask. 0: off (Algorithm 1). "
                                 "`SentinelController`.")
 

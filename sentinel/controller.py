@@ -71,9 +71,10 @@ from sentinel.engine import ENGINES, Engine, kernels_for
 from sentinel.policy import SentinelPolicy, core_policy
 
 Precision = Literal["float32", "float64"]
-STALL_M = 0.005
+STALL_M = 0.015
 """`stalled_normal`: a tool centre point that moved less than this (m) since the row's previous policy
-call counts as still (a call executes `execute` actions; a reaching arm moves centimetres in one)."""
+call counts as still: a call executes `execute` actions, in which a reaching or lifting arm moves 2-17 cm
+and one holding still jitters 3-12 mm (W_base-like models on stack_nominal)."""
 _DOUBLE: dict[int, tuple[SentinelPolicy, SentinelPolicy]] = {}  # id(policy) -> (policy, float64 copy)
 
 
