@@ -74,7 +74,7 @@ Precision = Literal["float32", "float64"]
 STALL_M = 0.015
 """`stalled_normal`: a tool centre point that moved less than this (m) since the row's previous policy
 call counts as still: a call executes `execute` actions, in which a reaching or lifting arm moves 2-17 cm
-and one holding still jitters 3-12 mm (W_base-like models on stack_nominal)."""
+and one holding still jitters 3-12 mm (a traced stack_nominal episode whose memory stuck on 'lift')."""
 _DOUBLE: dict[int, tuple[SentinelPolicy, SentinelPolicy]] = {}  # id(policy) -> (policy, float64 copy)
 
 

@@ -193,7 +193,7 @@ def test_a_stale_error_empties_the_memory_after_k_calls_that_left_it_unchanged(k
 def test_a_stalled_normal_row_moves_on_after_k_still_calls_and_a_moving_one_never(k):
     """`stalled_normal` k: a monitor stuck on Normal, the robot still and the memory unchanged: the
     (k+1)-th such call gets New-subtask and the thought head's next subtask (0: never). A tool centre
-    point that moves 1 cm a call, or an empty memory, never counts as stalled."""
+    point that moves 3 cm a call, or an empty memory, never counts as stalled."""
     def run(step_m: float, memory: Memory) -> tuple[SentinelController, list[str], list[int]]:
         ctl = _controller(NORMAL)
         ctl.stalled_normal = k
@@ -217,7 +217,7 @@ def test_a_stalled_normal_row_moves_on_after_k_still_calls_and_a_moving_one_neve
         assert status == [NORMAL] * (k + 1) + [NEW_SUBTASK] + [NORMAL] * (5 - k)
         assert mem[: k + 1] == [lift.render()] * (k + 1) and all(m.endswith("now : grasp cube") for m in mem[k + 1:])
         assert ctl.unstalled == 1 and [r.thought for r in ctl.log] == ["(stalled: next subtask)", "now : grasp cube"]
-    for moving, memory in ((0.01, lift), (0.0, Memory())):
+    for moving, memory in ((0.03, lift), (0.0, Memory())):
         other, mem, status = run(moving, memory)
         assert other.unstalled == 0 and all(s == NORMAL for s in status) and len(set(mem)) == 1
     with pytest.raises(ValueError, match="stalled_normal"):
