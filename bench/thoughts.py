@@ -3,7 +3,7 @@ decision rows of collected rollouts, labelled from their states.
 
     python -m bench.thoughts --dataset DIR/boundary_successes.npz [--checkpoint A ...] [--settings a,b,...]
     python -m bench.thoughts --dataset HELD_OUT.npz --train ROUND.npz [--variant 'reasoner:train.steps=3000']
-                             [--alphas 0.5,0]
+                             [--alphas 0.5,0] [--relabel] [--out DIR]
 
 `--dataset` is a round's collection (`boundary_successes.npz` in a `bench.secl` store's
 `work/<lineage>/from-v*`) that the checkpoints did not train on, e.g. another replicate's round-1
@@ -25,7 +25,11 @@ With `--train`, the first checkpoint (W_base by default) first trains a round's 
 that collection as the `--variant` (an ablation arm with `field=value` overrides, as in `bench.train`;
 default `reasoner`) would, the collection's rollouts labelled from their states where they carry no
 labels, and the fused models at each of `--alphas` (the variant's `secl.fusion`) are read beside it:
-what one round teaches the reasoner, in minutes and without a simulator.
+what one round teaches the reasoner, in minutes and without a simulator. `--relabel` labels every
+rollout of the training collection from its states again with today's labeller (the labels it was
+collected with are replaced; a failure kept for the reasoner alone keeps its empty action mask), to
+read a labeller change without collecting again. `--out DIR` keeps the trained online adapter
+(`DIR/online`, for `bench.frontier --online`) and the fused checkpoints (`DIR/alpha_<a>`).
 
 No simulator runs. Last line: one JSON object, `rows` per checkpoint and family.
 """
@@ -94,9 +98,12 @@ def shares(c: dict) -> dict:
     return out
 
 
-def trained(checkpoint: str, path: str, cfg, alphas: list[float], family: dict[str, str]) -> list[str]:
+def trained(checkpoint: str, path: str, cfg, alphas: list[float], family: dict[str, str], relabel: bool = False,
+            out: Path | None = None) -> list[str]:
     """Checkpoints fused from an online adapter trained from `checkpoint` on the collection `path` as a
-    round of `cfg` would train it (unlabelled rollouts of a labelled family labelled from their states)."""
+    round of `cfg` would train it (unlabelled rollouts of a labelled family labelled from their states;
+    with `relabel`, every rollout of a labelled family), written under `out` (default: a new temporary
+    directory)."""
     import tempfile
 
     from envs.subtasks import LABELLED_FAMILIES
@@ -104,13 +111,14 @@ def trained(checkpoint: str, path: str, cfg, alphas: list[float], family: dict[s
     from sentinel.checkpoint import read_meta, save_adapter_dir
 
     execute = read_meta(checkpoint)["policy"]["execute"]
-    rolls = [r if not r.self_labelled or family.get(r.setting) not in LABELLED_FAMILIES
-             else workers.state_labelled(r, family[r.setting], execute) for r in workers.load_rollouts(path)]
+    rolls = [workers.state_labelled(r, family[r.setting], execute)
+             if family.get(r.setting) in LABELLED_FAMILIES and (relabel or r.self_labelled) else r
+             for r in workers.load_rollouts(path)]
     t0 = time.perf_counter()
     model, _ = learn.train_online_adapter(checkpoint, rolls, cfg.lora, cfg.train, cfg.secl.beta, progress=None,
                                           rows=cfg.collect.rows)
     print(f"trained an online adapter on {len(rolls)} rollouts in {time.perf_counter() - t0:.0f} s", flush=True)
-    out = Path(tempfile.mkdtemp(prefix="thoughts-"))
+    out = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="thoughts-"))
     online = save_adapter_dir(model, "online", out / "online")
     fused = []
     for a in alphas:
@@ -129,6 +137,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--train", help="a round's collection to train an online adapter on first (see above)")
     ap.add_argument("--variant", default="reasoner", help="with --train: arm[:field=value,...]")
     ap.add_argument("--alphas", default="", help="with --train: fusion alphas (default: the variant's secl.alpha, 0)")
+    ap.add_argument("--relabel", action="store_true", help="with --train: label every rollout of the training "
+                    "collection from its states again (today's labeller)")
+    ap.add_argument("--out", default=None, help="with --train: keep the online adapter and the fused checkpoints here")
     args = ap.parse_args(argv)
     for name in ("dataset", "train"):
         if getattr(args, name) is not None and not Path(getattr(args, name)).is_file():
@@ -165,7 +176,8 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     ckpts = args.checkpoint or [SMOKE_CHECKPOINT]
     if cfg is not None:
-        ckpts += trained(ckpts[0], args.train, cfg, alphas, family)
+        ckpts += trained(ckpts[0], args.train, cfg, alphas, family, args.relabel,
+                         Path(args.out) if args.out else None)
     out_rows = []
     labelled: dict[tuple[str, int], list] = {}    # (family, execute) -> its rollouts labelled from their states
     for ckpt in ckpts:
