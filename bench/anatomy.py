@@ -2,7 +2,7 @@
 off target, never grasped. Paired on the same seeds for every checkpoint.
 
     python -m bench.anatomy [--checkpoint DIR ...] [--settings stack_nominal,stack_wide_spawn]
-                            [--episodes 30] [--block dev] [--flow-steps N] [--stalled-normal 0,4] [--workers 2]
+                            [--episodes 30] [--block dev] [--flow-steps N] [--workers 2]
 
 Each episode runs as the measure runs it (the deployed inference, the block's seeds 0..), recorded,
 and is classified by its last step (`episode_end`): the status and the "now :" subtask of the
@@ -11,10 +11,7 @@ object, and, where it let go, how far that object was from its target then. A fa
 its target within tolerance in xy is the policy stopping one subtask short (W_base's stacking: cube
 A hovering above cube B, 'now : move above cube b' in memory). Last line: one JSON object, `rows`
 with `model`, `setting`, `episodes`, `successes`, `kinds` (count per kind) and `stuck_on` (count per
-final subtask of the failures that end holding the object). `--stalled-normal K1,K2,...` runs each
-checkpoint at each `rollout.stalled_normal` (the stall guard, `SentinelController`), on the same
-seeds: each row carries its `stalled_normal`, and a row at another K than the first is paired with
-the first's (`vs_first`: change, 95% interval, McNemar p; `sentinel.verdict`).
+final subtask of the failures that end holding the object).
 """
 from __future__ import annotations
 
@@ -90,17 +87,6 @@ def summary(model: str, setting: str, ends: list[tuple[bool, str, str]]) -> dict
             "kinds": {k: kinds.get(k, 0) for k in KINDS}, "stuck_on": dict(stuck.most_common())}
 
 
-def paired(before: list[tuple[bool, str, str]], after: list[tuple[bool, str, str]]) -> dict:
-    """The paired change of the success rate from `before` to `after` (the same seeds, in order)."""
-    import pandas as pd
-
-    from sentinel import verdict
-
-    v = verdict.compare(pd.DataFrame({"setting": "s", "before": [int(b[0]) for b in before],
-                                      "after": [int(a[0]) for a in after]}))
-    return {k: round(getattr(v, k), 4) for k in ("diff", "ci_low", "ci_high", "p_value")} | {"n": v.n}
-
-
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.anatomy", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", action="append", help=f"repeatable; default {SMOKE_CHECKPOINT}")
@@ -110,21 +96,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--block", default="dev", choices=("dev", "confirm"), help="seed block (never the test block)")
     ap.add_argument("--flow-steps", type=int, default=None,
                     help="Euler steps of the action expert (default: rollout.flow_steps, what the loop deploys)")
-    ap.add_argument("--stalled-normal", default="0", help="comma-separated rollout.stalled_normal values "
-                    "(0: off), each run on the same seeds")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         ap.error(f"--episodes must be > 0, got {args.episodes}")
     if args.flow_steps is not None and args.flow_steps <= 0:
         ap.error(f"--flow-steps must be > 0, got {args.flow_steps}")
-    try:
-        guards = [int(k) for k in args.stalled_normal.split(",")]
-        rollouts = [RolloutConfig(stalled_normal=k, **({} if args.flow_steps is None else
-                                                       {"flow_steps": args.flow_steps})) for k in guards]
-    except ValueError as e:
-        ap.error(f"--stalled-normal: comma-separated integers in [0, 64], got {args.stalled_normal!r} ({e})")
-    rollout = rollouts[0]
+    rollout = RolloutConfig() if args.flow_steps is None else RolloutConfig(flow_steps=args.flow_steps)
     grid = load_grid(args.grid)
     by_name = {s.name: s for s in grid.settings}
     names = [n for n in args.settings.split(",") if n]
@@ -133,21 +111,13 @@ def main(argv: list[str] | None = None) -> dict:
     ckpts = args.checkpoint or [SMOKE_CHECKPOINT]
     offset = seeds.block(args.block).start
     t0 = time.perf_counter()
-    jobs = [(c, by_name[n], r) for c in ckpts for r in rollouts for n in names]
+    jobs = [(c, by_name[n]) for c in ckpts for n in names]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_episodes, c, s, args.episodes, offset, r) for c, s, r in jobs]
-        ends = [f.result() for f in futures]
-    first = {(c, s.name): e for (c, s, r), e in zip(jobs, ends) if r is rollouts[0]}
-    rows = [summary(c, s.name, e) | {"stalled_normal": r.stalled_normal}
-            | ({} if r is rollouts[0] else {"vs_first": paired(first[(c, s.name)], e)})
-            for (c, s, r), e in zip(jobs, ends)]
+        futures = [pool.submit(_episodes, c, s, args.episodes, offset, rollout) for c, s in jobs]
+        rows = [summary(c, s.name, f.result()) for (c, s), f in zip(jobs, futures)]
     for row in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in row["kinds"].items() if v)
-        v = row.get("vs_first")
-        vs = "" if v is None else (f" (vs stalled_normal {rollouts[0].stalled_normal}: {v['diff']:+.3f} "
-                                   f"[{v['ci_low']:+.3f}, {v['ci_high']:+.3f}], p = {v['p_value']:.3g})")
-        print(f"{row['model']} {row['setting']} stalled_normal {row['stalled_normal']}: {kinds}; holding, stuck on: "
-              f"{row['stuck_on']}{vs}")
+        print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}")
     out = {"block": args.block, "episodes": args.episodes, "flow_steps": rollout.flow_steps, "rows": rows,
            "minutes": round((time.perf_counter() - t0) / 60, 1)}
     print(json.dumps(out))

@@ -328,11 +328,6 @@ class RolloutConfig(_Cfg):
                               "row whose status is Error and whose thought left the memory as it was (a reflection "
                               "that repeats itself); the next call re-plans from the Initial status. 0: off "
                               "(Algorithm 1). `SentinelController`, docs/concepts.md.")
-    stalled_normal: int = Field(0, ge=0, le=64, description="Give a row the New-subtask status after this many "
-                                "policy calls in a row whose status is Normal while the robot stood still "
-                                "(tool centre point within 15 mm of the previous call's) and the memory stayed as "
-                                "it was: the thought head names the next subtask. 0: off (Algorithm 1). "
-                                "`SentinelController`.")
 
 
 class SelectionConfig(_Cfg):

@@ -40,14 +40,6 @@ empty memory, so it re-plans (counted in `cleared`). Without it a row can flag t
 stale error to the end of its episode, the action expert conditioned on the same "back off" memory
 all along (stacking, docs/concepts.md).
 
-`stalled_normal=K` (0: off, Algorithm 1) guards against the opposite deadlock: a row whose monitor
-says Normal at K policy calls in a row while its tool centre point moved less than `STALL_M` in
-each (the robot stopped) and its memory stayed as it was, gets the New-subtask status at its next
-such call: the thought head names the next subtask and the memory moves on (counted in
-`unstalled`, "(stalled: next subtask)" in the thought log). Without it a memory stuck on 'lift'
-with cube A held in the air, or on 'move above cube b' with cube A hovering over B, never moves
-on, since nothing the monitor sees changes (stacking, docs/results.md).
-
 `engine='compiled'` runs action sampling and the token-by-token thought decoding as fixed-shape
 `torch.compile` kernels (`sentinel.engine`) at `batch_rows` rows (the K a worker steps; default:
 the rows of the first `reset`); the same function to float64 rounding.
@@ -63,18 +55,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from envs.observation import LAYOUT
-from envs.thoughts import ERROR, INITIAL, NEW_SUBTASK, NORMAL, STATUSES, Memory, apply_thought
+from envs.thoughts import ERROR, INITIAL, NORMAL, STATUSES, Memory, apply_thought
 from sentinel.attention import Prefix
 from sentinel.config import PolicyConfig
 from sentinel.engine import ENGINES, Engine, kernels_for
 from sentinel.policy import SentinelPolicy, core_policy
 
 Precision = Literal["float32", "float64"]
-STALL_M = 0.015
-"""`stalled_normal`: a tool centre point that moved less than this (m) since the row's previous policy
-call counts as still: a call executes `execute` actions, in which a reaching or lifting arm moves 2-17 cm
-and one holding still jitters 3-12 mm (a traced stack_nominal episode whose memory stuck on 'lift')."""
 _DOUBLE: dict[int, tuple[SentinelPolicy, SentinelPolicy]] = {}  # id(policy) -> (policy, float64 copy)
 
 
@@ -111,13 +98,10 @@ class SentinelController:
     def __init__(self, policy: nn.Module, cfg: PolicyConfig, instruction: str, temperature: float = 1.0,
                  reasoning: str | None = None, precision: Precision = "float64", thought_reuse: bool = False,
                  drafts: bool = True, stale_errors: int = 0, flow_steps: int | None = None,
-                 solver: str = "euler", engine: Engine = "eager", batch_rows: int | None = None,
-                 stalled_normal: int = 0):
+                 solver: str = "euler", engine: Engine = "eager", batch_rows: int | None = None):
         if stale_errors < 0:
             raise ValueError(f"stale_errors must be >= 0 (0: off), got {stale_errors}")
-        if stalled_normal < 0:
-            raise ValueError(f"stalled_normal must be >= 0 (0: off), got {stalled_normal}")
-        self.stale_errors, self.stalled_normal = stale_errors, stalled_normal
+        self.stale_errors = stale_errors
         self.flow_steps, self.solver = flow_steps, solver  # the action expert's integration (None: the policy's)
         self.policy: SentinelPolicy = inference_policy(core_policy(policy), precision)
         if engine not in ENGINES:
@@ -150,10 +134,6 @@ class SentinelController:
         self.calls = self.reasoning_calls = self.thought_tokens = 0
         self.thinking_rows = self.repeats = self.reused = self.reencoded_rows = self.cleared = 0
         self.stale = [0] * n  # each row's policy calls in a row with an Error that left its memory as it was
-        self.stalled = [0] * n  # each row's Normal calls in a row with the robot still and the memory unchanged
-        self.tcp: list[torch.Tensor | None] = [None] * n  # each row's tool centre point at its last call
-        self.stall_memory: list[str | None] = [None] * n
-        self.unstalled = 0
         self._rows = torch.arange(n)
         if self.engine == "compiled":  # fixed-shape kernels at K rows (built once per process and K)
             self.kernels = kernels_for(self.policy, self.batch_rows or n)
@@ -228,8 +208,6 @@ class SentinelController:
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
             status = self.policy.status_logits(context).argmax(-1)
-        if self.stalled_normal:
-            status = self._unstall(state, status, rows)
         think = status != NORMAL if self.reasoning == "on_demand" else torch.full((n,), self.reasoning == "always")
         if self.thought_reuse and self.reasoning == "on_demand":
             think &= ~self._reuse(status, rows)
@@ -273,25 +251,6 @@ class SentinelController:
         ctx = self.policy.act_context(feats, status)
         integrate = self.kernels.integrate if self.kernels else self.policy.integrate
         return integrate(ctx, (self.temperature * noise).to(self.dtype), self.flow_steps, self.solver).float()
-
-    def _unstall(self, state: torch.Tensor, status: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-        """`stalled_normal`: count each row's Normal calls in a row with the tool centre point within
-        `STALL_M` of where it was at the row's previous call and the memory as it was; a row at the
-        count gets New-subtask instead of Normal (and its count starts again)."""
-        status = status.clone()
-        tcp = state[:, LAYOUT["tcp_pos"]].double()
-        for i, r in enumerate(rows.tolist()):
-            memory = self.memories[r].render()
-            still = self.tcp[r] is not None and float((tcp[i] - self.tcp[r]).norm()) < STALL_M
-            same = not self.memories[r].empty and memory == self.stall_memory[r]
-            self.tcp[r], self.stall_memory[r] = tcp[i].clone(), memory
-            self.stalled[r] = self.stalled[r] + 1 if int(status[i]) == NORMAL and still and same else 0
-            if self.stalled[r] > self.stalled_normal:
-                status[i], self.stalled[r] = NEW_SUBTASK, 0
-                self.unstalled += 1
-                self.log.append(ThoughtRecord(int(self.t[r]), r, STATUSES[NEW_SUBTASK], "(stalled: next subtask)",
-                                              memory))
-        return status
 
     def _stale_memories(self, rows: torch.Tensor) -> list[str]:
         """`stale_errors`: empty the memory of the rows marked stale by their last call (so this call

@@ -96,7 +96,7 @@ def controller(policy: SentinelPolicy, setting: Setting, rollout: RolloutConfig,
     own `extra` arguments) changes one part of it (e.g. bench.reasoner's state-subtask memory)."""
     return kind(policy, policy.cfg, setting.instruction, temperature=temperature,
                 precision=rollout.precision, thought_reuse=rollout.thought_reuse,
-                stale_errors=rollout.stale_errors, stalled_normal=rollout.stalled_normal, flow_steps=rollout.flow_steps,
+                stale_errors=rollout.stale_errors, flow_steps=rollout.flow_steps,
                 solver=rollout.solver, engine=rollout.engine, batch_rows=rollout.envs_per_worker, **extra)
 
 

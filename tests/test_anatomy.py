@@ -54,16 +54,3 @@ def test_bad_arguments_are_refused_before_anything_runs():
         anatomy.main(["--block", "test"])
     with pytest.raises(SystemExit):
         anatomy.main(["--flow-steps", "0"])
-
-
-def test_a_guard_run_is_paired_with_the_first_on_the_same_seeds_and_bad_values_are_refused(capsys):
-    import pytest
-
-    off = [(True, "success", ""), (False, "holding_stale_subtask", "lift"), (False, "never_grasped", "")]
-    on = [(True, "success", ""), (True, "success", ""), (False, "never_grasped", "")]
-    v = anatomy.paired(off, on)
-    assert v["n"] == 3 and v["diff"] == pytest.approx(1 / 3, abs=1e-4) and v["ci_low"] <= v["diff"] <= v["ci_high"]
-    for bad in ("x", "-1"):
-        with pytest.raises(SystemExit):
-            anatomy.main(["--stalled-normal", bad])
-        assert "--stalled-normal" in capsys.readouterr().err

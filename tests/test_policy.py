@@ -189,41 +189,6 @@ def test_a_stale_error_empties_the_memory_after_k_calls_that_left_it_unchanged(k
         SentinelController(ctl.policy, CFG, "push the cube", stale_errors=-1)
 
 
-@pytest.mark.parametrize("k", [0, 2])
-def test_a_stalled_normal_row_moves_on_after_k_still_calls_and_a_moving_one_never(k):
-    """`stalled_normal` k: a monitor stuck on Normal, the robot still and the memory unchanged: the
-    (k+1)-th such call gets New-subtask and the thought head's next subtask (0: never). A tool centre
-    point that moves 3 cm a call, or an empty memory, never counts as stalled."""
-    def run(step_m: float, memory: Memory) -> tuple[SentinelController, list[str], list[int]]:
-        ctl = _controller(NORMAL)
-        ctl.stalled_normal = k
-        ctl.memories = [memory]
-        ctl.policy.generate_thought = lambda ctx, status, drafts=None, decoder=None: [
-            TOK.ids("now : grasp cube")] * len(status)
-        mem, status = [], []
-        for i in range(7):
-            state = torch.ones(1, STATE_DIM, dtype=torch.float64)
-            state[0, 0] += step_m * i
-            ctl.call(state)
-            mem.append(ctl.memories[0].render())
-            status.append(int(ctl.status[0]))
-        return ctl, mem, status
-
-    lift = Memory(("reach", "grasp cube"), "reach")
-    ctl, mem, status = run(0.0, lift)
-    if k == 0:
-        assert ctl.unstalled == 0 and all(s == NORMAL for s in status) and len(set(mem)) == 1
-    else:  # call 0 sets the reference, calls 1..k count, call k+1 moves on; then the new memory counts again
-        assert status == [NORMAL] * (k + 1) + [NEW_SUBTASK] + [NORMAL] * (5 - k)
-        assert mem[: k + 1] == [lift.render()] * (k + 1) and all(m.endswith("now : grasp cube") for m in mem[k + 1:])
-        assert ctl.unstalled == 1 and [r.thought for r in ctl.log] == ["(stalled: next subtask)", "now : grasp cube"]
-    for moving, memory in ((0.03, lift), (0.0, Memory())):
-        other, mem, status = run(moving, memory)
-        assert other.unstalled == 0 and all(s == NORMAL for s in status) and len(set(mem)) == 1
-    with pytest.raises(ValueError, match="stalled_normal"):
-        SentinelController(ctl.policy, CFG, "push the cube", stalled_normal=-1)
-
-
 def test_always_mode_thinks_at_every_step():
     ctl = _controller(NORMAL, reasoning="always")
     for _ in range(5):
