@@ -51,7 +51,9 @@ def test_a_store_is_read_per_round_and_pooled_per_lineage(tmp_path):
         client.log_table(run.info.run_id, ev, "evaluation/episodes.json")
         if online is not None:
             client.log_table(run.info.run_id, online, "evaluation/online_episodes.json")
-    out = fusion.main(["--work", str(tmp_path)])
+    out = fusion.main(["--work", str(tmp_path), "--write", str(tmp_path / "page.md")])
+    page = (tmp_path / "page.md").read_text()
+    assert "- **command**: python -m bench.fusion --work" in page and "| default | 2 rounds |" in page
     assert [r["paired"] for r in out["rounds"]] == [True, False]
     (pooled,) = out["lineages"]
     assert pooled["n"] == 12 and pooled["round"] == "2 rounds" and not pooled["paired"]
