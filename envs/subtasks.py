@@ -73,7 +73,8 @@ def _stack(s: np.ndarray) -> str:
     tmo = _v(s, "target_minus_object")
     if _v(s, "is_grasped")[0] > 0.5:
         if np.linalg.norm(tmo[:2]) > ALIGNED_XY:
-            return "lift" if -tmo[2] < 0 else "move above cube B"  # cube A's bottom below cube B's top: lift first
+            h = float(_v(s, "cube_half_size")[0])
+            return "lift" if -tmo[2] < h else "move above cube B"  # not yet clear of cube B's top: lift first
         return "lower onto cube B" if -tmo[2] > AT_HEIGHT else "release"
     if np.linalg.norm(tmo[:2]) <= float(_v(s, "goal_tolerance")[0]) and abs(tmo[2]) <= AT_HEIGHT:
         return "retreat"                                 # cube A rests on cube B, let go

@@ -33,14 +33,12 @@ def test_stacking_states_name_the_subtask_an_expert_would_be_in():
     assert subtask_of("stack_cube", state(tcp=(0.0, 0.0, H), obj=(0.0, 0.0, H), target=place, **held)) == "lift"
     assert subtask_of("stack_cube", state(tcp=(0.0, 0.0, 0.11), obj=(0.0, 0.0, 0.11), target=place, **held)) == \
         "move above cube B"
-    # above cube B's top and 2.5 cm off in xy: aligning, not lifting, however low (a policy's own carry
-    # height, or a cube sinking while misaligned; 'lift' there sent a reasoner that tracks the state back
-    # to 'lift' with the cube held)
-    for z in (0.025, 0.005):
-        near = (0.085, 0.02, 3 * H + z)
-        assert subtask_of("stack_cube", state(tcp=near, obj=near, target=place, **held)) == "move above cube B"
-    beside = (0.05, 0.0, 3 * H - 0.005)                          # cube A's bottom below cube B's top
-    assert subtask_of("stack_cube", state(tcp=beside, obj=beside, target=place, **held)) == "lift"
+    # clear of cube B's top (by one half-size) and 2.5 cm off in xy: aligning, not lifting (a policy's own
+    # carry height; 'lift' here left a reasoner that tracks the state stuck on 'lift' with the cube held)
+    near = (0.085, 0.02, 3 * H + 0.025)
+    assert subtask_of("stack_cube", state(tcp=near, obj=near, target=place, **held)) == "move above cube B"
+    low = (0.085, 0.02, 3 * H + 0.015)
+    assert subtask_of("stack_cube", state(tcp=low, obj=low, target=place, **held)) == "lift"
     # W_base's hover: cube A aligned above cube B, 3 cm too high
     hover = (0.1, 0.005, 3 * H + 0.03)
     assert subtask_of("stack_cube", state(tcp=hover, obj=hover, target=place, **held)) == "lower onto cube B"
