@@ -32,9 +32,11 @@ __all__ = ["LABELLED_FAMILIES", "state_labels", "subtask_of"]
 NEAR_XY = 0.02
 """xy distance (m) of the TCP from the object within which the approach is over (the experts' reach
 waypoints' tolerance)."""
-ALIGNED_XY = 0.01
-"""xy distance (m) of cube A from its place-on point within which stacking's 'move above cube B' is
-over (that waypoint's tolerance)."""
+ALIGNED_SHARE = 0.5
+"""Share of the task's own xy tolerance (`goal_tolerance`: cube A counts as on cube B within it) within
+which stacking's 'move above cube B' is over and cube A is lowered. The expert's waypoint wants 1 cm;
+a policy that hovers 2-5 cm off was told to keep aligning, and with the state's subtask as its memory
+W_base stacked less often than at this share (`bench.reasoner`, docs/results.md)."""
 AT_HEIGHT = 0.01
 """Height (m) within which a lowering subtask is over."""
 OPEN = 0.5
@@ -72,7 +74,7 @@ def _slide(verb: str, side: str) -> Callable[[np.ndarray], str]:
 def _stack(s: np.ndarray) -> str:
     tmo = _v(s, "target_minus_object")
     if _v(s, "is_grasped")[0] > 0.5:
-        if np.linalg.norm(tmo[:2]) > ALIGNED_XY:
+        if np.linalg.norm(tmo[:2]) > ALIGNED_SHARE * float(_v(s, "goal_tolerance")[0]):
             h = float(_v(s, "cube_half_size")[0])
             return "lift" if -tmo[2] < h else "move above cube B"  # not yet clear of cube B's top: lift first
         return "lower onto cube B" if -tmo[2] > AT_HEIGHT else "release"

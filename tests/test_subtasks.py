@@ -39,6 +39,9 @@ def test_stacking_states_name_the_subtask_an_expert_would_be_in():
     assert subtask_of("stack_cube", state(tcp=near, obj=near, target=place, **held)) == "move above cube B"
     low = (0.085, 0.02, 3 * H + 0.015)
     assert subtask_of("stack_cube", state(tcp=low, obj=low, target=place, **held)) == "lift"
+    # 1.2 cm off, above cube B: within half the task's tolerance (3.3 cm), so lowered, not aligned further
+    off = (0.1 - 0.012, 0.0, 3 * H + 0.03)
+    assert subtask_of("stack_cube", state(tcp=off, obj=off, target=place, **held)) == "lower onto cube B"
     # W_base's hover: cube A aligned above cube B, 3 cm too high
     hover = (0.1, 0.005, 3 * H + 0.03)
     assert subtask_of("stack_cube", state(tcp=hover, obj=hover, target=place, **held)) == "lower onto cube B"
