@@ -31,14 +31,6 @@ COLUMNS = ["lineage", "round", "status", "settings", "n", "sr_before", "sr_onlin
            "ci_low", "ci_high", "paired"]
 
 
-def _table(client, run_id: str, path: str, tmp: str) -> pd.DataFrame | None:
-    names = {a.path for a in client.list_artifacts(run_id, str(Path(path).parent))}
-    if path not in names:
-        return None
-    d = json.loads(Path(client.download_artifacts(run_id, path, tmp)).read_text())
-    return pd.DataFrame(d["data"], columns=d["columns"])
-
-
 def round_pairs(metrics: dict[str, float], episodes: pd.DataFrame, online: pd.DataFrame | None) -> pd.DataFrame:
     """(setting, seed, before, online, fused) on the seeds the online model ran. Without its episodes
     (`online` None), each setting's first `online_sr_episodes` seeds, with the online model's successes
@@ -90,6 +82,8 @@ def read(client, experiment: str, lineages: list[str] | None) -> tuple[list[dict
     missing = [n for n in lineages or [] if n not in found]
     if missing:
         raise ValueError(f"--lineage: {missing} measured no online model in '{experiment}' (lineages: {found})")
+    from reports.gather import read_table
+
     rounds, pooled = [], []
     with tempfile.TemporaryDirectory() as tmp:
         by: dict[str, list[tuple[pd.DataFrame, int | None]]] = {}
@@ -97,10 +91,10 @@ def read(client, experiment: str, lineages: list[str] | None) -> tuple[list[dict
             name, m = r.data.tags.get("secl.variant", ""), r.data.metrics
             if lineages and name not in lineages:
                 continue
-            episodes = _table(client, r.info.run_id, "evaluation/episodes.json", tmp)
+            episodes = read_table(client, r.info.run_id, "evaluation/episodes.json", tmp)
             if episodes is None:
                 continue  # a round that failed before its evaluation
-            online = _table(client, r.info.run_id, "evaluation/online_episodes.json", tmp)
+            online = read_table(client, r.info.run_id, "evaluation/online_episodes.json", tmp)
             pairs = round_pairs(m, episodes, online)
             count = None if online is not None else int(sum(
                 round(m[f"online_sr/{s}"] * m[f"online_sr_episodes/{s}"]) for s in pairs["setting"].unique()))
