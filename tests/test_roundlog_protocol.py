@@ -1,5 +1,5 @@
 """The round's logger protocol and the flow's MLflow logger agree: every method the round calls
-exists on the logger with the same parameters (a mismatch fails only when the round reaches it)."""
+exists on the logger with the same parameters (otherwise a mismatch shows only when a round reaches that call)."""
 import inspect
 
 import pytest
