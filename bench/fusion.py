@@ -26,6 +26,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench import store
+from reports.gather import read_table
 
 COLUMNS = ["lineage", "round", "status", "settings", "n", "sr_before", "sr_online", "sr_fused", "fused_minus_online",
            "ci_low", "ci_high", "paired"]
@@ -82,8 +83,6 @@ def read(client, experiment: str, lineages: list[str] | None) -> tuple[list[dict
     missing = [n for n in lineages or [] if n not in found]
     if missing:
         raise ValueError(f"--lineage: {missing} measured no online model in '{experiment}' (lineages: {found})")
-    from reports.gather import read_table
-
     rounds, pooled = [], []
     with tempfile.TemporaryDirectory() as tmp:
         by: dict[str, list[tuple[pd.DataFrame, int | None]]] = {}
