@@ -2,7 +2,7 @@
 decision rows of collected rollouts, labelled from their states.
 
     python -m bench.thoughts --dataset DIR/boundary_successes.npz [--checkpoint A ...] [--settings a,b,...]
-    python -m bench.thoughts --dataset HELD_OUT.npz --train ROUND.npz [--variant 'reasoner:train.steps=3000']
+    python -m bench.thoughts --dataset HELD_OUT.npz --train ROUND.npz [--variant 'default:train.steps=3000']
                              [--alphas 0.5,0] [--relabel] [--out DIR]
 
 `--dataset` is a round's collection (`boundary_successes.npz` in a `bench.secl` store's
@@ -23,7 +23,7 @@ far would hold it, and the checkpoint is asked what it would do next:
 
 With `--train`, the first checkpoint (W_base by default) first trains a round's online adapter on
 that collection as the `--variant` (an ablation arm with `field=value` overrides, as in `bench.train`;
-default `reasoner`) would, the collection's rollouts labelled from their states where they carry no
+default `default`) would, the collection's rollouts labelled from their states where they carry no
 labels, and the fused models at each of `--alphas` (the variant's `secl.fusion`) are read beside it:
 what one round teaches the reasoner, in minutes and without a simulator. `--relabel` labels every
 rollout of the training collection from its states again with today's labeller (the labels it was
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--grid", default="default", help="the grid that names the rollouts' settings")
     ap.add_argument("--settings", default="", help="only these settings' rollouts (default: every labelled one)")
     ap.add_argument("--train", help="a round's collection to train an online adapter on first (see above)")
-    ap.add_argument("--variant", default="reasoner", help="with --train: arm[:field=value,...]")
+    ap.add_argument("--variant", default="default", help="with --train: arm[:field=value,...]")
     ap.add_argument("--alphas", default="", help="with --train: fusion alphas (default: the variant's secl.alpha, 0)")
     ap.add_argument("--relabel", action="store_true", help="with --train: label every rollout of the training "
                     "collection from its states again (today's labeller)")

@@ -2,7 +2,7 @@
 variant, side by side in one process.
 
     python -m bench.train --dataset DIR/boundary_successes.npz [--checkpoint tests/data/smoke_policy]
-                          [--variant default] [--variant reasoner] [--variant 'reasoner:train.encoder_rows=64']
+                          [--variant action_only] [--variant default] [--variant 'default:train.encoder_rows=64']
                           [--steps 100] [--repeats 2]
 
 A variant is an ablation arm (`flows.ablation.ARM_CHANGES`) with optional `:field=value,...`
@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m bench.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--dataset", required=True, help="a round's boundary_successes.npz")
     ap.add_argument("--checkpoint", default=SMOKE_CHECKPOINT)
-    ap.add_argument("--variant", action="append", help="arm[:field=value,...]; repeatable (default: default, reasoner)")
+    ap.add_argument("--variant", action="append",
+                    help="arm[:field=value,...]; repeatable (default: action_only, default)")
     ap.add_argument("--steps", type=int, default=100, help="optimiser steps timed per variant and repeat")
     ap.add_argument("--repeats", type=int, default=2)
     args = ap.parse_args(argv)
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
         ap.error(f"--steps must be >= 4 and --repeats > 0, got {args.steps}, {args.repeats}")
     if not Path(args.dataset).is_file():
         ap.error(f"--dataset: no file {args.dataset!r}")
-    texts = args.variant or ["default", "reasoner"]
+    texts = args.variant or ["action_only", "default"]
     try:
         configs = [variant_config(t) for t in texts]
     except ValueError as e:

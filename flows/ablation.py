@@ -9,7 +9,9 @@ deployment run again after a crash, or with more arms, continues where it stoppe
 lineage's alias is never moved. Arms:
 
 - `default`: the profile as it is (own successes plus failures relabelled with the goal they
-  reached, `collect.hindsight`);
+  reached, `collect.hindsight`; kept rollouts and 24 failures per setting labelled from their
+  states for the reasoner, `collect.state_labels`; adapters on every layer with the action
+  context anchored, `lora.scope: all`, `train.context_anchor`);
 - `successes_only`: the same without relabelled failures;
 - `placebo`: the same relabelled failures, cut at the same steps, each labelled with a goal it
   did not reach (another relabelled episode's; `collect.hindsight_placebo`);
@@ -24,11 +26,11 @@ lineage's alias is never moved. Arms:
 - `lagged`: the default with rows whose memory lags the state (`train.memory_lag` 2: each row of a
   kept rollout also trains under the memory before its last one and two thought changes, so the
   action expert finishes a subtask the reasoner has not yet moved on from);
-- `reasoner`: the default with the kept rollouts' statuses and thoughts labelled from their states
-  (`collect.state_labels`), 24 failed attempts per setting for the reasoner alone
-  (`collect.reasoner_failures`), adapters on every layer (`lora.scope: all`) and the action context
-  held near the deployed model's (`train.context_anchor` 10): the reasoner learns where subtasks end;
-- `reasoner_e64`: `reasoner` with 64 of each batch's 256 rows through the trainable encoder
+- `action_only`: the default before state labels (the `reasoner` arm of docs/results.md became
+  the default): no state labels, no reasoner failures, adapters on the action expert alone on frozen
+  contexts (`collect.state_labels` false, `collect.reasoner_failures` 0, `lora.scope: action`,
+  `train.context_anchor` 0): what the reasoner's labels buy;
+- `e64`: the default with 64 of each batch's 256 rows through the trainable encoder
   (`train.encoder_rows`; the others train the action expert on cached contexts): its cost;
 - `plain_lora`: the same with beta = 0 (no orthogonality penalty);
 - `paper`: the `paper` profile (every success, adapters on every layer, alpha 0.9);
@@ -71,13 +73,13 @@ from sentinel.secl.measure import grid_settings, measure_budget
 if TYPE_CHECKING:
     import pandas as pd
 
-ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged", "reasoner",
-        "reasoner_e64", "plain_lora", "paper", "control", "advantage", "sharpen", "none")
+ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch", "balanced", "lagged", "action_only",
+        "e64", "plain_lora", "paper", "control", "advantage", "sharpen", "none")
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
-REASONER = {"collect.state_labels": True, "collect.reasoner_failures": 24, "lora.scope": "all",
-            "train.context_anchor": 10.0}
+NO_STATE_LABELS = {"collect.state_labels": False, "collect.reasoner_failures": 0}  # the policy's own labels
+ACTION_ONLY = {**NO_STATE_LABELS, "lora.scope": "action", "train.context_anchor": 0.0}  # E_act alone, frozen contexts
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
     "default": {},
     "successes_only": {"collect.hindsight": 0},
@@ -87,12 +89,13 @@ ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on
     "branch": {"collect.branch_failures": 24},
     "balanced": {"train.balance": "setting"},
     "lagged": {"train.memory_lag": 2},
-    "reasoner": REASONER,
-    "reasoner_e64": {**REASONER, "train.encoder_rows": 64},
+    "action_only": ACTION_ONLY,
+    "e64": {"train.encoder_rows": 64},
     "plain_lora": {"secl.beta": 0.0},
     "paper": PAPER_ALGORITHM,
-    "control": {"collect.hindsight": 0, "collect.strategy": "expert"},  # these learn from no relabelled failure
-    "advantage": {"collect.hindsight": 0, "collect.strategy": "advantage"},
+    # these two learn from no relabelled failure and no state label (EC-Gen's episodes carry the expert's labels)
+    "control": {"collect.hindsight": 0, "collect.strategy": "expert", **NO_STATE_LABELS},
+    "advantage": {"collect.hindsight": 0, "collect.strategy": "advantage", **ACTION_ONLY},
 }
 SMOKE_PAPER = {"collect.starts": 8, "collect.budget": 8}  # the paper arm's collection on the smoke grid
 DEFAULT_ARMS = ["default", "plain_lora", "control", "none"]

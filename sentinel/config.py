@@ -103,7 +103,7 @@ class AdapterTrainConfig(TrainConfig):
         "expert does what the success did when the reasoner has not yet moved on (W_base's stacking failures hover "
         "above cube B with 'now : move above cube b' in memory). 0: off.")
     context_anchor: float = Field(
-        0.0, ge=0, description="With lora.scope 'all': weight of a penalty on how far each row's action context (what "
+        10.0, ge=0, description="With lora.scope 'all': weight of a penalty on how far each row's action context (what "
         "the action expert reads from the encoder) moves from the deployed model's, as a share of its mean square, so "
         "the reasoner losses of state-labelled rows (`collect.state_labels`) change the thoughts without moving the "
         "action expert's input under it. 0: off.")
@@ -136,7 +136,7 @@ class LoraConfig(_Cfg):
         description="Names (suffixes) of the nn.Linear layers that get adapters.",
     )
     scope: Literal["all", "action"] = Field(
-        "action", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
+        "all", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
         "only the action expert E_act's layers, so the status monitor and the thoughts stay exactly the deployed "
         "model's (SECL rows carry no status or thought labels), and training reads the frozen encoder's context "
         "once instead of at every step.")
@@ -233,13 +233,13 @@ class CollectConfig(_Cfg):
                           "this many episodes (one attempt per start, on the round's collection block) in each "
                           "setting the round measured at SR >= `gate.mastered` outside its boundary; their successes "
                           "join the round's training set. 0: off.")
-    state_labels: bool = Field(False, description="Label the kept rollouts' statuses and thoughts from their states "
+    state_labels: bool = Field(True, description="Label the kept rollouts' statuses and thoughts from their states "
                                "(`envs/subtasks.py`: at each decision step, New-subtask with the subtask an expert "
                                "would be in where it is not the memory's), so their rows train the monitor and the "
                                "thought head, not only the action expert; for the families that have a state "
                                "labeller. How often a model's own memory names its state's subtask, and what that "
                                "would be worth: `python -m bench.reasoner`. Needs lora.scope 'all'.")
-    reasoner_failures: int = Field(0, ge=0, le=256, description="With `state_labels`: up to this many failed "
+    reasoner_failures: int = Field(24, ge=0, le=256, description="With `state_labels`: up to this many failed "
                                    "attempts per boundary setting also join the training set, labelled from their "
                                    "states, for the reasoner alone (none of their actions imitated): the states where "
                                    "the policy's reasoner did not move on. 0: none.")
@@ -278,7 +278,8 @@ class CollectConfig(_Cfg):
                              f"state_labels=false")
         if self.state_labels and self.strategy in ("advantage", "expert"):
             raise ValueError(f"collect.state_labels labels the policy's own kept rollouts; it needs strategy "
-                             f"'successes' or 'multi_attempt', got strategy={self.strategy!r}")
+                             f"'successes' or 'multi_attempt', got strategy={self.strategy!r} (with this strategy "
+                             f"set collect.state_labels false and collect.reasoner_failures 0)")
         if self.hindsight_placebo and not self.hindsight:
             raise ValueError("collect.hindsight_placebo relabels the hindsight episodes with goals they did not reach; "
                              "it needs collect.hindsight > 0, got hindsight=0")
@@ -542,9 +543,10 @@ class LoopConfig(_Cfg):
                            "arm as it always ran.")
     eval_episodes: int | None = Field(None, gt=0, le=seeds.MAX_EPISODES,
                                       description="Override every setting's episode count.")
-    # The default learning step (adapters on the action expert, one row per policy call, residual fusion
-    # with alpha 0.5, relabelled failures) was chosen by `python -m bench.strategies` and `bench.secl`
-    # (docs/results.md); the paper's values are the `paper` profile.
+    # The default learning step (relabelled failures, kept rollouts and 24 failures per setting labelled from
+    # their states for the reasoner, adapters on every layer with the action context anchored, one row per policy
+    # call, residual fusion with alpha 0.5) was chosen by `python -m bench.secl` on the dev and confirm blocks
+    # (docs/results.md, the `reasoner` arm); the paper's values are the `paper` profile.
     secl: SECLConfig = Field(default_factory=SECLConfig, description="Boundary band, EMA and orthogonality.")
     selection: SelectionConfig = Field(default_factory=SelectionConfig, description="Boundary selection rule.")
     verdict: VerdictConfig = Field(default_factory=VerdictConfig, description="Paired held-out evaluation.")
@@ -577,10 +579,13 @@ class LoopConfig(_Cfg):
     def _advantage_scope(self) -> LoopConfig:
         if self.collect.strategy == "advantage" and self.lora.scope != "action":
             raise ValueError(f"collect.strategy 'advantage' trains the action expert on frozen contexts and needs "
-                             f"lora.scope 'action', got lora.scope={self.lora.scope!r}")
+                             f"lora.scope 'action' (and so collect.state_labels false, collect.reasoner_failures 0, "
+                             f"train.context_anchor 0), got lora.scope={self.lora.scope!r}")
         if self.collect.state_labels and self.lora.scope != "all":
             raise ValueError(f"collect.state_labels trains the monitor and the thought head, which lora.scope 'action' "
-                             f"leaves frozen; it needs lora.scope 'all', got lora.scope={self.lora.scope!r}")
+                             f"leaves frozen; it needs lora.scope 'all', got lora.scope={self.lora.scope!r} (for "
+                             f"adapters on the action expert alone set collect.state_labels false, "
+                             f"collect.reasoner_failures 0 and train.context_anchor 0: the `action_only` arm)")
         if self.train.context_anchor and self.lora.scope != "all":
             raise ValueError(f"train.context_anchor keeps the encoder's action context in place while it trains; with "
                              f"lora.scope={self.lora.scope!r} the encoder does not train (set it to 0, or lora.scope "
@@ -606,8 +611,8 @@ ProfileName = Literal["smoke", "default", "paper", "frontier"]
 PAPER_ALGORITHM: dict[str, Any] = {
     "secl.alpha": 0.9, "secl.fusion": "ema", "secl.beta": 0.5, "secl.tau_low": 0.2, "secl.tau_high": 0.8,
     "collect.strategy": "successes", "collect.starts": 96, "collect.attempts": 1, "collect.budget": 64,
-    "collect.hindsight": 0, "collect.rows": "every_step",
-    "lora.scope": "all",
+    "collect.hindsight": 0, "collect.rows": "every_step", "collect.state_labels": False, "collect.reasoner_failures": 0,
+    "lora.scope": "all", "train.context_anchor": 0.0,
 }
 
 # Each profile: the fields it changes, for the loop (flow `secl`) and for pretraining (flow `pretrain`).

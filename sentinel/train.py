@@ -112,7 +112,7 @@ def _train(model, data, cfg, params, extra_loss, log_fn, ckpt_path, progress) ->
                 log_fn(means, step + 1)
             if progress is not None:
                 rate = (step + 1 - start) / (time.perf_counter() - t0)
-                progress(f"step {step + 1}/{cfg.steps} loss {means['loss']:.4f} ({rate:.0f} steps/s)")
+                progress(f"step {step + 1}/{cfg.steps} loss {means['loss']:.4f} ({rate:.1f} steps/s)")
             last, window = means, {}
     if ckpt_path is not None:
         trainable = {n for n, p in model.named_parameters() if p.requires_grad}

@@ -11,14 +11,17 @@ import torch
 from pydantic import ValidationError
 
 from envs.thoughts import INITIAL, NORMAL
+from flows.ablation import ARM_CHANGES
 from sentinel.checkpoint import save_base
-from sentinel.config import LoopConfig, LoraConfig, TrainConfig
+from sentinel.config import LoopConfig, LoraConfig, TrainConfig, loop_config
 from sentinel.data import build_dataset
 from sentinel.learn import ContextRows, FPOLoss, train_online_adapter
 from sentinel.policy import SentinelPolicy
 from sentinel.rollout import Rollout
 from sentinel.workers import advantage_rollouts, load_rollouts, save_rollouts
 from tests.test_policy import CFG, TOK
+
+NO_LABELS = {"state_labels": False, "reasoner_failures": 0}  # the default labels its own kept rollouts
 
 
 def roll(seed: int, success: bool, T: int = 6) -> Rollout:
@@ -121,8 +124,11 @@ def test_fpo_pulls_successes_in_pushes_failures_away_and_stops_at_the_clip(tmp_p
 
 def test_the_advantage_strategy_needs_the_action_scope():
     with pytest.raises(ValidationError, match="lora.scope='all'"):
-        LoopConfig(collect={"strategy": "advantage", "hindsight": 0}, lora={"scope": "all"})
-    assert LoopConfig(collect={"strategy": "advantage", "hindsight": 0}).lora.scope == "action"
+        LoopConfig(collect={**NO_LABELS, "strategy": "advantage", "hindsight": 0}, train={"context_anchor": 0.0})
+    with pytest.raises(ValidationError, match="state_labels .* strategy='advantage'"):  # the default labels its own
+        LoopConfig(collect={"strategy": "advantage", "hindsight": 0}, lora={"scope": "action"})
+    cfg = loop_config("default", {**ARM_CHANGES["advantage"]})  # the ablation's arm
+    assert cfg.lora.scope == "action" and cfg.collect.strategy == "advantage"
 
 
 def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkeypatch, sqlite_uri):
@@ -135,7 +141,8 @@ def test_the_train_task_trains_fpo_on_a_saved_advantage_dataset(tmp_path, monkey
     save_base(SentinelPolicy(CFG, TOK).eval(), tmp_path / "ck")
     rolls = advantage_rollouts([[roll(0, True), roll(1, False)], [roll(2, False), roll(3, True)]], budget=10)
     path = save_rollouts(rolls, tmp_path / "d.npz")
-    cfg = LoopConfig(collect={"strategy": "advantage", "clip": 0.3, "draws": 2, "hindsight": 0})
+    cfg = LoopConfig(collect={**NO_LABELS, "strategy": "advantage", "clip": 0.3, "draws": 2, "hindsight": 0},
+                     lora={"scope": "action"}, train={"context_anchor": 0.0})
     objective = adapt.training_objective(cfg)
     assert objective == {"objective": "fpo", "clip": 0.3, "draws": 2}
     assert adapt.training_objective(LoopConfig()) is None

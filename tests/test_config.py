@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from pydantic import BaseModel, ValidationError
 
+from flows.ablation import ARM_CHANGES
 from sentinel import overrides as ov
 from sentinel.config import (
     PROFILES,
@@ -31,11 +32,13 @@ def test_paper_profile_keeps_the_papers_values_and_its_own_lineage():
     c = loop_config("paper")
     assert (c.secl.tau_low, c.secl.tau_high, c.secl.alpha, c.secl.beta, c.secl.fusion) == (0.2, 0.8, 0.9, 0.5, "ema")
     assert (c.collect.strategy, c.collect.rows, c.lora.scope) == ("successes", "every_step", "all")
+    assert (c.collect.state_labels, c.collect.reasoner_failures, c.train.context_anchor) == (False, 0, 0.0)
     assert c.variant == "paper" and c.tracking.model_name != LoopConfig().tracking.model_name
     assert c.tracking.base_model == LoopConfig().tracking.model_name
-    d = loop_config("default")  # the measured learning step (bench.strategies)
+    d = loop_config("default")  # the measured learning step (bench.secl's `reasoner` arm, docs/results.md)
     assert (d.secl.alpha, d.secl.fusion, d.lora.scope, d.collect.rows, d.selection.rule) == (
-        0.5, "residual", "action", "decisions", "sequential")
+        0.5, "residual", "all", "decisions", "sequential")
+    assert (d.collect.state_labels, d.collect.reasoner_failures, d.train.context_anchor) == (True, 24, 10.0)
     assert (d.collect.hindsight, c.collect.hindsight) == (24, 0)  # relabelled failures: the default, not the paper's
 
 
@@ -180,8 +183,8 @@ def test_out_of_range(field, value):
 
 def test_reasoner_alpha_needs_the_reasoner_to_train():
     with pytest.raises(ValueError, match="secl.reasoner_alpha .* lora.scope='action' .* reasoner_alpha=0.0"):
-        loop_config("default", {"secl.reasoner_alpha": 0.0})
-    assert loop_config("default", {"secl.reasoner_alpha": 0.0, "lora.scope": "all"}).secl.reasoner_alpha == 0.0
+        loop_config("default", {"secl.reasoner_alpha": 0.0, **ARM_CHANGES["action_only"]})
+    assert loop_config("default", {"secl.reasoner_alpha": 0.0}).secl.reasoner_alpha == 0.0
 
 
 def test_episodes_must_be_positive():

@@ -72,16 +72,16 @@ def test_labelled_rows_are_supervised_and_failures_train_no_action():
 
 def test_the_fields_are_refused_where_they_cannot_work():
     with pytest.raises(ValueError, match="collect.reasoner_failures .* needs collect.state_labels true"):
-        CollectConfig(reasoner_failures=4)
+        CollectConfig(state_labels=False, reasoner_failures=4)
     with pytest.raises(ValueError, match="collect.state_labels .* strategy='expert'"):
-        CollectConfig(state_labels=True, strategy="expert", hindsight=0)
-    with pytest.raises(ValueError, match="collect.state_labels .* needs lora.scope 'all'"):
-        loop_config("default", ["collect.state_labels=true"])
+        CollectConfig(strategy="expert", hindsight=0)  # the default's state labels name the field to turn off
+    with pytest.raises(ValueError, match="collect.state_labels .* needs lora.scope 'all'.*action_only"):
+        loop_config("default", ["lora.scope=action"])
     with pytest.raises(ValueError, match="train.context_anchor .* lora.scope='action'"):
-        loop_config("default", ["train.context_anchor=10"])
-    cfg = loop_config("default", ["collect.state_labels=true", "collect.reasoner_failures=24", "lora.scope=all",
-                                  "train.context_anchor=10"])
-    assert cfg.collect.reasoner_failures == 24 and cfg.train.context_anchor == 10.0
+        loop_config("default", ["lora.scope=action", "collect.state_labels=false", "collect.reasoner_failures=0"])
+    cfg = loop_config("default")  # the default profile is the labelled, anchored round
+    assert (cfg.collect.state_labels, cfg.collect.reasoner_failures, cfg.lora.scope, cfg.train.context_anchor) == (
+        True, 24, "all", 10.0)
 
 
 def drift_after(tmp_path, anchor: float) -> tuple[float, dict]:
@@ -151,7 +151,7 @@ def test_encoder_rows_run_only_those_rows_through_the_encoder_and_train_both_par
 
 def test_encoder_rows_are_refused_without_the_anchor_or_beyond_the_batch():
     with pytest.raises(ValueError, match="train.encoder_rows .* context_anchor > 0"):
-        AdapterTrainConfig(encoder_rows=64)
+        AdapterTrainConfig(encoder_rows=64, context_anchor=0.0)
     with pytest.raises(ValueError, match="train.encoder_rows must be at most train.batch_size \\(256\\), got 512"):
         AdapterTrainConfig(encoder_rows=512, context_anchor=10.0)
     assert AdapterTrainConfig(encoder_rows=64, context_anchor=10.0).encoder_rows == 64

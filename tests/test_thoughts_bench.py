@@ -40,14 +40,14 @@ def test_bad_arguments_are_refused_before_anything_loads(tmp_path):
 def test_train_reads_the_fused_models_beside_the_checkpoint(tmp_path):
     path = workers.save_rollouts([stack_rollout(i, True, T=16) for i in range(3)], tmp_path / "d.npz")
     out = thoughts.main(["--dataset", str(path), "--train", str(path), "--alphas", "0.5,0",
-                         "--variant", "reasoner:train.steps=4,train.batch_size=16,train.log_every=2"])
+                         "--variant", "default:train.steps=4,train.batch_size=16,train.log_every=2"])
     models = [r["model"] for r in out["rows"]]
     assert models[0] == SMOKE_CHECKPOINT and len(models) == 3
     assert "alpha_0.5" in models[1] and "alpha_0.0" in models[2]
     kept = thoughts.main(["--dataset", str(path), "--train", str(path), "--alphas", "0.5", "--relabel",
                           "--out", str(tmp_path / "kept"), "--variant",
-                          "reasoner:train.steps=4,train.batch_size=16,train.log_every=2"])
+                          "default:train.steps=4,train.batch_size=16,train.log_every=2"])
     assert (tmp_path / "kept" / "online" / "adapter_config.json").is_file()  # for bench.frontier --online
     assert kept["rows"][1]["model"] == str(tmp_path / "kept" / "alpha_0.5")
     with pytest.raises(SystemExit):    # an action-only round leaves the reasoner as it was
-        thoughts.main(["--dataset", str(path), "--train", str(path), "--variant", "default"])
+        thoughts.main(["--dataset", str(path), "--train", str(path), "--variant", "action_only"])
