@@ -9,6 +9,7 @@ from sentinel import workers
 from sentinel.config import CollectConfig, RolloutConfig
 
 pytestmark = pytest.mark.sim
+UNLABELLED = {"state_labels": False, "reasoner_failures": 0}  # the strategies alone, no failures for the reasoner
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,8 @@ def test_measure_is_reproducible(smoke_checkpoint, pick):
 
 
 def test_multi_attempt_keeps_only_successes_from_starts_that_vary(smoke_checkpoint, pick):
-    cfg = CollectConfig(strategy="multi_attempt", starts=6, attempts=3, temperature=1.5, budget=100, hindsight=0)
+    cfg = CollectConfig(strategy="multi_attempt", starts=6, attempts=3, temperature=1.5, budget=100, hindsight=0,
+                        **UNLABELLED)
     st = workers.collect_setting(smoke_checkpoint, pick, cfg)
     assert st.always_success_starts + st.never_success_starts + round(st.varying_start_fraction * st.starts) == 6
     by_start: dict[int, int] = {}
@@ -38,7 +40,8 @@ def test_multi_attempt_keeps_only_successes_from_starts_that_vary(smoke_checkpoi
 
 def test_advantage_keeps_every_attempt_of_varying_starts_with_centred_advantages(smoke_checkpoint, pick):
     """The same attempts as multi_attempt (same seeds), plus the failures of the starts that vary."""
-    cfg = CollectConfig(strategy="multi_attempt", starts=6, attempts=3, temperature=1.5, budget=100, hindsight=0)
+    cfg = CollectConfig(strategy="multi_attempt", starts=6, attempts=3, temperature=1.5, budget=100, hindsight=0,
+                        **UNLABELLED)
     ma = workers.collect_setting(smoke_checkpoint, pick, cfg)
     st = workers.collect_setting(smoke_checkpoint, pick, cfg.model_copy(update={"strategy": "advantage"}))
     assert st.successes == ma.successes and st.varying_start_fraction == ma.varying_start_fraction
@@ -56,7 +59,7 @@ def test_advantage_keeps_every_attempt_of_varying_starts_with_centred_advantages
 
 
 def test_paper_strategy_keeps_every_success_up_to_budget(smoke_checkpoint, pick, tmp_path):
-    cfg = CollectConfig(strategy="successes", starts=3, attempts=2, budget=3, hindsight=0)
+    cfg = CollectConfig(strategy="successes", starts=3, attempts=2, budget=3, hindsight=0, **UNLABELLED)
     st = workers.collect_setting(smoke_checkpoint, pick, cfg)
     assert st.kept == min(3, st.successes) and st.varying_start_fraction is None
     path = workers.save_rollouts(st.rollouts, tmp_path / "d.npz")
@@ -232,7 +235,8 @@ def test_the_expert_control_keeps_labelled_successes_with_their_masks(tmp_path):
     from sentinel.data import build_dataset
 
     setting = next(s for s in load_grid("default").settings if s.name == "pick_distractor")
-    st = workers.collect_expert(setting, CollectConfig(strategy="expert", starts=4, budget=3, hindsight=0))
+    st = workers.collect_expert(setting, CollectConfig(strategy="expert", starts=4, budget=3, hindsight=0,
+                                                       **UNLABELLED))
     assert st.strategy == "expert" and 1 <= st.kept <= 3 and st.kept <= st.successes <= 4
     back = workers.load_rollouts(workers.save_rollouts(st.rollouts, tmp_path / "d.npz"))
     for a, b in zip(st.rollouts, back):
