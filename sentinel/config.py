@@ -138,8 +138,8 @@ class LoraConfig(_Cfg):
     scope: Literal["all", "action"] = Field(
         "all", description="'all': every target layer (encoder, monitor, thought head, action expert). 'action': "
         "only the action expert E_act's layers, so the status monitor and the thoughts stay exactly the deployed "
-        "model's (SECL rows carry no status or thought labels), and training reads the frozen encoder's context "
-        "once instead of at every step.")
+        "model's (needs collect.state_labels false: no labels to learn from), and training reads the frozen "
+        "encoder's context once instead of at every step.")
 
 
 class SECLConfig(_Cfg):
