@@ -66,7 +66,7 @@ from flows import runs as runs_
 from reports.results import config_digest
 from sentinel import tracking
 from sentinel.boundary import in_band
-from sentinel.config import PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
+from sentinel.config import NO_STATE_LABELS, PAPER_ALGORITHM, LoopConfig, TrackingConfig, loop_config
 from sentinel.secl.executor import Pool
 from sentinel.secl.measure import grid_settings, measure_budget
 
@@ -78,7 +78,6 @@ ARMS = ("default", "successes_only", "placebo", "any_goal", "reverse", "branch",
 NO_ROUNDS = ("sharpen", "none")  # arms that are W_base itself, no lineage of their own
 SHARPEN_TEMPERATURES = (0.75, 0.5, 0.3)
 """The temperatures the sharpening control tries on the dev block (`bench.temperature`'s range)."""
-NO_STATE_LABELS = {"collect.state_labels": False, "collect.reasoner_failures": 0}  # the policy's own labels
 ACTION_ONLY = {**NO_STATE_LABELS, "lora.scope": "action", "train.context_anchor": 0.0}  # E_act alone, frozen contexts
 ARM_CHANGES: dict[str, dict[str, Any]] = {  # each arm: the fields it changes on the ablation's profile
     "default": {},

@@ -606,12 +606,16 @@ SMOKE_CHECKPOINT = "tests/data/smoke_policy"
 ProfileName = Literal["smoke", "default", "paper", "frontier"]
 """The named profiles, as a type: the flows' `profile` parameter (the Prefect server validates it)."""
 
+# The default's state labels off: a round learns from the policy's own statuses and thoughts (the `paper`
+# profile; the `control`, `advantage` and `action_only` arms of flows/ablation.py).
+NO_STATE_LABELS: dict[str, Any] = {"collect.state_labels": False, "collect.reasoner_failures": 0}
+
 # The paper's SECL (section 4.1): every success in a boundary setting, adapters on every layer, one row
 # per env step, EMA fusion with alpha 0.9, beta 0.5. Also the `paper` arm of an ablation (flows/ablation.py).
 PAPER_ALGORITHM: dict[str, Any] = {
     "secl.alpha": 0.9, "secl.fusion": "ema", "secl.beta": 0.5, "secl.tau_low": 0.2, "secl.tau_high": 0.8,
     "collect.strategy": "successes", "collect.starts": 96, "collect.attempts": 1, "collect.budget": 64,
-    "collect.hindsight": 0, "collect.rows": "every_step", "collect.state_labels": False, "collect.reasoner_failures": 0,
+    "collect.hindsight": 0, "collect.rows": "every_step", **NO_STATE_LABELS,
     "lora.scope": "all", "train.context_anchor": 0.0,
 }
 
