@@ -7,7 +7,12 @@ Instead of gathering a (B, H, P, dh) copy of the prefix for each row, `grouped_a
 the rows out by prefix, (U, H, R * n, dh) with R the largest group, and masks the own-segment
 part block-diagonally: the same result as per-row attention, at the cost of the prefix once.
 When rows are few and their own segments long (thought tokens), the per-row layout is cheaper
-and is used instead; both give the same values (tests/test_policy.py checks them against each other).
+and is used instead. When gradients flow through a segment that attends to all of its own tokens
+(the state tokens in training), the split layout is used: the prefix scores are computed per group,
+the own-token scores per row, and one softmax runs over both, so neither the prefix's keys nor the
+own segment are copied per row, and the backward pass does not scatter per-row copies back into the
+prefix (about 2-3x cheaper than either layout there, `bench.train`). The layouts give the same
+values to float rounding (tests/test_policy.py checks them against each other).
 """
 from __future__ import annotations
 
@@ -74,6 +79,9 @@ def grouped_attention(q: torch.Tensor, own_k: torch.Tensor, own_v: torch.Tensor,
     Returns (B, H, nq, dh)."""
     nq, nk = q.shape[2], own_k.shape[2]
     P, B, U = prefix.k.shape[2], q.shape[0], prefix.k.shape[0]
+    if own_mask is None and U > 1 and q.requires_grad:
+        # training's state tokens; inference keeps the layouts below, so rollouts are unchanged
+        return _split_attention(q, own_k, own_v, prefix, _Layout(inverse, U))
     own = own_mask if own_mask is not None else torch.ones(nq, nk, dtype=torch.bool)
     per_row, lay = U == 1, None
     if not per_row:
@@ -95,3 +103,16 @@ def grouped_attention(q: torch.Tensor, own_k: torch.Tensor, own_v: torch.Tensor,
                          block.expand(lay.U, -1, -1)], 2)[:, None]
     out = F.scaled_dot_product_attention(lay.to_groups(q), keys, vals, attn_mask=allowed)
     return lay.to_rows(out, nq)
+
+
+def _split_attention(q: torch.Tensor, own_k: torch.Tensor, own_v: torch.Tensor, prefix: Prefix,
+                     lay: _Layout) -> torch.Tensor:
+    """`grouped_attention` with every own key allowed: scores over the prefix in the grouped layout,
+    over the own keys per row, one softmax over both."""
+    nq, P, scale = q.shape[2], prefix.k.shape[2], q.shape[-1] ** -0.5
+    over_prefix = torch.matmul(lay.to_groups(q), prefix.k.transpose(-1, -2))  # (U, H, R * nq, P)
+    over_prefix = over_prefix.masked_fill(prefix.pad[:, None, None, :], float("-inf"))
+    over_own = torch.matmul(q, own_k.transpose(-1, -2))  # (B, H, nq, nk)
+    weights = (torch.cat([lay.to_rows(over_prefix, nq), over_own], -1) * scale).softmax(-1)
+    from_prefix = torch.matmul(lay.to_groups(weights[..., :P]), prefix.v)  # (U, H, R * nq, dh)
+    return lay.to_rows(from_prefix, nq) + torch.matmul(weights[..., P:], own_v)

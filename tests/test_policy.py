@@ -286,6 +286,37 @@ def test_grouped_attention_equals_per_row_attention(nq):
         assert torch.allclose(out[i], ref[0], atol=1e-5)
 
 
+def test_split_attention_of_training_equals_per_row_attention_in_values_and_gradients():
+    from sentinel.attention import Prefix, grouped_attention
+
+    torch.manual_seed(0)
+    U, B, H, P, nq, dh = 3, 7, 2, 5, 4, 8
+    pad = torch.zeros(U, P, dtype=torch.bool)
+    pad[1, 3:] = True
+    leaves = [torch.randn(U, H, P, dh), torch.randn(U, H, P, dh), torch.randn(B, H, nq, dh),
+              torch.randn(B, H, nq, dh), torch.randn(B, H, nq, dh)]
+    inverse = torch.tensor([0, 2, 2, 1, 0, 2, 1])
+    grad_out = torch.randn(B, H, nq, dh)
+
+    def run(split: bool):
+        pk, pv, q, k, v = (t.clone().requires_grad_() for t in leaves)
+        if split:  # gradients flow, every own key allowed: the split layout
+            out = grouped_attention(q, k, v, None, Prefix(pk, pv, pad), inverse)
+        else:
+            out = torch.cat([torch.nn.functional.scaled_dot_product_attention(
+                q[i:i + 1], torch.cat([pk[u], k[i]], 1)[None], torch.cat([pv[u], v[i]], 1)[None],
+                attn_mask=torch.cat([~pad[u], torch.ones(nq, dtype=torch.bool)])[None, None])
+                for i, u in enumerate(inverse.tolist())])
+        out.backward(grad_out)
+        return out.detach(), [t.grad for t in (pk, pv, q, k, v)]
+
+    (out, grads), (ref, ref_grads) = run(True), run(False)
+    assert torch.allclose(out, ref, atol=1e-5)
+    for g, r in zip(grads, ref_grads):
+        assert torch.allclose(g, r, atol=1e-5)
+    assert grads[1][1, :, 3:].abs().max() == 0  # padded prefix positions get no gradient
+
+
 def test_pyfunc_runs_one_algorithm_1_call_and_returns_the_memory(tmp_path):
     import pandas as pd
 
