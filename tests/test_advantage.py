@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from envs.thoughts import INITIAL, NORMAL
 from flows.ablation import ARM_CHANGES
 from sentinel.checkpoint import save_base
-from sentinel.config import LoopConfig, LoraConfig, TrainConfig, loop_config
+from sentinel.config import NO_STATE_LABELS, LoopConfig, LoraConfig, TrainConfig, loop_config
 from sentinel.data import build_dataset
 from sentinel.learn import ContextRows, FPOLoss, train_online_adapter
 from sentinel.policy import SentinelPolicy
@@ -21,7 +21,8 @@ from sentinel.rollout import Rollout
 from sentinel.workers import advantage_rollouts, load_rollouts, save_rollouts
 from tests.test_policy import CFG, TOK
 
-NO_LABELS = {"state_labels": False, "reasoner_failures": 0}  # the default labels its own kept rollouts
+# the default labels its own kept rollouts: the collect fields that turn it off
+NO_LABELS = {k.removeprefix("collect."): v for k, v in NO_STATE_LABELS.items()}
 
 
 def roll(seed: int, success: bool, T: int = 6) -> Rollout:

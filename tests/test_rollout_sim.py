@@ -6,10 +6,11 @@ import pytest
 
 from envs.settings import load_grid
 from sentinel import workers
-from sentinel.config import CollectConfig, RolloutConfig
+from sentinel.config import NO_STATE_LABELS, CollectConfig, RolloutConfig
 
 pytestmark = pytest.mark.sim
-UNLABELLED = {"state_labels": False, "reasoner_failures": 0}  # the strategies alone, no failures for the reasoner
+# the strategies alone, no failures for the reasoner: the collect fields that turn the state labels off
+UNLABELLED = {k.removeprefix("collect."): v for k, v in NO_STATE_LABELS.items()}
 
 
 @pytest.fixture(scope="module")
