@@ -11,7 +11,7 @@ and is used instead. When gradients flow through a segment that attends to all o
 (the state tokens in training), the split layout is used: the prefix scores are computed per group,
 the own-token scores per row, and one softmax runs over both, so neither the prefix's keys nor the
 own segment are copied per row, and the backward pass does not scatter per-row copies back into the
-prefix (docs/benchmarks.md, adapter training, has what it saves). The layouts give the same
+prefix (docs/benchmarks.md, adapter training). The layouts give the same
 values to float rounding (tests/test_policy.py checks them against each other).
 """
 from __future__ import annotations
