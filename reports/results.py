@@ -2,14 +2,16 @@
 
 The page and its figure come from the ablation run's MLflow tables (`flows/ablation.py`:
 `ablation/final.json`, `replicates.json`, `recollect_aa.json`, `episodes.json`, `table4.json`),
-never from hand-copied numbers, with what regenerates them: the command, the commit (and whether
-the tree was dirty), a digest of the loop config, the store, the machine's cores and the wall time.
+never from hand-copied numbers, with what regenerates them: the command, the commit (and which of
+its code folders had uncommitted changes), a digest of the loop config, the store, the machine's
+cores and the wall time.
 
 - the final evaluation per model against W_base on the final seed block (dev, confirm or the sealed test
   block), with the rounds behind it (promoted, rejected);
 - per arm over its replicates: the mean change with the hierarchical interval;
 - the re-collect A/A (replicate against replicate) beside the simulator A/A (`none`);
-- per setting: each model's SR on the final block;
+- per setting: each model's SR on the final block, and per round-0 boundary setting each arm's
+  mean change over its replicates with the hierarchical interval;
 - Table 4: every deployed round of every lineage against W_base on the dev seeds its rounds
   logged, and the figure `<page stem>_sr_over_rounds.png` drawn from it;
 - per lineage, its rounds (`lineage_rounds`, from its round runs and its matrix): status, grid
@@ -118,6 +120,48 @@ def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: lis
                     [[s, group(s), n[s], *(f"{sr.at[s, m]:.3f}" for m in models)] for s in order])
 
 
+def arm_of(model: str) -> str:
+    """The arm a final-evaluation model belongs to: `<arm>-r<k>` is replicate k of `<arm>`
+    (`flows.ablation.replicate_name`)."""
+    head, sep, tail = model.rpartition("-r")
+    return head if sep and tail.isdigit() else model
+
+
+def setting_changes(episodes: pd.DataFrame, settings: list[str], boot: int = 10_000) -> pd.DataFrame:
+    """Per arm (its replicates pooled) and setting in `settings`: the mean paired change against
+    W_base on that setting alone, with the hierarchical interval over replicates
+    (`sentinel.verdict.replicate_interval`; one replicate: the paired bootstrap). One row per (arm,
+    setting): arm, setting, replicates, diff, ci_low, ci_high, n (pairs over the replicates)."""
+    from sentinel import verdict
+
+    base = episodes[episodes.model == "W_base"][["setting", "seed", "success"]].rename(columns={"success": "before"})
+    models = [m for m in episodes.model.unique() if m != "W_base"]
+    rows = []
+    for arm in dict.fromkeys(arm_of(m) for m in models):
+        names = sorted((m for m in models if arm_of(m) == arm), key=lambda m: (m != arm, m))
+        for s in settings:
+            pairs = []
+            for m in names:
+                a = episodes[(episodes.model == m) & (episodes.setting == s)][["setting", "seed", "success"]]
+                p = base[base.setting == s].merge(a.rename(columns={"success": "after"}), on=["setting", "seed"])
+                pairs.append(p.astype({"before": int, "after": int}))
+            if any(p.empty for p in pairs):
+                continue
+            r = verdict.replicate_interval(pairs, boot=boot)
+            rows.append({"arm": arm, "setting": s, "replicates": r["replicates"], "diff": r["diff"],
+                         "ci_low": r["ci_low"], "ci_high": r["ci_high"], "n": r["n"]})
+    return pd.DataFrame(rows, columns=["arm", "setting", "replicates", "diff", "ci_low", "ci_high", "n"])
+
+
+def setting_changes_table(changes: pd.DataFrame) -> str:
+    arms = list(dict.fromkeys(changes.arm))
+    cell = {(r["arm"], r["setting"]): f"{r['diff']:+.3f} {_ci(r['ci_low'], r['ci_high'])}"
+            for r in changes.to_dict("records")}
+    reps = changes.groupby("arm")["replicates"].max()
+    header = ["setting", *(f"{a} ({int(reps[a])} rep.)" for a in arms)]
+    return markdown(header, [[s, *(cell.get((a, s), "") for a in arms)] for s in dict.fromkeys(changes.setting)])
+
+
 def table4_table(t4: pd.DataFrame) -> str:
     return markdown(["lineage", "round", "scope", "pairs", "SR round 0", "SR", "change", "95% CI", "McNemar p"],
                     [[r["variant"], r["round"], r["scope"], int(r["n"]), f"{r['sr_round0']:.3f}", f"{r['sr']:.3f}",
@@ -169,6 +213,20 @@ def command_line(prog: str, argv: list[str]) -> str:
                              for i, a in enumerate(given))])
 
 
+def uncommitted(folder: str, root: Path | None = None) -> bool:
+    """Whether `folder` of the checkout `root` (this one by default) differs from its commit (git
+    status, untracked files included; False without git)."""
+    import subprocess
+
+    try:
+        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "--", folder],
+                           cwd=root or Path(__file__).resolve().parents[1], capture_output=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return False
+    lines = r.stdout.decode().splitlines() if r.returncode == 0 else []
+    return any(line.strip() and not line.endswith(".pyc") for line in lines)
+
+
 def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[str, str]:
     """What regenerates the page (no path of this machine: the store relative to the working directory)."""
     from sentinel import codeversion
@@ -176,8 +234,9 @@ def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[st
     _, v = codeversion.current()
     inside = not os.path.relpath(Path(work).resolve()).startswith("..")
     store = store_name(work) + ("" if inside else " (a --work directory outside the checkout)")
+    dirty = [d for d in (*codeversion.CODE_DIRS, "reports", "bench") if uncommitted(d)]
     return {"command": command, "date (UTC)": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
-            "commit": v["git_commit"] + (" (dirty tree)" if v["dirty"] == "true" else ""),
+            "commit": v["git_commit"] + (f" (uncommitted changes in {', '.join(dirty)})" if dirty else ""),
             "config digest": digest, "store": f"{store}: mlflow.db (MLflow, SQLite)",
             "machine": f"{os.cpu_count()} CPU cores", "wall time": f"{minutes} min"}
 
@@ -302,6 +361,12 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
     if not tables["episodes"].empty:
         lines += [f"## Per setting, {block} block", "", per_setting_table(tables["episodes"], out["boundary"],
                                                                           out["mastered"]), ""]
+        changes = setting_changes(tables["episodes"], out["boundary"])
+        if not changes.empty:
+            lines += [f"## Per round-0 boundary setting, change against W_base on the {block} block", "",
+                      "Each arm's replicates pooled: the mean of their paired changes on the setting alone, with the "
+                      "hierarchical bootstrap interval (replicates, then pairs); one replicate: the paired bootstrap.",
+                      "", setting_changes_table(changes), ""]
     if not tables["table4"].empty:
         lines += ["## Table 4: every deployed round against W_base (dev seeds of the rounds' verdicts)", ""]
         if figure:

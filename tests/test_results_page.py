@@ -47,6 +47,9 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     assert "| default | boundary | 2 | +0.250 |" in page                           # mean of +0.35 and +0.15
     assert "| default | default-r1 vs default | boundary | -0.200 |" in page        # the re-collect A/A
     assert "| b1 | boundary | 10 | 0.000 | 0.500 | 0.300 | 0.000 |" in page       # per setting, W_base first
+    assert "| setting | default (2 rep.) | none (1 rep.) |" in page                 # per setting, replicates pooled
+    assert "| b1 | +0.400 [" in page and "| b2 | +0.100 [" in page                 # (0.5 + 0.3) / 2, (0.2 + 0.0) / 2
+    assert "| m1 |" not in page.split("change against W_base")[1].split("##")[0]  # boundary settings only
     assert "Table 4" not in page                                                   # no rounds logged in this store
     from reports import gather, html
     report = gather.gather(client, "e", videos=False)                             # the HTML report reads it too
@@ -87,3 +90,37 @@ def test_the_round0_groups_come_from_w_bases_measurement_not_an_arms_first_selec
     assert not set(boundary) & set(mastered) and "not_measured" not in boundary + mastered
     with pytest.raises(tracking.TrackingError, match="matrix_run_id"):
         ablation.round0_groups(client, SimpleNamespace(name="base", version="2", tags={}), grid, 0.2, 0.8, 0.8)
+
+
+def test_per_setting_changes_pool_an_arms_replicates_and_pair_on_seeds():
+    """`setting_changes` pairs each replicate with W_base on the same seeds of one setting, and
+    averages the replicates' changes; an arm with one replicate gets its paired interval."""
+    assert [results.arm_of(m) for m in ("default", "default-r2", "action_only", "sharpen", "x-rabbit")] == \
+        ["default", "default", "action_only", "sharpen", "x-rabbit"]
+    rows = [{"model": m, "setting": "s", "seed": seed, "success": w}
+            for m, wins in (("W_base", [0, 0, 1, 1]), ("default", [1, 1, 1, 1]), ("default-r1", [0, 1, 1, 0]),
+                            ("placebo", [0, 0, 0, 1]))
+            for seed, w in zip((7, 3, 5, 9), wins)]
+    got = results.setting_changes(pd.DataFrame(rows), ["s"], boot=2000).set_index("arm")
+    assert got.loc["default", "diff"] == pytest.approx((0.5 + 0.0) / 2) and got.loc["default", "replicates"] == 2
+    assert got.loc["default", "n"] == 8
+    assert got.loc["placebo", "diff"] == pytest.approx(-0.25) and got.loc["placebo", "replicates"] == 1
+    assert got.loc["default", "ci_low"] <= 0.25 <= got.loc["default", "ci_high"]
+    same = rows + [{**r, "model": "copy"} for r in rows if r["model"] == "W_base"]
+    shuffled = pd.DataFrame(same).sample(frac=1.0, random_state=1)            # pairs by seed, not by row order:
+    copy = results.setting_changes(shuffled, ["s"], boot=2000).set_index("arm").loc["copy"]
+    assert (copy["diff"], copy["ci_low"], copy["ci_high"]) == (0.0, 0.0, 0.0)  # W_base against itself: no spread
+
+
+def test_the_commit_line_names_folders_that_differ_from_the_commit(tmp_path):
+    import subprocess
+
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)  # noqa: E731
+    git("init", "-q")
+    (tmp_path / "reports").mkdir()
+    (tmp_path / "reports" / "page.py").write_text("x = 1\n")
+    git("add", ".")
+    git("-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "c")
+    assert not results.uncommitted("reports", tmp_path)
+    (tmp_path / "reports" / "page.py").write_text("x = 2\n")
+    assert results.uncommitted("reports", tmp_path) and not results.uncommitted("bench", tmp_path)
