@@ -4,7 +4,7 @@ The page and its figure come from the ablation run's MLflow tables (`flows/ablat
 `ablation/final.json`, `replicates.json`, `recollect_aa.json`, `episodes.json`, `table4.json`),
 never from hand-copied numbers, with what regenerates them: the command, the commit (and which of
 its code folders had uncommitted changes), a digest of the loop config, the store, the machine's
-cores and the wall time.
+cores and the invocation's wall time.
 
 - the final evaluation per model against W_base on the final seed block (dev, confirm or the sealed test
   block), with the rounds behind it (promoted, rejected);
@@ -238,7 +238,9 @@ def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[st
     return {"command": command, "date (UTC)": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
             "commit": v["git_commit"] + (f" (uncommitted changes in {', '.join(dirty)})" if dirty else ""),
             "config digest": digest, "store": f"{store}: mlflow.db (MLflow, SQLite)",
-            "machine": f"{os.cpu_count()} CPU cores", "wall time": f"{minutes} min"}
+            "machine": f"{os.cpu_count()} CPU cores",
+            "wall time": f"{minutes} min (this invocation; work a resumed store had already done is not in it: "
+                         "the rounds' own times are in their runs and in the tables of rounds below)"}
 
 
 def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0.8) -> pd.DataFrame:
