@@ -3,7 +3,7 @@
     python -m bench.secl [--arms default] [--rounds 3] [--retries 2] [--replicates 1] [--control-replicates R]
                          [--final dev|confirm|test]
                          [--checkpoint tests/data/smoke_policy] [--profile default] [--set KEY=VALUE ...]
-                         [--work DIR] [--workers 2] [--write docs/results/secl.md]
+                         [--work DIR] [--workers 2] [--write docs/results/secl.md [--readme README.md]]
 
 The `ablation` flow (`flows/ablation.py`, which lists the arms) in a Prefect test server and an
 MLflow SQLite store under `--work` (default: a new temporary directory; pass the same one to
@@ -29,7 +29,8 @@ interval), `control_gain` (when run), `arms` (every deployed model), `pooled` (p
 replicates), `recollect_aa`, `final`, `replicates`, `rounds`, `retries`, `ablation_run_id`,
 `config_digest`, `minutes`. `--write PAGE.md` writes the results page from the ablation run's
 MLflow tables (`reports/results.py`): the tables and the figure with the command, commit, config
-digest and store that regenerate them.
+digest and store that regenerate them; `--readme FILE.md` also puts its final table and replicate
+means between FILE's `<!-- generated:results begin -->` and `<!-- generated:results end -->`.
 """
 from __future__ import annotations
 
@@ -67,9 +68,18 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--write", default=None, metavar="PAGE.md",
                     help="write the results page (and its figure beside it) from what the ablation logged "
                          "(reports/results.py), e.g. docs/results/secl.md")
+    ap.add_argument("--readme", default=None, metavar="FILE.md",
+                    help="with --write: also put the page's final table and replicate means between FILE's "
+                         "'<!-- generated:results begin/end -->' markers, e.g. README.md")
     args = ap.parse_args(argv)
     arms = args.arms.split(",")
     try:
+        if args.readme:
+            from reports import results
+
+            if not args.write:
+                raise ValueError("--readme needs --write (the page whose tables it quotes)")
+            results.check_markers(Path(args.readme), "results")
         check_arms(arms, args.rounds, args.replicates, args.final, args.retries, args.control_replicates)
         loop_config(args.profile, args.overrides)  # bad overrides fail before anything starts
     except ValueError as e:
@@ -104,7 +114,8 @@ def main(argv: list[str] | None = None) -> dict:
 
         command = results.command_line("python -m bench.secl", sys.argv[1:] if argv is None else argv)
         page = results.write(out, client, Path(args.write),
-                             results.provenance(command, work, out["config_digest"], out["minutes"]))
+                             results.provenance(command, work, out["config_digest"], out["minutes"]),
+                             readme=Path(args.readme) if args.readme else None)
         print(f"results page: {page}")
     print(json.dumps(out))
     return out

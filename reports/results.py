@@ -206,10 +206,10 @@ def store_name(work: Path) -> str:
 
 
 def command_line(prog: str, argv: list[str]) -> str:
-    """`prog` and `argv` as one command, the values of `--work` and `--write` as `store_name` gives
+    """`prog` and `argv` as one command, the values of `--work`, `--write` and `--readme` as `store_name` gives
     them (no path of this machine on a committed page)."""
     given = list(argv)
-    return " ".join([prog, *(store_name(Path(a)) if given[i - 1:i] in (["--work"], ["--write"]) else a
+    return " ".join([prog, *(store_name(Path(a)) if given[i - 1:i] in (["--work"], ["--write"], ["--readme"]) else a
                              for i, a in enumerate(given))])
 
 
@@ -386,8 +386,42 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
     return "\n".join(lines)
 
 
-def write(out: dict, client, dest: Path, prov: dict[str, str]) -> Path:
-    """Write the page for the ablation run `out['ablation_run_id']` to `dest` (and its figure beside it)."""
+def headline(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], page_link: str) -> str:
+    """The block a README quotes from a results page: the final table and the means over
+    replicates, with the page, command, commit and date they come from."""
+    lines = [f"From [{Path(page_link).name}]({page_link}) ({out['final']} block), written by `{prov['command']}` "
+             f"at commit {prov['commit'][:7]}{prov['commit'][40:]} on {prov['date (UTC)']} UTC:", "", final_table(tables["final"])]
+    if not tables["replicates"].empty and out["replicates"] > 1:
+        lines += ["", replicates_table(tables["replicates"])]
+    return "\n".join(lines)
+
+
+def check_markers(path: Path, name: str) -> tuple[str, str, str]:
+    """(text of `path`, begin marker, end marker) if the file has exactly one `generated:NAME` block;
+    otherwise a ValueError naming the file and the markers it needs."""
+    begin, end = f"<!-- generated:{name} begin -->", f"<!-- generated:{name} end -->"
+    try:
+        doc = Path(path).read_text()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror})") from None
+    if doc.count(begin) != 1 or doc.count(end) != 1 or doc.index(begin) > doc.index(end):
+        raise ValueError(f"{path}: needs exactly one '{begin}' followed by one '{end}'")
+    return doc, begin, end
+
+
+def splice(path: Path, name: str, text: str) -> Path:
+    """Replace what lies between `<!-- generated:NAME begin -->` and `<!-- generated:NAME end -->`
+    in the file at `path` with `text` (the markers stay). Missing or repeated markers are an error
+    that names them, and the file is left as it was."""
+    doc, begin, end = check_markers(path, name)
+    head, rest = doc.split(begin)
+    path.write_text(f"{head}{begin}\n{text}\n{end}{rest.split(end, 1)[1]}")
+    return path
+
+
+def write(out: dict, client, dest: Path, prov: dict[str, str], readme: Path | None = None) -> Path:
+    """Write the page for the ablation run `out['ablation_run_id']` to `dest` (and its figure beside it);
+    with `readme`, also its headline between that file's `generated:results` markers (`splice`)."""
     tables = load_tables(client, out["ablation_run_id"])
     figure = None
     if not tables["table4"].empty:
@@ -397,4 +431,7 @@ def write(out: dict, client, dest: Path, prov: dict[str, str]) -> Path:
     rounds = {v: lineage_rounds(client, exp, v) for v in out.get("arms", {})}
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(page(out, tables, prov, figure, rounds))
+    if readme is not None:
+        link = os.path.relpath(dest.resolve(), readme.resolve().parent)
+        splice(readme, "results", headline(out, tables, prov, link))
     return dest

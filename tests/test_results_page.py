@@ -51,6 +51,13 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     assert "| b1 | +0.400 [" in page and "| b2 | +0.100 [" in page                 # (0.5 + 0.3) / 2, (0.2 + 0.0) / 2
     assert "| m1 |" not in page.split("change against W_base")[1].split("##")[0]  # boundary settings only
     assert "Table 4" not in page                                                   # no rounds logged in this store
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\nbefore\n<!-- generated:results begin -->\nold\n<!-- generated:results end -->\nafter\n")
+    results.write(out, client, tmp_path / "docs" / "secl.md", prov, readme=readme)
+    quoted = readme.read_text()
+    assert quoted.startswith("# x\n\nbefore\n<!-- generated:results begin -->\nFrom [secl.md](docs/secl.md) (test")
+    assert "| default | test | +0.350 |" in quoted and "| default | boundary | 2 | +0.250 |" in quoted
+    assert "old" not in quoted and quoted.endswith("<!-- generated:results end -->\nafter\n")
     from reports import gather, html
     report = gather.gather(client, "e", videos=False)                             # the HTML report reads it too
     assert [(f.run_id, f.block) for f in report.finals] == [(run_id, "test")]
@@ -124,3 +131,19 @@ def test_the_commit_line_names_folders_that_differ_from_the_commit(tmp_path):
     assert not results.uncommitted("reports", tmp_path)
     (tmp_path / "reports" / "page.py").write_text("x = 2\n")
     assert results.uncommitted("reports", tmp_path) and not results.uncommitted("bench", tmp_path)
+
+
+def test_a_readme_without_markers_is_refused_before_anything_runs(tmp_path, monkeypatch, capsys):
+    from bench import secl
+
+    readme = tmp_path / "README.md"
+    readme.write_text("no markers here\n")
+    with pytest.raises(ValueError, match="generated:results begin"):
+        results.splice(readme, "results", "table")
+    assert readme.read_text() == "no markers here\n"                            # left as it was
+    monkeypatch.setattr(secl, "check_arms", lambda *a: pytest.fail("ran past the --readme check"))
+    for argv, message in ((["--readme", str(readme), "--write", "p.md"], "generated:results begin"),
+                          (["--readme", str(readme)], "needs --write")):
+        with pytest.raises(SystemExit):
+            secl.main(argv)
+        assert message in capsys.readouterr().err
