@@ -389,8 +389,10 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
 def headline(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], page_link: str) -> str:
     """The block a README quotes from a results page: the final table and the means over
     replicates, with the page, command, commit and date they come from."""
+    sha, _, flag = prov["commit"].partition(" ")  # "<40 hex> (uncommitted changes in ...)" or the bare commit
     lines = [f"From [{Path(page_link).name}]({page_link}) ({out['final']} block), written by `{prov['command']}` "
-             f"at commit {prov['commit'][:7]}{prov['commit'][40:]} on {prov['date (UTC)']} UTC:", "", final_table(tables["final"])]
+             f"at commit {sha[:7]}{' ' + flag if flag else ''} on {prov['date (UTC)']} UTC:", "",
+             final_table(tables["final"])]
     if not tables["replicates"].empty and out["replicates"] > 1:
         lines += ["", replicates_table(tables["replicates"])]
     return "\n".join(lines)
