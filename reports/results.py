@@ -89,10 +89,11 @@ def final_rows(final: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     for r in final.to_dict("records"):
         b, m = _listed(r.get("boundary_ci")), _listed(r.get("mastered_diff_ci"))
         label = r["arm"] + ("" if _missing(r.get("temperature")) else f" (W_base at T = {r['temperature']})")
+        change = {} if _missing(r.get("mastered_drop")) else {"change": 0.0 - r["mastered_drop"]}  # logged as a drop
         rows.append([label, r["block"], _signed(r, "boundary_gain"), _ci(*b) if b else "", _int(r, "boundary_pairs"),
-                     _signed(r, "mastered_drop"), _ci(*m) if m else "", _int(r, "mastered_pairs"),
+                     _signed(change, "change"), _ci(*m) if m else "", _int(r, "mastered_pairs"),
                      _int(r, "promoted"), _int(r, "rejected")])
-    return (["model", "block", "boundary change", "95% CI", "pairs", "mastered drop", "95% CI of the change", "pairs",
+    return (["model", "block", "boundary change", "95% CI", "pairs", "mastered change", "95% CI", "pairs",
              "promoted", "rejected"], rows)
 
 

@@ -43,6 +43,7 @@ def test_the_page_renders_the_logged_tables_with_their_provenance(tmp_path, sqli
     assert "`python -m bench.secl --final test`" in page and "abc123" in page and "12.5 min" in page
     assert "/tmp" not in page and "outside the checkout" in page                  # no path of this machine
     assert "| default | test | +0.350 |" in page                                   # (5 + 6 - 0 - 4) / 20
+    assert "| 20 | -0.100 | [" in page                                             # m1: 10 of 10 -> 9 of 10, a change
     assert "| 3 | 1 |" in page                                                     # promoted, rejected
     assert "| default | boundary | 2 | +0.250 |" in page                           # mean of +0.35 and +0.15
     assert "| default | default-r1 vs default | boundary | -0.200 |" in page        # the re-collect A/A
