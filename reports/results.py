@@ -89,9 +89,9 @@ def final_rows(final: pd.DataFrame) -> tuple[list[str], list[list[str]]]:
     for r in final.to_dict("records"):
         b, m = _listed(r.get("boundary_ci")), _listed(r.get("mastered_diff_ci"))
         label = r["arm"] + ("" if _missing(r.get("temperature")) else f" (W_base at T = {r['temperature']})")
-        change = {} if _missing(r.get("mastered_drop")) else {"change": 0.0 - r["mastered_drop"]}  # logged as a drop
+        change = "" if _missing(r.get("mastered_drop")) else f"{0.0 - r['mastered_drop']:+.3f}"  # logged as a drop
         rows.append([label, r["block"], _signed(r, "boundary_gain"), _ci(*b) if b else "", _int(r, "boundary_pairs"),
-                     _signed(change, "change"), _ci(*m) if m else "", _int(r, "mastered_pairs"),
+                     change, _ci(*m) if m else "", _int(r, "mastered_pairs"),
                      _int(r, "promoted"), _int(r, "rejected")])
     return (["model", "block", "boundary change", "95% CI", "pairs", "mastered change", "95% CI", "pairs",
              "promoted", "rejected"], rows)
@@ -121,34 +121,25 @@ def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: lis
                     [[s, group(s), n[s], *(f"{sr.at[s, m]:.3f}" for m in models)] for s in order])
 
 
-def arm_of(model: str) -> str:
-    """The arm a final-evaluation model belongs to: `<arm>-r<k>` is replicate k of `<arm>`
-    (`flows.ablation.replicate_name`)."""
-    head, sep, tail = model.rpartition("-r")
-    return head if sep and tail.isdigit() else model
-
-
 def setting_changes(episodes: pd.DataFrame, settings: list[str], boot: int = 10_000) -> pd.DataFrame:
-    """Per arm (its replicates pooled) and setting in `settings`: the mean paired change against
-    W_base on that setting alone, with the hierarchical interval over replicates
-    (`sentinel.verdict.replicate_interval`; one replicate: the paired bootstrap). One row per (arm,
-    setting): arm, setting, replicates, diff, ci_low, ci_high, n (pairs over the replicates)."""
+    """Per arm (its replicates pooled, `flows.ablation.arm_of`) and setting in `settings`: the mean
+    paired change against W_base on that setting alone, with the hierarchical interval over
+    replicates (`sentinel.verdict.replicate_interval`; one replicate: the paired bootstrap). One row
+    per (arm, setting): arm, setting, replicates, diff, ci_low, ci_high, n (pairs over the replicates)."""
+    from flows.ablation import arm_of
     from sentinel import verdict
 
-    base = episodes[episodes.model == "W_base"][["setting", "seed", "success"]].rename(columns={"success": "before"})
-    models = [m for m in episodes.model.unique() if m != "W_base"]
+    base = episodes.loc[episodes.model == "W_base", ["setting", "seed", "success"]]
+    base = base.rename(columns={"success": "before"})
+    paired = (episodes[(episodes.model != "W_base") & episodes.setting.isin(settings)]
+              .rename(columns={"success": "after"}).merge(base, on=["setting", "seed"])
+              .astype({"before": int, "after": int}))
+    paired["arm"] = paired.model.map(arm_of)
+    groups = dict(list(paired.groupby(["arm", "setting"])))
     rows = []
-    for arm in dict.fromkeys(arm_of(m) for m in models):
-        names = sorted((m for m in models if arm_of(m) == arm), key=lambda m: (m != arm, m))
-        for s in settings:
-            pairs = []
-            for m in names:
-                a = episodes[(episodes.model == m) & (episodes.setting == s)][["setting", "seed", "success"]]
-                p = base[base.setting == s].merge(a.rename(columns={"success": "after"}), on=["setting", "seed"])
-                pairs.append(p.astype({"before": int, "after": int}))
-            if any(p.empty for p in pairs):
-                continue
-            r = verdict.replicate_interval(pairs, boot=boot)
+    for arm in dict.fromkeys(paired.arm):
+        for s in (s for s in settings if (arm, s) in groups):
+            r = verdict.replicate_interval([g for _, g in groups[arm, s].groupby("model")], boot=boot)
             rows.append({"arm": arm, "setting": s, "replicates": r["replicates"], "diff": r["diff"],
                          "ci_low": r["ci_low"], "ci_high": r["ci_high"], "n": r["n"]})
     return pd.DataFrame(rows, columns=["arm", "setting", "replicates", "diff", "ci_low", "ci_high", "n"])
@@ -214,20 +205,6 @@ def command_line(prog: str, argv: list[str]) -> str:
                              for i, a in enumerate(given))])
 
 
-def uncommitted(folder: str, root: Path | None = None) -> bool:
-    """Whether `folder` of the checkout `root` (this one by default) differs from its commit (git
-    status, untracked files included; False without git)."""
-    import subprocess
-
-    try:
-        r = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all", "--", folder],
-                           cwd=root or Path(__file__).resolve().parents[1], capture_output=True, timeout=20)
-    except (OSError, subprocess.SubprocessError):
-        return False
-    lines = r.stdout.decode().splitlines() if r.returncode == 0 else []
-    return any(line.strip() and not line.endswith(".pyc") for line in lines)
-
-
 def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[str, str]:
     """What regenerates the page (no path of this machine: the store relative to the working directory)."""
     from sentinel import codeversion
@@ -235,7 +212,9 @@ def provenance(command: str, work: Path, digest: str, minutes: float) -> dict[st
     _, v = codeversion.current()
     inside = not os.path.relpath(Path(work).resolve()).startswith("..")
     store = store_name(work) + ("" if inside else " (a --work directory outside the checkout)")
-    dirty = [d for d in (*codeversion.CODE_DIRS, "reports", "bench") if uncommitted(d)]
+    folders = (*codeversion.CODE_DIRS, "reports", "bench")
+    changed = {p.relative_to(codeversion.ROOT).parts[0] for p in codeversion.uncommitted(folders)}
+    dirty = [d for d in folders if d in changed]
     return {"command": command, "date (UTC)": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
             "commit": v["git_commit"] + (f" (uncommitted changes in {', '.join(dirty)})" if dirty else ""),
             "config digest": digest, "store": f"{store}: mlflow.db (MLflow, SQLite)",
@@ -390,10 +369,8 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
 def headline(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], page_link: str) -> str:
     """The block a README quotes from a results page: the final table and the means over
     replicates, with the page, command, commit and date they come from."""
-    sha, _, flag = prov["commit"].partition(" ")  # "<40 hex> (uncommitted changes in ...)" or the bare commit
     lines = [f"From [{Path(page_link).name}]({page_link}) ({out['final']} block), written by `{prov['command']}` "
-             f"at commit {sha[:7]}{' ' + flag if flag else ''} on {prov['date (UTC)']} UTC:", "",
-             final_table(tables["final"])]
+             f"at commit {prov['commit']} on {prov['date (UTC)']} UTC:", "", final_table(tables["final"])]
     if not tables["replicates"].empty and out["replicates"] > 1:
         lines += ["", replicates_table(tables["replicates"])]
     return "\n".join(lines)

@@ -51,6 +51,14 @@ def _tree_hash(root: Path, files: list[Path]) -> str:
     return h.hexdigest()[:16]
 
 
+def uncommitted(dirs: tuple[str, ...], root: Path = ROOT) -> list[Path]:
+    """Source files (.py, .yaml, .yml, .json) under `dirs` that differ from HEAD, untracked and
+    deleted ones included (one `git status`; empty without git)."""
+    status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *dirs) or ""
+    changed = [root / line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
+    return [p for p in changed if p.suffix in (".py", ".yaml", ".yml", ".json") or not p.exists()]
+
+
 def code_version(root: Path = ROOT) -> dict[str, str]:
     """{'git_commit', 'code_tree' (git tree ids of `CODE_DIRS` at HEAD), 'dirty' (hash of
     uncommitted changes there, or 'clean'), package versions}."""
@@ -59,9 +67,7 @@ def code_version(root: Path = ROOT) -> dict[str, str]:
         # one line per folder that HEAD has ("<mode> tree <id>\t<folder>"); a missing one is left out
         trees = _git(root, "ls-tree", "HEAD", "--", *CODE_DIRS) or ""
         code_tree = hashlib.sha256(trees.encode()).hexdigest()[:16] if trees.strip() else commit
-        status = _git(root, "status", "--porcelain", "--untracked-files=all", "--", *CODE_DIRS) or ""
-        changed = [root / line[3:].split(" -> ")[-1].strip('"') for line in status.splitlines() if line.strip()]
-        changed = [p for p in changed if p.suffix in (".py", ".yaml", ".yml", ".json") or not p.exists()]
+        changed = uncommitted(CODE_DIRS, root)
         dirty = _tree_hash(root, changed) if changed else "clean"
     else:
         commit = code_tree = "none"

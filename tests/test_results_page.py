@@ -103,7 +103,7 @@ def test_the_round0_groups_come_from_w_bases_measurement_not_an_arms_first_selec
 def test_per_setting_changes_pool_an_arms_replicates_and_pair_on_seeds():
     """`setting_changes` pairs each replicate with W_base on the same seeds of one setting, and
     averages the replicates' changes; an arm with one replicate gets its paired interval."""
-    assert [results.arm_of(m) for m in ("default", "default-r2", "action_only", "sharpen", "x-rabbit")] == \
+    assert [ablation.arm_of(m) for m in ("default", "default-r2", "action_only", "sharpen", "x-rabbit")] == \
         ["default", "default", "action_only", "sharpen", "x-rabbit"]
     rows = [{"model": m, "setting": "s", "seed": seed, "success": w}
             for m, wins in (("W_base", [0, 0, 1, 1]), ("default", [1, 1, 1, 1]), ("default-r1", [0, 1, 1, 0]),
@@ -123,15 +123,17 @@ def test_per_setting_changes_pool_an_arms_replicates_and_pair_on_seeds():
 def test_the_commit_line_names_folders_that_differ_from_the_commit(tmp_path):
     import subprocess
 
+    from sentinel import codeversion
+
     git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)  # noqa: E731
     git("init", "-q")
     (tmp_path / "reports").mkdir()
     (tmp_path / "reports" / "page.py").write_text("x = 1\n")
     git("add", ".")
     git("-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "c")
-    assert not results.uncommitted("reports", tmp_path)
+    assert not codeversion.uncommitted(("reports",), tmp_path)
     (tmp_path / "reports" / "page.py").write_text("x = 2\n")
-    assert results.uncommitted("reports", tmp_path) and not results.uncommitted("bench", tmp_path)
+    assert codeversion.uncommitted(("reports",), tmp_path) and not codeversion.uncommitted(("bench",), tmp_path)
 
 
 def test_a_readme_without_markers_is_refused_before_anything_runs(tmp_path, monkeypatch, capsys):
