@@ -130,12 +130,6 @@ def replicate_name(arm: str, replicate: int) -> str:
     return arm if replicate == 0 else f"{arm}-r{replicate}"
 
 
-def arm_of(name: str) -> str:
-    """The arm of a replicate's name (`replicate_name`'s inverse): `<arm>-r<k>` is replicate k of `<arm>`."""
-    head, sep, tail = name.rpartition("-r")
-    return head if sep and tail.isdigit() else name
-
-
 def arm_overrides(arm: str, profile: str, base: TrackingConfig, rounds: int, prefix: str | None = None,
                   replicate: int = 0) -> dict[str, Any]:
     """The fields one replicate of an arm changes on `profile`: its algorithm (`ARM_CHANGES`), its

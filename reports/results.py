@@ -121,12 +121,18 @@ def per_setting_table(episodes: pd.DataFrame, boundary: list[str], mastered: lis
                     [[s, group(s), n[s], *(f"{sr.at[s, m]:.3f}" for m in models)] for s in order])
 
 
+def arm_of(model: str) -> str:
+    """The arm of a final-evaluation model: `<arm>-r<k>` is replicate k of `<arm>` (the inverse of
+    `flows.ablation.replicate_name`; reports/ sits below flows/, tests/test_layers.py)."""
+    head, sep, tail = model.rpartition("-r")
+    return head if sep and tail.isdigit() else model
+
+
 def setting_changes(episodes: pd.DataFrame, settings: list[str], boot: int = 10_000) -> pd.DataFrame:
-    """Per arm (its replicates pooled, `flows.ablation.arm_of`) and setting in `settings`: the mean
+    """Per arm (its replicates pooled, `arm_of`) and setting in `settings`: the mean
     paired change against W_base on that setting alone, with the hierarchical interval over
     replicates (`sentinel.verdict.replicate_interval`; one replicate: the paired bootstrap). One row
     per (arm, setting): arm, setting, replicates, diff, ci_low, ci_high, n (pairs over the replicates)."""
-    from flows.ablation import arm_of
     from sentinel import verdict
 
     base = episodes.loc[episodes.model == "W_base", ["setting", "seed", "success"]]

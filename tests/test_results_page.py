@@ -103,7 +103,7 @@ def test_the_round0_groups_come_from_w_bases_measurement_not_an_arms_first_selec
 def test_per_setting_changes_pool_an_arms_replicates_and_pair_on_seeds():
     """`setting_changes` pairs each replicate with W_base on the same seeds of one setting, and
     averages the replicates' changes; an arm with one replicate gets its paired interval."""
-    assert [ablation.arm_of(m) for m in ("default", "default-r2", "action_only", "sharpen", "x-rabbit")] == \
+    assert [results.arm_of(m) for m in ("default", "default-r2", "action_only", "sharpen", "x-rabbit")] == \
         ["default", "default", "action_only", "sharpen", "x-rabbit"]
     rows = [{"model": m, "setting": "s", "seed": seed, "success": w}
             for m, wins in (("W_base", [0, 0, 1, 1]), ("default", [1, 1, 1, 1]), ("default-r1", [0, 1, 1, 0]),
