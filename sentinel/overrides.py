@@ -49,6 +49,12 @@ def as_mapping(overrides: Overrides) -> dict[str, Any]:
     return parse_assignments(overrides)
 
 
+def section(overrides: Mapping[str, Any], name: str) -> dict[str, Any]:
+    """The dotted keys of `overrides` under `name.`, without the prefix: the fields of one config
+    section (`section(NO_STATE_LABELS, "collect")` -> keyword arguments of `CollectConfig`)."""
+    return {k.removeprefix(f"{name}."): v for k, v in overrides.items() if k.startswith(f"{name}.")}
+
+
 def model_of(annotation: Any) -> type[BaseModel] | None:
     """The pydantic model a field holds (`SECLConfig`, or `X | None`), else None."""
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):

@@ -16,13 +16,14 @@ from sentinel.checkpoint import save_base
 from sentinel.config import NO_STATE_LABELS, LoopConfig, LoraConfig, TrainConfig, loop_config
 from sentinel.data import build_dataset
 from sentinel.learn import ContextRows, FPOLoss, train_online_adapter
+from sentinel.overrides import section
 from sentinel.policy import SentinelPolicy
 from sentinel.rollout import Rollout
 from sentinel.workers import advantage_rollouts, load_rollouts, save_rollouts
 from tests.test_policy import CFG, TOK
 
 # the default labels its own kept rollouts: the collect fields that turn it off
-NO_LABELS = {k.removeprefix("collect."): v for k, v in NO_STATE_LABELS.items()}
+NO_LABELS = section(NO_STATE_LABELS, "collect")
 
 
 def roll(seed: int, success: bool, T: int = 6) -> Rollout:

@@ -12,6 +12,7 @@ from pydantic import BaseModel, ValidationError
 from flows.ablation import ARM_CHANGES
 from sentinel import overrides as ov
 from sentinel.config import (
+    NO_STATE_LABELS,
     PROFILES,
     CollectConfig,
     LoopConfig,
@@ -161,6 +162,13 @@ def test_assignments_parse_as_yaml():
     assert ov.parse_assignments(["a=0.3", "b=false", "c=null", "d=[1, 2]", "e=tcp://h:8786", "f=3"]) == {
         "a": 0.3, "b": False, "c": None, "d": [1, 2], "e": "tcp://h:8786", "f": 3}
     assert loop_config("default", ["runner.address=tcp://10.0.0.2:8786"]).runner.address == "tcp://10.0.0.2:8786"
+
+
+def test_section_gives_one_config_sections_fields_that_the_section_accepts():
+    fields = ov.section(NO_STATE_LABELS, "collect")
+    assert fields and all("." not in k for k in fields)
+    assert CollectConfig(**fields).model_dump(include=set(fields)) == fields
+    assert ov.section({"secl.alpha": 0.3, "collect.starts": 4}, "secl") == {"alpha": 0.3}
 
 
 def test_config_docs_are_current():

@@ -7,10 +7,11 @@ import pytest
 from envs.settings import load_grid
 from sentinel import workers
 from sentinel.config import NO_STATE_LABELS, CollectConfig, RolloutConfig
+from sentinel.overrides import section
 
 pytestmark = pytest.mark.sim
 # the strategies alone, no failures for the reasoner: the collect fields that turn the state labels off
-UNLABELLED = {k.removeprefix("collect."): v for k, v in NO_STATE_LABELS.items()}
+UNLABELLED = section(NO_STATE_LABELS, "collect")
 
 
 @pytest.fixture(scope="module")
