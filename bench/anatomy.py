@@ -11,7 +11,10 @@ object, and, where it let go, how far that object was from its target then. A fa
 its target within tolerance in xy is the policy stopping one subtask short (W_base's stacking: cube
 A hovering above cube B, 'now : move above cube b' in memory). Last line: one JSON object, `rows`
 with `model`, `setting`, `episodes`, `successes`, `kinds` (count per kind) and `stuck_on` (count per
-final subtask of the failures that end holding the object).
+final subtask of the failures that end holding the object). With several checkpoints, `paired` holds
+each later one against the first on those identical starts (`sentinel.verdict`: the change, its
+stratified bootstrap 95% interval and McNemar's p, per setting and pooled): e.g. a round's candidate
+against its deployed model on the `confirm` block, which no decision reads.
 """
 from __future__ import annotations
 
@@ -80,6 +83,27 @@ def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int,
     return [(r.success, *episode_end(r, grasps)) for r in rolls]
 
 
+def paired(jobs: list[tuple[str, Setting]], ends: list[list[tuple[bool, str, str]]], offset: int) -> list[dict]:
+    """Each checkpoint after the first against the first, on the same seeds: per-setting verdicts, then
+    the pooled one (`sentinel.verdict`)."""
+    import pandas as pd
+
+    from sentinel import verdict
+
+    frames: dict[str, list[pd.DataFrame]] = {}
+    for (c, s), end in zip(jobs, ends):
+        frames.setdefault(c, []).append(pd.DataFrame({
+            "setting": s.name, "seed": [s.seed + offset + i for i in range(len(end))],
+            "success": np.int64([e[0] for e in end])}))
+    first, *rest = (pd.concat(f, ignore_index=True) for f in frames.values())
+    out = []
+    for c, after in zip(list(frames)[1:], rest):
+        pairs = first.rename(columns={"success": "before"}).assign(after=after["success"])
+        verdicts = [*verdict.per_setting(pairs), verdict.compare(pairs)]
+        out.append({"before": jobs[0][0], "after": c, "verdicts": verdicts})
+    return out
+
+
 def summary(model: str, setting: str, ends: list[tuple[bool, str, str]]) -> dict:
     kinds = Counter(k for _, k, _ in ends)
     stuck = Counter(s for _, k, s in ends if k.startswith("holding"))
@@ -114,11 +138,17 @@ def main(argv: list[str] | None = None) -> dict:
     jobs = [(c, by_name[n]) for c in ckpts for n in names]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futures = [pool.submit(_episodes, c, s, args.episodes, offset, rollout) for c, s in jobs]
-        rows = [summary(c, s.name, f.result()) for (c, s), f in zip(jobs, futures)]
+        ends = [f.result() for f in futures]
+    rows = [summary(c, s.name, end) for (c, s), end in zip(jobs, ends)]
     for row in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in row["kinds"].items() if v)
         print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}")
+    comparisons = paired(jobs, ends, offset)
+    for comp in comparisons:
+        print(f"{comp['after']} against {comp['before']}, paired on the same {args.block} starts:")
+        print("\n".join(f"  {v.describe()}" for v in comp["verdicts"]))
     out = {"block": args.block, "episodes": args.episodes, "flow_steps": rollout.flow_steps, "rows": rows,
+           "paired": [c | {"verdicts": [v.as_dict() for v in c["verdicts"]]} for c in comparisons],
            "minutes": round((time.perf_counter() - t0) / 60, 1)}
     print(json.dumps(out))
     return out

@@ -45,6 +45,21 @@ def test_the_summary_counts_every_kind_and_what_the_held_failures_were_stuck_on(
     assert row["stuck_on"] == {"move above cube b": 2}
 
 
+def test_later_checkpoints_are_paired_against_the_first_seed_by_seed():
+    from envs.settings import load_grid
+
+    a, b = load_grid("default").settings[:2]
+    jobs = [("w", a), ("w", b), ("c", a), ("c", b)]
+    wins = [[True, False, False, True], [False, False], [True, True, False, False], [True, True]]
+    [comp] = anatomy.paired(jobs, [[(won, "", "") for won in w] for w in wins], offset=1000)
+    assert (comp["before"], comp["after"]) == ("w", "c")
+    *per, pooled = comp["verdicts"]
+    assert [v.scope for v in per] == [a.name, b.name]
+    assert (per[0].gained, per[0].lost, per[0].diff) == (1, 1, 0.0)
+    assert (per[1].gained, per[1].lost, per[1].diff) == (2, 0, 1.0)
+    assert (pooled.n, pooled.gained, pooled.lost) == (6, 3, 1) and pooled.diff == pytest.approx(2 / 6)
+
+
 def test_bad_arguments_are_refused_before_anything_runs():
     with pytest.raises(SystemExit):
         anatomy.main(["--settings", "stack_nowhere"])
