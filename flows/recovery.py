@@ -132,8 +132,16 @@ def _prefect_state(flow_run_id: str) -> tuple[bool, str]:
     return fr.state.is_final(), f"Prefect flow run {fr.name} ({flow_run_id}) is {fr.state.name}{msg}"
 
 
+def last_logged(client: MlflowClient, run) -> int:
+    """When `run` last logged a metric (ms; its start without any): a crashed run's end, not the
+    time a later flow run reconciles it, hours later if the machine stopped in between."""
+    return max((m.timestamp for key in run.data.metrics for m in client.get_metric_history(run.info.run_id, key)),
+               default=run.info.start_time)
+
+
 def reconcile_mlflow(client: MlflowClient, experiment: str) -> list[str]:
-    """Mark FAILED the RUNNING MLflow runs whose Prefect flow run is over; returns their ids."""
+    """Mark FAILED the RUNNING MLflow runs whose Prefect flow run is over, ended at their last logged
+    metric (`last_logged`); returns their ids."""
     exp = client.get_experiment_by_name(experiment)
     if exp is None:
         return []
@@ -146,7 +154,7 @@ def reconcile_mlflow(client: MlflowClient, experiment: str) -> list[str]:
         if final:
             client.set_tag(run.info.run_id, "secl.status", "failed")
             client.set_tag(run.info.run_id, "secl.error", f"reconciled: {why}"[:4000])
-            client.set_terminated(run.info.run_id, "FAILED")
+            client.set_terminated(run.info.run_id, "FAILED", end_time=last_logged(client, run))
             failed.append(run.info.run_id)
     return failed
 

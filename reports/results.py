@@ -249,15 +249,12 @@ def lineage_rounds(client, experiment_id: str, variant: str, mastered: float = 0
         m, status = r.data.metrics, r.data.tags.get("secl.status") or r.info.status.lower()
         for h in client.get_metric_history(r.info.run_id, "held_out/sr"):
             held[int(h.step)] = h.value
-        # a crashed round's run ends when the next flow run reconciles it, hours later if the machine
-        # stopped in between: its minutes are the stages it logged, not that span
-        end = r.info.end_time or r.info.start_time
-        stages = sum(v for k, v in m.items() if k.startswith("stage_seconds/"))
+        end = r.info.end_time or r.info.start_time  # a crashed round's: its last metric (flows/recovery.py)
         rows.append({"round": int(r.data.params.get("round", r.data.tags.get("secl.round", -1))), "status": status,
                      "measured": m.get("schedule/measured"), "boundary": m.get("boundary_size"),
                      "admitted": m.get("frontier/admitted"), "kept": m.get("collect/kept"),
                      "rehearsed": m.get("rehearse/kept"), "replayed": m.get("collect/replayed"),
-                     "minutes": stages / 60 if status == "failed" else (end - r.info.start_time) / 60000,
+                     "minutes": (end - r.info.start_time) / 60000,
                      "run_id": r.info.run_id, "promoted": r.data.tags.get("secl.status") == "finished"})
     last = [r for r in rows if r["promoted"]]  # by its tag: only a promoted round's run has the lineage's matrix
     matrix = tracking.load_matrix(client, last[-1]["run_id"])[0] if last else pd.DataFrame()
@@ -372,7 +369,7 @@ def page(out: dict, tables: dict[str, pd.DataFrame], prov: dict[str, str], figur
                   "`held-out SR` the pooled SR of the held-out settings (`frontier.held_out`) where measured; "
                   "BWT and forgetting over every setting, a skipped cell carrying its last SR; a rejected "
                   "round's candidate has no row of the matrix; `minutes` the round run's wall time, for a failed "
-                  "(crashed) round the stages it logged before the crash.", "", lineage_rounds_table(t), ""]
+                  "(crashed) round until its last logged metric.", "", lineage_rounds_table(t), ""]
     return "\n".join(lines)
 
 

@@ -154,22 +154,31 @@ def test_a_readme_without_markers_is_refused_before_anything_runs(tmp_path, monk
         assert message in capsys.readouterr().err
 
 
-def test_a_crashed_rounds_minutes_are_its_logged_stages_not_the_span_until_it_was_reconciled(tmp_path, sqlite_uri):
+def test_a_crashed_rounds_minutes_run_to_its_last_metric_not_to_when_it_was_reconciled(tmp_path, sqlite_uri,
+                                                                                        monkeypatch):
+    from flows import recovery
+
     uri = sqlite_uri(tmp_path)
     client = MlflowClient(uri, uri)
     exp = client.create_experiment("e", artifact_location=str(tmp_path / "artifacts"))
     t0, minute, hour = 1_700_000_000_000, 60_000, 3_600_000
     for k, (status, end, stages) in enumerate([("finished", 12 * minute, {"measure": 300.0, "train": 400.0}),
-                                               ("failed", 5 * hour, {"measure": 240.0, "collect": 120.0})]):
-        run = client.create_run(exp, start_time=t0 + k * 6 * hour,
-                                tags={"secl.kind": "round", "secl.variant": "v", "secl.status": status})
+                                               ("failed", None, {"measure": 240.0, "collect": 120.0})]):
+        start = t0 + k * 6 * hour
+        run = client.create_run(exp, start_time=start, tags={"secl.kind": "round", "secl.variant": "v",
+                                                             "prefect.flow_run_id": f"flow-{k}"})
         client.log_param(run.info.run_id, "round", 1)
+        elapsed = 0.0
         for stage, seconds in stages.items():
-            client.log_metric(run.info.run_id, f"stage_seconds/{stage}", seconds)
-        if status == "finished":  # a promoted round's run holds the lineage's matrix
+            elapsed += seconds
+            client.log_metric(run.info.run_id, f"stage_seconds/{stage}", seconds, timestamp=start + int(1000 * elapsed))
+        if end is not None:  # a promoted round's run holds the lineage's matrix
             tracking.log_matrix(client, run.info.run_id, matrix_from_rows({0: {"s": 0.5}, 1: {"s": 0.6}}))
-        client.set_terminated(run.info.run_id, "FAILED" if status == "failed" else "FINISHED",
-                              end_time=t0 + k * 6 * hour + end)
+            client.set_tag(run.info.run_id, "secl.status", status)
+            client.set_terminated(run.info.run_id, "FINISHED", end_time=start + end)
+    # the crashed one is still RUNNING until the next flow run finds its Prefect flow run over, hours later
+    monkeypatch.setattr(recovery, "_prefect_state", lambda fid: (True, f"Prefect flow run {fid} is Crashed"))
+    assert len(recovery.reconcile_mlflow(client, "e")) == 1
     rounds = results.lineage_rounds(client, exp, "v").set_index("status")
     assert rounds.loc["finished", "minutes"] == pytest.approx(12.0)  # the run's wall time
     assert rounds.loc["failed", "minutes"] == pytest.approx(6.0)     # 360 s of logged stages, not 5 h
