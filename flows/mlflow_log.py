@@ -293,14 +293,17 @@ class MlflowRoundLog:
         self.rnd.info["verdict"] = {k: {f: v[f] for f in ("diff", "ci_low", "ci_high", "p_value", "n", "settings")}
                                     for k, v in pooled.items()}
 
-    def gate(self, promote: bool, reason: str, test: dict | None) -> None:
-        """The gate's decision: metrics `gate/promote` and, for the mastered settings' sequential
-        test, `gate/pairs`, `gate/llr`, `gate/capped`; tag `secl.gate_reason`; the flow log line."""
+    def gate(self, promote: bool, reason: str, test: dict | None, families: list | None = None) -> None:
+        """The gate's decision: metrics `gate/promote`; for the mastered settings' sequential test
+        `gate/pairs`, `gate/llr`, `gate/capped`; per task family (`gate.family_verdicts`, Bonferroni
+        intervals) `gate/family/<family>/{diff,ci_low,ci_high,n}`; tag `secl.gate_reason`; the flow log line."""
         metrics = {"gate/promote": float(promote)}
         if test is not None:
             metrics |= {"gate/pairs": float(test["n"]), "gate/llr": float(test["llr"]),
                         "gate/capped": float(test["capped"])}
+        for f in families or []:
+            metrics |= {f"gate/family/{f['scope']}/{k}": float(f[k]) for k in ("diff", "ci_low", "ci_high", "n")}
         self._metrics(metrics)
         self.client.set_tag(self.run_id, "secl.gate_reason", reason[:5000])
         print(f"gate: {reason}", flush=True)
-        self.rnd.info["gate"] = {"promote": promote, "reason": reason, "test": test}
+        self.rnd.info["gate"] = {"promote": promote, "reason": reason, "test": test, "families": families}

@@ -397,6 +397,15 @@ class GateConfig(_Cfg):
     boundary: Literal["none", "noninferior", "superior"] = Field(
         "noninferior", description="The boundary's requirement on its pooled paired 95% interval of the change: "
         "none; noninferior (lower end above -delta); superior (lower end above 0).")
+    families: Literal["none", "harm"] = Field(
+        "none", description="'harm': a candidate is also rejected when some task family's pooled paired change, over "
+        "every setting of that family the round evaluated, has its (1 - family_alpha / F) interval wholly below 0 "
+        "(Bonferroni over the F families evaluated; `sentinel.secl.gate.family_verdicts`): a round that buys one "
+        "family's gain with another's loss is not promoted. Each round's per-family rows are logged either way "
+        "(`gate/family/<family>/*`). A frontier run promoted five rounds that each lost stacking while pick gained "
+        "(`python -m bench.regate` replays the rule on a store's logged rounds).")
+    family_alpha: float = Field(0.05, gt=0, lt=0.5, description="Family-wise error rate of `families: harm`: the "
+                                "chance that a candidate with no true change in any family is rejected by it.")
 
     @model_validator(mode="after")
     def _pairs(self) -> GateConfig:
@@ -647,6 +656,7 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
                  "schedule.rotate": 6, "schedule.max_measured": 20, "selection.max_boundary": 9,
                  "collect.replay": 16,  # every setting trained before stays in the training set (bench.forgetting)
                  "verdict.boundary_pairs": 360,  # a grown boundary's verdict costs no more (bench.grown)
+                 "gate.families": "harm",  # ten rounds promoted stacking's loss under pick's gain (bench.regate)
                  "tracking.model_name": "secl-policy-frontier", "tracking.base_model": "secl-policy"},
         "pretrain": {},
     },

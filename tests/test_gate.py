@@ -9,6 +9,7 @@ from mlflow.tracking import MlflowClient
 from flows.mlflow_log import MlflowRoundLog
 from flows.registry import Deployed
 from flows.runs import Round
+from sentinel import verdict
 from sentinel.boundary import Episode, SettingResult
 from sentinel.config import GateConfig, LoopConfig
 from sentinel.secl import gate
@@ -166,3 +167,57 @@ def test_gate_config_errors_name_the_field():
         GateConfig(min_pairs=100, max_pairs=50)
     with pytest.raises(ValueError, match="boundary"):
         GateConfig(boundary="better")
+
+
+def family_results(stack_lost: int, pick_gained: int = 16):
+    """A boundary where pick gains `pick_gained` of its 20 failures and stacking loses `stack_lost`
+    of its 40 deployed successes on two settings, before and after."""
+    pick_b = [0] * 20 + [1] * 20
+    stack_b = [1] * 20 + [0] * 20
+    before = [result("pick_a", pick_b), result("stack_a", stack_b), result("stack_b", stack_b)]
+    after_ = [result("pick_a", [1] * pick_gained + pick_b[pick_gained:]),
+              result("stack_a", [0] * (stack_lost // 2) + stack_b[stack_lost // 2:]),
+              result("stack_b", [0] * (stack_lost - stack_lost // 2) + stack_b[stack_lost - stack_lost // 2:])]
+    return before, after_
+
+
+FAMILIES = {"pick_a": "pick_cube", "stack_a": "stack_cube", "stack_b": "stack_cube"}
+
+
+def test_the_family_rule_rejects_a_round_that_buys_one_familys_gain_with_anothers_loss(run):
+    client, rnd, log = run
+    harm = LoopConfig(gate=GateConfig(families="harm"))
+    before, after_ = family_results(stack_lost=10)          # stacking -12.5 points over 80 pairs, pick +40
+    j = gate.judge(before, after_, ["pick_a", "stack_a", "stack_b"], harm, log, families=FAMILIES)
+    assert not j.promote and j.reason.startswith("rejected: a task family lost (stack_cube -0.125 (2 settings, 80 "
+                                                 "pairs, 0 gained / 10 lost, 97.5% CI")
+    assert "Bonferroni over 2 families, family_alpha 0.05" in j.reason
+    assert [f["scope"] for f in j.families] == ["pick_cube", "stack_cube"] and j.families[1]["n"] == 80
+    m = client.get_run(rnd.run_id).data.metrics
+    assert m["gate/family/stack_cube/diff"] == pytest.approx(-0.125) and m["gate/family/pick_cube/n"] == 40
+    assert m["gate/promote"] == 0 and m["verdict/boundary/diff"] > 0   # the pooled boundary alone would promote
+    # the same round under the default (families none) is promoted; its family rows are still logged
+    j = gate.judge(before, after_, ["pick_a", "stack_a", "stack_b"], LoopConfig(), log, families=FAMILIES)
+    assert j.promote and j.families[1]["ci_high"] < 0
+    # a loss inside the noise (2 of 80) is no harm
+    before, after_ = family_results(stack_lost=2)
+    assert gate.judge(before, after_, ["pick_a", "stack_a", "stack_b"], harm, log, families=FAMILIES).promote
+
+
+def test_family_intervals_are_bonferroni_over_the_families_present_and_need_every_settings_family():
+    before, after_ = family_results(stack_lost=6)
+    pairs = verdict.pair(before, after_)
+    two = gate.family_verdicts(pairs, FAMILIES, GateConfig(), boot=4000)
+    one = gate.family_verdicts(pairs[pairs.setting != "pick_a"], FAMILIES, GateConfig(), boot=4000)
+    # with two families each interval is at 97.5%, wider than the one family's 95%
+    assert two[1].ci_high - two[1].ci_low > one[0].ci_high - one[0].ci_low
+    assert two[1].n == one[0].n == 80 and two[1].diff == one[0].diff == pytest.approx(-0.075)
+    with pytest.raises(ValueError, match=r"no family for setting\(s\) \['pick_a'\]"):
+        gate.family_verdicts(pairs, {"stack_a": "stack_cube", "stack_b": "stack_cube"}, GateConfig())
+    with pytest.raises(ValueError, match="gate.families 'harm' needs the settings' families"):
+        gate.judge(before, after_, ["pick_a"], LoopConfig(gate=GateConfig(families="harm")), None)
+    # the pure rule: a harmed family rejects only with the rule on, after the mastered test
+    rows = [v.as_dict() for v in two]
+    rows[1] |= {"ci_high": -0.01}
+    assert not gate.decide(None, {}, GateConfig(families="harm"), rows).promote
+    assert gate.decide(None, {}, GateConfig(), rows).promote

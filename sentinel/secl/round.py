@@ -167,7 +167,8 @@ def run_round(cfg: LoopConfig, settings: list[Setting], deployed: Model, round_:
             return measure.extend_pairs(executor, [deployed, candidate.model], done, settings, names, episodes,
                                         timeout_s, rollout)
 
-        judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri, extend)
+        judgement = gate.judge(before, after, boundary, cfg, log, candidate.artifact_uri, extend,
+                               families={s.name: s.family for s in grid})
     if held and judgement.promote and round_ % cfg.frontier.held_out_every == 0:
         with clock("held_out"):  # settings no round trains on, every few rounds: the new model
             log.held_out(round_, measure.measure(executor, candidate.model, held, timeout_s, rollout))
