@@ -221,3 +221,12 @@ def test_family_intervals_are_bonferroni_over_the_families_present_and_need_ever
     rows[1] |= {"ci_high": -0.01}
     assert not gate.decide(None, {}, GateConfig(families="harm"), rows).promote
     assert gate.decide(None, {}, GateConfig(), rows).promote
+
+
+def test_the_family_rule_rejects_a_candidate_with_no_true_change_at_most_five_percent_of_the_time():
+    """Simulated frontier rounds (bench.gate's layout, four families): the Bonferroni intervals keep
+    the family-wise false rejection under family_alpha; a clear loss on one family is caught."""
+    from bench.gate import family_rejection
+
+    assert family_rejection(q=0.15, loss=0.0, reps=150, seed=1) <= 0.06
+    assert family_rejection(q=0.1, loss=0.3, reps=100, seed=2) >= 0.75  # stacking loses 30% of its successes
