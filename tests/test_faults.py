@@ -262,7 +262,7 @@ def test_a_rejected_candidate_is_registered_but_never_deployed_and_the_next_roun
     from flows.secl import secl
     from sentinel.secl import gate
 
-    def reject(test, pooled, cfg):  # the real verdict, then a gate that always says no
+    def reject(test, pooled, cfg, families=None):  # the real verdict, then a gate that always says no
         return gate.Decision(False, "test: mastered settings lost 0.100 pooled")
 
     monkeypatch.setattr(gate, "decide", reject)

@@ -193,7 +193,8 @@ def test_a_rejected_round_is_retried_on_fresh_seeds_until_its_retries_are_spent(
     from flows.secl import secl
     from sentinel.secl import gate
 
-    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(False, "injected rejection", test))
+    monkeypatch.setattr(gate, "decide",
+                        lambda test, pooled, cfg, families=None: gate.Decision(False, "injected rejection", test))
     deployed = MlflowClient(store.tracking_uri, store.tracking_uri).get_model_version_by_alias(store.model_name,
                                                                                                "deployed").version
     out = secl("smoke", loop_cfg(store, rounds=1, retries=1))
@@ -225,7 +226,8 @@ def test_a_frontier_round_grows_the_grid_and_the_next_flow_run_starts_on_it(harn
         return frontier.Growth(admitted=[child], admissions=[edits.Admission.of(edit, child.name, round_, 0.5, 6)])
 
     monkeypatch.setattr(frontier, "grow", grow)
-    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(True, "injected promotion", test))
+    monkeypatch.setattr(gate, "decide",
+                        lambda test, pooled, cfg, families=None: gate.Decision(True, "injected promotion", test))
     out = secl("smoke", loop_cfg(store, **{"frontier.min_settings": 4, "frontier.held_out": 2,
                                            "frontier.held_out_every": 1}))
     assert out["rounds"][0]["status"] == "finished" and out["rounds"][0]["frontier"][0]["name"] == child.name
@@ -296,7 +298,8 @@ def test_replay_trains_on_the_rounds_collection_and_the_lineages_earlier_setting
     from sentinel.data import arrays_digest
     from sentinel.secl import gate
 
-    monkeypatch.setattr(gate, "decide", lambda test, pooled, cfg: gate.Decision(True, "injected promotion", test))
+    monkeypatch.setattr(gate, "decide",
+                        lambda test, pooled, cfg, families=None: gate.Decision(True, "injected promotion", test))
     out = secl("smoke", loop_cfg(store, **{"collect.replay": 2, "selection.max_boundary": 2}))
     assert out["rounds"][0]["status"] == "finished", out
     client = MlflowClient(store.tracking_uri, store.tracking_uri)
