@@ -402,8 +402,8 @@ class GateConfig(_Cfg):
         "every setting of that family the round evaluated, has its (1 - family_alpha / F) interval wholly below 0 "
         "(Bonferroni over the F families evaluated; `sentinel.secl.gate.family_verdicts`): a round that buys one "
         "family's gain with another's loss is not promoted. Each round's per-family rows are logged either way "
-        "(`gate/family/<family>/*`). A frontier run promoted five rounds that each lost stacking while pick gained "
-        "(`python -m bench.regate` replays the rule on a store's logged rounds).")
+        "(`gate/family/<family>/*`). A 10-round frontier run lowered stacking in 8 promoted rounds while pick gained, "
+        "and lost most of it (`python -m bench.regate` replays the rule on a store's logged rounds).")
     family_alpha: float = Field(0.05, gt=0, lt=0.5, description="Family-wise error rate of `families: harm`: the "
                                 "chance that a candidate with no true change in any family is rejected by it.")
 
