@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 import pandas as pd
+from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from envs.settings import load_grid
@@ -36,7 +37,7 @@ def round_pairs(client: MlflowClient, run_id: str, tmp: str) -> tuple[pd.DataFra
     try:
         ep = json.loads(Path(client.download_artifacts(run_id, "evaluation/episodes.json", tmp)).read_text())
         grid = load_grid(client.download_artifacts(run_id, "grid.yaml", tmp))
-    except Exception:  # noqa: BLE001 - a round that failed before its verdict logged none of it
+    except (MlflowException, OSError):  # a round that failed before its verdict logged none of it
         return None
     df = pd.DataFrame(ep["data"], columns=ep["columns"])
     deployed = next(m for m in df["model"] if m != "candidate")
@@ -69,6 +70,7 @@ def main(argv: list[str] | None = None) -> dict:
     for r in runs:
         got = round_pairs(client, r.info.run_id, tmp)
         if got is None:
+            print(f"round run {r.info.run_id}: no evaluation/episodes.json or grid.yaml, skipped")
             continue
         rows = [v.as_dict() for v in gate.family_verdicts(*got, cfg, args.bootstrap)]
         lost = gate.harmed(rows, cfg)
