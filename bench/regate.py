@@ -23,6 +23,7 @@ from mlflow.exceptions import MlflowException
 from mlflow.tracking import MlflowClient
 
 from envs.settings import load_grid
+from reports.gather import read_table
 from sentinel.config import GateConfig
 from sentinel.secl import gate
 
@@ -34,17 +35,18 @@ def tracking_uri(store: str) -> str:
 def round_pairs(client: MlflowClient, run_id: str, tmp: str) -> tuple[pd.DataFrame, dict[str, str]] | None:
     """(setting, seed, before, after) of a round run's logged evaluation, and each setting's family
     from its `grid.yaml`; None when the run logged no evaluation."""
+    episodes = read_table(client, run_id, "evaluation/episodes.json", tmp)
     try:
-        ep = json.loads(Path(client.download_artifacts(run_id, "evaluation/episodes.json", tmp)).read_text())
         grid = load_grid(client.download_artifacts(run_id, "grid.yaml", tmp))
     except (MlflowException, OSError):  # a round that failed before its verdict logged none of it
         return None
-    df = pd.DataFrame(ep["data"], columns=ep["columns"])
-    deployed = next(m for m in df["model"] if m != "candidate")
-    side = {m: df[df["model"] == m].set_index(["setting", "seed"])["success"].astype(int)
-            for m in (deployed, "candidate")}
-    pairs = pd.concat([side[deployed].rename("before"), side["candidate"].rename("after")], axis=1,
-                      join="inner").reset_index()
+    if episodes is None:
+        return None
+    key = ["setting", "seed"]
+    cand = episodes["model"] == "candidate"
+    side = {name: episodes[rows][[*key, "success"]].rename(columns={"success": name})
+            for name, rows in (("before", ~cand), ("after", cand))}
+    pairs = side["before"].merge(side["after"], on=key).astype({"before": int, "after": int})
     return pairs, {s.name: s.family for s in grid.settings}
 
 
