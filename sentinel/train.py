@@ -66,13 +66,19 @@ def train(
     ckpt_path: Path | None = None,
     progress: Callable[[str], None] | None = print,
 ) -> dict[str, float]:
-    """Run cfg.steps optimiser steps; returns the mean of the last logged window."""
+    """Run cfg.steps optimiser steps; returns the mean of the last logged window. Bit-reproducible
+    for a given thread count (`train_threads`): torch's deterministic algorithms are on while it runs."""
     threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
     torch.set_num_threads(train_threads())
+    # on more than one thread some CPU backward ops (advanced indexing's index_put with accumulate, per
+    # torch's list) otherwise sum in the order the threads finish: tests/test_train_determinism.py
+    torch.use_deterministic_algorithms(True, warn_only=True)
     try:
         return _train(model, data, cfg, params, extra_loss, log_fn, ckpt_path, progress)
     finally:
         torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic[0], warn_only=deterministic[1])
 
 
 def train_threads() -> int:
