@@ -2,7 +2,7 @@
 off target, never grasped. Paired on the same seeds for every checkpoint.
 
     python -m bench.anatomy [--checkpoint DIR ...] [--settings stack_nominal,stack_wide_spawn]
-                            [--episodes 30] [--block dev] [--flow-steps N] [--workers 2]
+                            [--episodes 30] [--block dev] [--flow-steps N] [--new-subtask-bias 1,2] [--workers 2]
 
 Each episode runs as the measure runs it (the deployed inference, the block's seeds 0..), recorded,
 and is classified by its last step (`episode_end`): the status and the "now :" subtask of the
@@ -11,10 +11,15 @@ object, and, where it let go, how far that object was from its target then. A fa
 its target within tolerance in xy is the policy stopping one subtask short (W_base's stacking: cube
 A hovering above cube B, 'now : move above cube b' in memory). Last line: one JSON object, `rows`
 with `model`, `setting`, `episodes`, `successes`, `kinds` (count per kind) and `stuck_on` (count per
-final subtask of the failures that end holding the object). With several checkpoints, `paired` holds
+final subtask of the failures that end holding the object), `state_on` (the subtask the state
+labeller, `envs.subtasks`, reads from those failures' last state) and `memory_is_state` (how many of
+them had the memory naming the state's subtask: a reasoner that was right and an action expert that
+did not finish the subtask, where the rest are a memory that did not move on). With several checkpoints, `paired` holds
 each later one against the first on those identical starts (`sentinel.verdict`: the change, its
 stratified bootstrap 95% interval and McNemar's p, per setting and pooled): e.g. a round's candidate
-against its deployed model on the `confirm` block, which no decision reads.
+against its deployed model on the `confirm` block, which no decision reads. `--new-subtask-bias B,...`
+also runs each checkpoint with B added to its status monitor's New-subtask logit (`<checkpoint>@new_subtask+B`):
+what a monitor that marked more subtask ends would be worth to the same model.
 """
 from __future__ import annotations
 
@@ -30,8 +35,9 @@ import numpy as np
 from envs import seeds
 from envs.observation import LAYOUT
 from envs.settings import Setting, load_grid
-from envs.thoughts import ERROR
+from envs.thoughts import ERROR, NEW_SUBTASK
 from sentinel.config import SMOKE_CHECKPOINT, RolloutConfig
+from sentinel.controller import SentinelController
 
 KINDS = ("success", "holding_stale_subtask", "holding_stale_error", "released_at_target", "released_off_target",
          "never_grasped", "not_at_goal")
@@ -70,20 +76,54 @@ def episode_end(r, grasps: bool) -> tuple[str, str]:
     return ("released_at_target" if at else "released_off_target"), subtask
 
 
+def state_subtask(r, family: str) -> str:
+    """The subtask the state labeller reads from the state the rollout's last action was chosen in ('' for a
+    family without one), lower case as a memory spells it."""
+    from envs.subtasks import LABELLED_FAMILIES, subtask_of
+
+    if family not in LABELLED_FAMILIES:
+        return ""
+    return subtask_of(family, np.asarray(r.obs)[r.steps - 1]).lower()
+
+
+class _BiasedMonitor:
+    """A policy whose status monitor's New-subtask logit is raised by `bias` (everything else delegated)."""
+
+    def __init__(self, policy, bias: float):
+        self._policy, self._bias = policy, bias
+
+    def __getattr__(self, name):
+        return getattr(self._policy, name)
+
+    def status_logits(self, context):
+        out = self._policy.status_logits(context).clone()
+        out[:, NEW_SUBTASK] += self._bias
+        return out
+
+
+class NewSubtaskBiasController(SentinelController):
+    """The deployed controller with its monitor's New-subtask logit raised by `bias` (`--new-subtask-bias`)."""
+
+    def __init__(self, *args, bias: float, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.policy = _BiasedMonitor(self.policy, bias)
+
+
 def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int,
-              rollout: RolloutConfig) -> list[tuple[bool, str, str]]:
+              rollout: RolloutConfig, bias: float = 0.0) -> list[tuple[bool, str, str, str]]:
     from sentinel import workers
     from sentinel.rollout import run_episodes
 
     policy = workers.deployed_policy(ckpt)
     grasps = setting.family in ("pick_cube", "stack_cube")
+    ctl = workers.controller(policy, setting, rollout, kind=NewSubtaskBiasController, bias=bias) if bias else \
+        workers.controller(policy, setting, rollout)
     with workers.env_batch(setting, rollout, episodes) as envs:
-        rolls = run_episodes(envs, workers.controller(policy, setting, rollout), setting,
-                             [setting.seed + offset + i for i in range(episodes)], record=True)
-    return [(r.success, *episode_end(r, grasps)) for r in rolls]
+        rolls = run_episodes(envs, ctl, setting, [setting.seed + offset + i for i in range(episodes)], record=True)
+    return [(r.success, *episode_end(r, grasps), state_subtask(r, setting.family)) for r in rolls]
 
 
-def paired(jobs: list[tuple[str, Setting]], ends: list[list[tuple[bool, str, str]]], offset: int) -> list[dict]:
+def paired(jobs: list[tuple[str, Setting]], ends: list[list[tuple]], offset: int) -> list[dict]:
     """Each checkpoint after the first against the first, on the same seeds: per-setting verdicts, then
     the pooled one (`sentinel.verdict`)."""
     import pandas as pd
@@ -104,11 +144,14 @@ def paired(jobs: list[tuple[str, Setting]], ends: list[list[tuple[bool, str, str
     return out
 
 
-def summary(model: str, setting: str, ends: list[tuple[bool, str, str]]) -> dict:
-    kinds = Counter(k for _, k, _ in ends)
-    stuck = Counter(s for _, k, s in ends if k.startswith("holding"))
-    return {"model": model, "setting": setting, "episodes": len(ends), "successes": sum(s for s, _, _ in ends),
-            "kinds": {k: kinds.get(k, 0) for k in KINDS}, "stuck_on": dict(stuck.most_common())}
+def summary(model: str, setting: str, ends: list[tuple[bool, str, str, str]]) -> dict:
+    """Counts of `ends` ((success, kind, memory's subtask, state's subtask) per episode)."""
+    kinds = Counter(k for _, k, _, _ in ends)
+    held = [(m, st) for _, k, m, st in ends if k.startswith("holding")]
+    return {"model": model, "setting": setting, "episodes": len(ends), "successes": sum(e[0] for e in ends),
+            "kinds": {k: kinds.get(k, 0) for k in KINDS}, "stuck_on": dict(Counter(m for m, _ in held).most_common()),
+            "state_on": dict(Counter(st for _, st in held if st).most_common()),
+            "memory_is_state": sum(bool(st) and m == st for m, st in held)}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -120,10 +163,19 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--block", default="dev", choices=("dev", "confirm"), help="seed block (never the test block)")
     ap.add_argument("--flow-steps", type=int, default=None,
                     help="Euler steps of the action expert (default: rollout.flow_steps, what the loop deploys)")
+    ap.add_argument("--new-subtask-bias", default="",
+                    help="comma-separated logit offsets: each checkpoint also runs with its monitor's New-subtask "
+                         "logit raised by each")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     if args.episodes <= 0:
         ap.error(f"--episodes must be > 0, got {args.episodes}")
+    try:
+        biases = [float(b) for b in args.new_subtask_bias.split(",") if b]
+    except ValueError:
+        ap.error(f"--new-subtask-bias: not a list of numbers: {args.new_subtask_bias!r}")
+    if any(b == 0 for b in biases):
+        ap.error(f"--new-subtask-bias: 0 is the checkpoint itself, got {args.new_subtask_bias!r}")
     if args.flow_steps is not None and args.flow_steps <= 0:
         ap.error(f"--flow-steps must be > 0, got {args.flow_steps}")
     rollout = RolloutConfig() if args.flow_steps is None else RolloutConfig(flow_steps=args.flow_steps)
@@ -135,14 +187,17 @@ def main(argv: list[str] | None = None) -> dict:
     ckpts = args.checkpoint or [SMOKE_CHECKPOINT]
     offset = seeds.block(args.block).start
     t0 = time.perf_counter()
-    jobs = [(c, by_name[n]) for c in ckpts for n in names]
+    runs = [(c, c, 0.0) for c in ckpts] + [(f"{c}@new_subtask+{b:g}", c, b) for c in ckpts for b in biases]
+    jobs = [(label, by_name[n]) for label, _, _ in runs for n in names]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_episodes, c, s, args.episodes, offset, rollout) for c, s in jobs]
+        futures = [pool.submit(_episodes, c, by_name[n], args.episodes, offset, rollout, b)
+                   for _, c, b in runs for n in names]
         ends = [f.result() for f in futures]
     rows = [summary(c, s.name, end) for (c, s), end in zip(jobs, ends)]
     for row in rows:
         kinds = ", ".join(f"{k} {v}" for k, v in row["kinds"].items() if v)
-        print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}")
+        print(f"{row['model']} {row['setting']}: {kinds}; holding, stuck on: {row['stuck_on']}; the state's "
+              f"subtask there: {row['state_on']} ({row['memory_is_state']} with the memory naming it)")
     comparisons = paired(jobs, ends, offset)
     for comp in comparisons:
         print(f"{comp['after']} against {comp['before']}, paired on the same {args.block} starts:")

@@ -38,11 +38,22 @@ def test_each_way_an_episode_ends_is_told_apart():
 
 
 def test_the_summary_counts_every_kind_and_what_the_held_failures_were_stuck_on():
-    ends = [(False, "holding_stale_subtask", "move above cube b")] * 2 + [(True, "success", "")]
+    ends = [(False, "holding_stale_subtask", "move above cube b", "lift")] * 2 + [(True, "success", "", "")] + \
+        [(False, "holding_stale_subtask", "lift", "lift"), (False, "never_grasped", "grasp", "grasp")]
     row = anatomy.summary("m", "stack_nominal", ends)
-    assert row["successes"] == 1 and row["episodes"] == 3
-    assert set(row["kinds"]) == set(anatomy.KINDS) and row["kinds"]["holding_stale_subtask"] == 2
-    assert row["stuck_on"] == {"move above cube b": 2}
+    assert row["successes"] == 1 and row["episodes"] == 5
+    assert set(row["kinds"]) == set(anatomy.KINDS) and row["kinds"]["holding_stale_subtask"] == 3
+    assert row["stuck_on"] == {"move above cube b": 2, "lift": 1}
+    assert row["state_on"] == {"lift": 3} and row["memory_is_state"] == 1  # only the held failures are read
+
+
+def test_the_state_subtask_is_read_from_the_state_the_last_action_was_chosen_in():
+    r = roll([0, 1, 1], offset=(0.05, 0.0, 0.0))      # held, cube A 5 cm off cube B in x, at its height
+    r.obs[:, LAYOUT["cube_half_size"]] = 0.02
+    assert anatomy.state_subtask(r, "stack_cube") == "lift"           # not clear of cube B's top yet
+    r.obs[1, LAYOUT["target_minus_object"]] = (0.05, 0.0, -0.03)     # the step before the end: 3 cm above
+    assert anatomy.state_subtask(r, "stack_cube") == "move above cube b"
+    assert anatomy.state_subtask(r, "lift_peg") == ""                 # a family without a labeller
 
 
 def test_later_checkpoints_are_paired_against_the_first_seed_by_seed():
@@ -69,3 +80,22 @@ def test_bad_arguments_are_refused_before_anything_runs():
         anatomy.main(["--block", "test"])
     with pytest.raises(SystemExit):
         anatomy.main(["--flow-steps", "0"])
+    with pytest.raises(SystemExit):
+        anatomy.main(["--new-subtask-bias", "1,x"])
+    with pytest.raises(SystemExit):
+        anatomy.main(["--new-subtask-bias", "0"])
+
+
+def test_the_biased_monitor_raises_only_the_new_subtask_logit_and_delegates_the_rest():
+    import torch
+
+    class Policy:
+        cfg = "the policy's config"
+
+        def status_logits(self, context):
+            return torch.zeros(2, 4)
+
+    biased = anatomy._BiasedMonitor(Policy(), 1.5)
+    out = biased.status_logits(None)
+    assert out[:, NEW_SUBTASK].tolist() == [1.5, 1.5] and out.sum().item() == 3.0
+    assert biased.cfg == "the policy's config"
