@@ -106,7 +106,17 @@ class NewSubtaskBiasController(SentinelController):
 
     def __init__(self, *args, bias: float, **kwargs):
         super().__init__(*args, **kwargs)
+        self._plain = self.policy
         self.policy = _BiasedMonitor(self.policy, bias)
+
+    def reset(self, seeds) -> None:
+        if not isinstance(self.policy, _BiasedMonitor):  # the base class's own reset, inside its __init__
+            return super().reset(seeds)
+        biased, self.policy = self.policy, self._plain  # compiled kernels are the plain policy's (built once)
+        try:
+            super().reset(seeds)
+        finally:
+            self.policy = biased
 
 
 def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int,

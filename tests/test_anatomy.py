@@ -99,3 +99,16 @@ def test_the_biased_monitor_raises_only_the_new_subtask_logit_and_delegates_the_
     out = biased.status_logits(None)
     assert out[:, NEW_SUBTASK].tolist() == [1.5, 1.5] and out.sum().item() == 3.0
     assert biased.cfg == "the policy's config"
+
+
+def test_the_bias_controller_thinks_with_the_biased_monitor_and_builds_kernels_from_the_plain_policy(monkeypatch):
+    from sentinel import controller as ctl_mod
+    from sentinel.policy import SentinelPolicy
+    from tests.test_policy import CFG, TOK
+
+    built = []
+    monkeypatch.setattr(ctl_mod, "kernels_for", lambda policy, rows: built.append(policy) or None)
+    policy = SentinelPolicy(CFG, TOK).eval()
+    ctl = anatomy.NewSubtaskBiasController(policy, CFG, "stack the red cube", bias=2.0, engine="compiled")
+    ctl.reset([0, 1])
+    assert isinstance(ctl.policy, anatomy._BiasedMonitor) and built and built[-1] is ctl._plain
