@@ -86,37 +86,17 @@ def state_subtask(r, family: str) -> str:
     return subtask_of(family, np.asarray(r.obs)[r.steps - 1]).lower()
 
 
-class _BiasedMonitor:
-    """A policy whose status monitor's New-subtask logit is raised by `bias` (everything else delegated)."""
-
-    def __init__(self, policy, bias: float):
-        self._policy, self._bias = policy, bias
-
-    def __getattr__(self, name):
-        return getattr(self._policy, name)
-
-    def status_logits(self, context):
-        out = self._policy.status_logits(context).clone()
-        out[:, NEW_SUBTASK] += self._bias
-        return out
-
-
 class NewSubtaskBiasController(SentinelController):
     """The deployed controller with its monitor's New-subtask logit raised by `bias` (`--new-subtask-bias`)."""
 
     def __init__(self, *args, bias: float, **kwargs):
+        self.bias = bias
         super().__init__(*args, **kwargs)
-        self._plain = self.policy
-        self.policy = _BiasedMonitor(self.policy, bias)
 
-    def reset(self, seeds) -> None:
-        if not isinstance(self.policy, _BiasedMonitor):  # the base class's own reset, inside its __init__
-            return super().reset(seeds)
-        biased, self.policy = self.policy, self._plain  # compiled kernels are the plain policy's (built once)
-        try:
-            super().reset(seeds)
-        finally:
-            self.policy = biased
+    def status_logits(self, context):
+        out = super().status_logits(context).clone()
+        out[:, NEW_SUBTASK] += self.bias
+        return out
 
 
 def _episodes(ckpt: str, setting: Setting, episodes: int, offset: int,

@@ -207,7 +207,7 @@ class SentinelController:
         if self.reasoning == "never":
             status = torch.full((n,), NORMAL, dtype=torch.long)
         else:
-            status = self.policy.status_logits(context).argmax(-1)
+            status = self.status_logits(context).argmax(-1)
         think = status != NORMAL if self.reasoning == "on_demand" else torch.full((n,), self.reasoning == "always")
         if self.thought_reuse and self.reasoning == "on_demand":
             think &= ~self._reuse(status, rows)
@@ -251,6 +251,11 @@ class SentinelController:
         ctx = self.policy.act_context(feats, status)
         integrate = self.kernels.integrate if self.kernels else self.policy.integrate
         return integrate(ctx, (self.temperature * noise).to(self.dtype), self.flow_steps, self.solver).float()
+
+    def status_logits(self, context) -> torch.Tensor:
+        """The status monitor's logits for the rows of `context` (what a subclass changes to probe the
+        monitor, e.g. bench.anatomy's `--new-subtask-bias`)."""
+        return self.policy.status_logits(context)
 
     def _stale_memories(self, rows: torch.Tensor) -> list[str]:
         """`stale_errors`: empty the memory of the rows marked stale by their last call (so this call

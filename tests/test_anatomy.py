@@ -86,29 +86,32 @@ def test_bad_arguments_are_refused_before_anything_runs():
         anatomy.main(["--new-subtask-bias", "0"])
 
 
-def test_the_biased_monitor_raises_only_the_new_subtask_logit_and_delegates_the_rest():
+def test_the_bias_controller_raises_only_the_new_subtask_logit_of_the_plain_policy(monkeypatch):
     import torch
 
-    class Policy:
-        cfg = "the policy's config"
-
-        def status_logits(self, context):
-            return torch.zeros(2, 4)
-
-    biased = anatomy._BiasedMonitor(Policy(), 1.5)
-    out = biased.status_logits(None)
-    assert out[:, NEW_SUBTASK].tolist() == [1.5, 1.5] and out.sum().item() == 3.0
-    assert biased.cfg == "the policy's config"
-
-
-def test_the_bias_controller_thinks_with_the_biased_monitor_and_builds_kernels_from_the_plain_policy(monkeypatch):
     from sentinel import controller as ctl_mod
     from sentinel.policy import SentinelPolicy
     from tests.test_policy import CFG, TOK
 
     built = []
     monkeypatch.setattr(ctl_mod, "kernels_for", lambda policy, rows: built.append(policy) or None)
-    policy = SentinelPolicy(CFG, TOK).eval()
-    ctl = anatomy.NewSubtaskBiasController(policy, CFG, "stack the red cube", bias=2.0, engine="compiled")
+    ctl = anatomy.NewSubtaskBiasController(SentinelPolicy(CFG, TOK).eval(), CFG, "stack the red cube", bias=1.5,
+                                           engine="compiled")
     ctl.reset([0, 1])
-    assert isinstance(ctl.policy, anatomy._BiasedMonitor) and built and built[-1] is ctl._plain
+    assert type(ctl.policy) is SentinelPolicy and built and built[-1] is ctl.policy  # kernels of the plain policy
+    monkeypatch.setattr(ctl.policy, "status_logits", lambda context: torch.zeros(2, 4))
+    out = ctl.status_logits(None)
+    assert out[:, NEW_SUBTASK].tolist() == [1.5, 1.5] and out.sum().item() == 3.0
+    assert ctl_mod.SentinelController.status_logits(ctl, None).sum().item() == 0.0  # the base controller: unbiased
+
+
+def test_a_large_bias_makes_every_policy_call_a_new_subtask():
+    import torch
+
+    from sentinel.policy import SentinelPolicy
+    from tests.test_policy import CFG, TOK
+
+    ctl = anatomy.NewSubtaskBiasController(SentinelPolicy(CFG, TOK).eval(), CFG, "pick up the cube", bias=1e3)
+    ctl.reset([0, 1])
+    ctl.call(torch.zeros(2, 32))
+    assert ctl.status.tolist() == [NEW_SUBTASK, NEW_SUBTASK]
